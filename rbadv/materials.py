@@ -1,0 +1,53 @@
+"""Per-tet material arrays and their physical validation.
+
+The simulator takes four per-tet arrays: Young's modulus E [Pa], Poisson ratio nu [-],
+density rho [kg/m^3] and occupancy alpha in (0, 1] (SIMP: stiffness x alpha^3, density x alpha).
+The attack's bounded, normalised parameterisation lives in ``rbadv.material_field``.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+# physical ranges (a scene's attack bounds are narrower: see rbadv.material_field)
+PHYSICAL_RANGES = {
+    "E": "(0, inf) Pa",
+    "nu": "(-1, 0.5)",
+    "rho": "(0, inf) kg/m^3",
+    "alpha": "(0, 1]",
+}
+
+
+def validate_material_arrays(E, nu, rho, alpha, num_tets: int, *, name: str = "material") -> None:
+    """Raise ValueError naming the field and its allowed range for any bad entry."""
+    for field, arr in (("E", E), ("nu", nu), ("rho", rho), ("alpha", alpha)):
+        a = np.asarray(arr.detach().cpu() if hasattr(arr, "detach") else arr, dtype=np.float64)
+        if a.shape != (num_tets,):
+            raise ValueError(f"{name}.{field}: expected shape ({num_tets},) (one value per tet), got {a.shape}")
+        if not np.isfinite(a).all():
+            raise ValueError(f"{name}.{field}: contains NaN or Inf (allowed: {PHYSICAL_RANGES[field]})")
+        if field in ("E", "rho"):
+            bad = a <= 0
+        elif field == "nu":
+            bad = (a <= -1) | (a >= 0.5)
+        else:
+            bad = (a <= 0) | (a > 1)
+        if bad.any():
+            i = int(np.flatnonzero(bad)[0])
+            raise ValueError(
+                f"{name}.{field}: {int(bad.sum())} values outside the allowed range {PHYSICAL_RANGES[field]}"
+                f" (first: tet {i}, value {a[i]:g})"
+            )
+
+
+def lame(E, nu):
+    """Lamé parameters (mu_L, lambda_L) [Pa] of Young's modulus and Poisson ratio."""
+    mu = E / (2.0 * (1.0 + nu))
+    lam = E * nu / ((1.0 + nu) * (1.0 - 2.0 * nu))
+    return mu, lam
+
+
+def stable_neo_hookean_params(E, nu):
+    """(mu, lambda) of stable Neo-Hookean that linearise to the Lamé pair of (E, nu):
+    mu = mu_L, lambda = lambda_L + mu_L (DESIGN §3)."""
+    mu_l, lam_l = lame(E, nu)
+    return mu_l, lam_l + mu_l
