@@ -1,0 +1,286 @@
+"""What never changes during a rollout: bodies, obstacles, handles, active physics terms.
+
+``build_model`` turns body/obstacle/handle specifications and ``SimOptions`` into a
+``Model``. Only the terms a scene asks for are built: no contact system without
+obstacles or a second body, no friction data when mu = 0, no gravity term when it is
+off, no Dirichlet machinery without handles (``Model.active_terms`` lists them).
+Materials are not part of the model: the same model is simulated with many material
+fields (``rbadv.sim.simulator.Material``).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+import torch
+
+from ..mesh import TetMesh, validate_mesh
+from .assembly import Pattern, vertex_matrix_norms
+from .contact import ContactGeometry, ContactSystem
+from .energies import neo_hookean
+
+LINEAR_SOLVERS = ("auto", "cholmod", "cholespy", "scipy")
+
+
+@dataclass
+class BodySpec:
+    """A deformable body in world coordinates at t = 0."""
+
+    name: str
+    mesh: TetMesh
+    """tet mesh at its initial (rest) placement [m]"""
+    velocity: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    """initial centre-of-mass velocity [m/s], (3,)"""
+    angular_velocity: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    """initial angular velocity [rad/s] about the volume centroid, world frame, (3,)"""
+
+
+@dataclass
+class Plane:
+    """Analytic half-space boundary {x : n . (x - p) = 0}; bodies stay on the n side."""
+
+    normal: np.ndarray
+    point: np.ndarray
+    name: str = "plane"
+
+
+@dataclass
+class MeshObstacle:
+    """A static or kinematic triangle mesh (not simulated)."""
+
+    vertices: np.ndarray
+    """(K, 3) [m] positions at t = 0"""
+    faces: np.ndarray
+    """(G, 3)"""
+    motion: Callable[[float], np.ndarray] | None = None
+    """t [s] -> vertex positions (K, 3) [m]; None for a static obstacle"""
+    name: str = "mesh"
+
+
+@dataclass
+class Handle:
+    """Dirichlet vertices following a prescribed motion."""
+
+    body: str
+    vertices: np.ndarray
+    """vertex ids local to the body's mesh"""
+    motion: Callable[[float, np.ndarray], np.ndarray]
+    """(t [s], rest positions (k, 3)) -> positions (k, 3) [m]"""
+
+
+@dataclass
+class SimOptions:
+    h: float = 0.01
+    """time step [s], allowed (0, 1]"""
+    bdf_order: int = 2
+    """1 (implicit Euler) or 2"""
+    gravity: tuple | None = (0.0, 0.0, -9.8)
+    """[m/s^2]; None switches the term off"""
+    dhat: float = 1e-3
+    """barrier activation distance [m], allowed (0, 0.1]"""
+    kappa: str | float = "adaptive"
+    """barrier stiffness policy: "adaptive" (IPC: initial balance per step, doubled while
+    distances shrink below 1e-9 * bbox) or a fixed positive value"""
+    friction: float = 0.0
+    """Coulomb coefficient mu >= 0 (0 builds no friction data)"""
+    eps_v: float = 1e-3
+    """friction smoothing velocity [m/s]: static friction allows creep below this speed"""
+    newton_tol: float = 1e-5
+    """convergence: max |dq| / h below this [m/s]"""
+    max_newton_iterations: int = 60
+    linear_solver: str = "auto"
+    psd_theta: float = 0.5
+    """fraction of each tet's mass block allowed to absorb indefiniteness of its strain
+    block before that tet's Hessian is projected (0: project every indefinite tet)"""
+
+    def validate(self) -> None:
+        def bad(key, val, rng):
+            raise ValueError(f"SimOptions.{key}: {val!r} outside the allowed range {rng}")
+
+        if not (np.isfinite(self.h) and 0 < self.h <= 1):
+            bad("h", self.h, "(0, 1] s")
+        if self.bdf_order not in (1, 2):
+            bad("bdf_order", self.bdf_order, "{1, 2}")
+        if not (np.isfinite(self.dhat) and 0 < self.dhat <= 0.1):
+            bad("dhat", self.dhat, "(0, 0.1] m")
+        if not (self.kappa == "adaptive" or (isinstance(self.kappa, (int, float)) and np.isfinite(self.kappa) and self.kappa > 0)):
+            bad("kappa", self.kappa, '"adaptive" or a positive number')
+        if not (np.isfinite(self.friction) and self.friction >= 0):
+            bad("friction", self.friction, "[0, inf)")
+        if not (np.isfinite(self.eps_v) and self.eps_v > 0):
+            bad("eps_v", self.eps_v, "(0, inf) m/s")
+        if not (np.isfinite(self.newton_tol) and self.newton_tol > 0):
+            bad("newton_tol", self.newton_tol, "(0, inf) m/s")
+        if not (isinstance(self.max_newton_iterations, int) and self.max_newton_iterations >= 1):
+            bad("max_newton_iterations", self.max_newton_iterations, "integers >= 1")
+        if self.linear_solver not in LINEAR_SOLVERS:
+            bad("linear_solver", self.linear_solver, str(LINEAR_SOLVERS))
+        if not (0 <= self.psd_theta < 1):
+            bad("psd_theta", self.psd_theta, "[0, 1)")
+        if self.gravity is not None:
+            g = np.asarray(self.gravity, float)
+            if g.shape != (3,) or not np.isfinite(g).all():
+                bad("gravity", self.gravity, "None or 3 finite numbers [m/s^2]")
+
+
+@dataclass
+class Model:
+    body_names: list[str]
+    body_vertex_ranges: list[tuple[int, int]]
+    rest: np.ndarray
+    """(N, 3) [m] rest = initial positions"""
+    tets: np.ndarray
+    """(T, 4) global vertex ids"""
+    tet_body: np.ndarray
+    """(T,) body index of each tet"""
+    faces: np.ndarray
+    """(F, 3) outward surface triangles, global ids"""
+    initial_velocity: np.ndarray
+    """(N, 3) [m/s]"""
+    options: SimOptions
+    dm_inv: torch.Tensor
+    """(T, 3, 3) inverse rest edge matrices"""
+    volumes: torch.Tensor
+    """(T,) rest volumes [m^3]"""
+    d_norm2: np.ndarray
+    """(T,) ||dF/dx||^2 per tet (for the PSD policy)"""
+    pattern: Pattern
+    free_index: np.ndarray
+    """(3N,) full DOF -> free DOF index, -1 where pinned"""
+    handles: list[tuple[np.ndarray, Callable]]
+    """[(global vertex ids, motion(t, rest (k,3)) -> (k,3))]"""
+    contact: ContactSystem | None
+    planes: list[Plane]
+    mesh_obstacles: list[MeshObstacle]
+    bbox_diagonal: float
+    tets_t: torch.Tensor = None
+
+    @property
+    def num_vertices(self) -> int:
+        return int(self.rest.shape[0])
+
+    @property
+    def num_tets(self) -> int:
+        return int(self.tets.shape[0])
+
+    @property
+    def pinned(self) -> np.ndarray:
+        return np.concatenate([v for v, _ in self.handles]) if self.handles else np.zeros(0, np.int64)
+
+    @property
+    def active_terms(self) -> list[str]:
+        """The energies and machinery this model builds."""
+        terms = ["inertia", "neo_hookean"]
+        if self.options.gravity is not None:
+            terms.append("gravity")
+        if self.contact is not None:
+            terms.append("contact")
+            if self.planes:
+                terms.append("contact:planes")
+            if self.mesh_obstacles:
+                terms.append("contact:meshes")
+            if len(self.body_names) > 1:
+                terms.append("contact:body-body")
+            if self.options.friction > 0:
+                terms.append("friction")
+        if self.handles:
+            terms.append("dirichlet")
+        if any(o.motion is not None for o in self.mesh_obstacles):
+            terms.append("kinematic_obstacles")
+        return terms
+
+
+def build_model(bodies: list[BodySpec], *, planes=(), meshes=(), handles=(), options: SimOptions | None = None) -> Model:
+    options = options or SimOptions()
+    options.validate()
+    if not bodies:
+        raise ValueError("bodies: at least one body is required")
+    names = [b.name for b in bodies]
+    if len(set(names)) != len(names):
+        raise ValueError(f"bodies: names must be unique, got {names}")
+    rest, tets, faces, tet_body, ranges, vel = [], [], [], [], [], []
+    off = 0
+    for i, b in enumerate(bodies):
+        validate_mesh(b.mesh, name=f"bodies[{b.name}].mesh")
+        for key in ("velocity", "angular_velocity"):
+            a = np.asarray(getattr(b, key), float)
+            if a.shape != (3,) or not np.isfinite(a).all():
+                raise ValueError(f"bodies[{b.name}].{key}: expected 3 finite numbers, got {getattr(b, key)!r}")
+        x = b.mesh.vertices
+        c = (b.mesh.volumes[:, None] * x[b.mesh.tets].mean(1)).sum(0) / b.mesh.volumes.sum()
+        vel.append(np.asarray(b.velocity, float) + np.cross(np.asarray(b.angular_velocity, float), x - c))
+        rest.append(x)
+        tets.append(b.mesh.tets + off)
+        faces.append(b.mesh.faces + off)
+        tet_body.append(np.full(b.mesh.num_tets, i))
+        ranges.append((off, off + b.mesh.num_vertices))
+        off += b.mesh.num_vertices
+    rest = np.concatenate(rest)
+    tets = np.concatenate(tets)
+    faces = np.concatenate(faces)
+    N = len(rest)
+    # Dirichlet handles
+    free = np.ones(N, bool)
+    hs = []
+    for hd in handles:
+        if hd.body not in names:
+            raise ValueError(f"handles: body {hd.body!r} is not one of {names}")
+        s, e = ranges[names.index(hd.body)]
+        ids = np.asarray(hd.vertices, np.int64)
+        if ids.size == 0 or ids.min() < 0 or ids.max() >= e - s:
+            raise ValueError(f"handles[{hd.body}].vertices: ids must lie in [0, {e - s - 1}]")
+        hs.append((ids + s, hd.motion))
+        free[ids + s] = False
+    free_dof = np.repeat(free, 3)
+    free_index = np.full(3 * N, -1, np.int64)
+    free_index[free_dof] = np.arange(int(free_dof.sum()))
+    for i, p in enumerate(planes):
+        n = np.asarray(p.normal, float)
+        if n.shape != (3,) or not np.isfinite(n).all() or np.linalg.norm(n) == 0:
+            raise ValueError(f"planes[{i}].normal: expected a non-zero finite 3-vector, got {p.normal!r}")
+    contact = None
+    if planes or meshes or len(bodies) > 1:
+        ov = np.concatenate([m.vertices for m in meshes]) if meshes else np.zeros((0, 3))
+        of, o = [], 0
+        for m in meshes:
+            of.append(np.asarray(m.faces, np.int64) + o)
+            o += len(m.vertices)
+        of = np.concatenate(of) if of else np.zeros((0, 3), np.int64)
+        geom = ContactGeometry([(p.normal, p.point) for p in planes], np.asarray(ov, float), of, len(bodies) > 1)
+        face_body = np.repeat(np.arange(len(bodies)), [b.mesh.faces.shape[0] for b in bodies])
+        contact = ContactSystem(rest, faces, face_body, geom, options.dhat)
+    rest_t = torch.tensor(rest)
+    tets_t = torch.tensor(tets)
+    dm_inv, vol = neo_hookean.rest_shape_inverse(rest_t, tets_t)
+    lo, hi = rest.min(0), rest.max(0)
+    model = Model(
+        body_names=names, body_vertex_ranges=ranges, rest=rest, tets=tets, tet_body=np.concatenate(tet_body),
+        faces=faces, initial_velocity=np.concatenate(vel), options=options, dm_inv=dm_inv, volumes=vol,
+        d_norm2=vertex_matrix_norms(dm_inv.numpy()), pattern=Pattern(tets, free_index), free_index=free_index,
+        handles=hs, contact=contact, planes=list(planes), mesh_obstacles=list(meshes),
+        bbox_diagonal=float(np.linalg.norm(hi - lo)), tets_t=tets_t,
+    )
+    _check_initial_clearance(model)
+    return model
+
+
+def _check_initial_clearance(model: Model) -> None:
+    """Bodies must start apart from everything by more than dhat (and never intersecting)."""
+    c = model.contact
+    if c is None:
+        return
+    for i, p in enumerate(model.planes):
+        n = np.asarray(p.normal, float) / np.linalg.norm(p.normal)
+        d = (model.rest - np.asarray(p.point, float)) @ n
+        if d.min() <= model.options.dhat:
+            raise ValueError(
+                f"initial state: a body vertex is {d.min():.3g} m from planes[{i}] ({p.name}); allowed: more than"
+                f" dhat = {model.options.dhat:g} m on the normal side")
+    V = c.collision_vertices(model.rest)
+    if not c.all_distances_positive(V):
+        raise ValueError("initial state: bodies intersect each other or an obstacle (allowed: disjoint)")
+    col = c.collisions(c.candidates(V), V)
+    if not col.empty():
+        d = c.min_distance(col, V)
+        raise ValueError(f"initial state: bodies/obstacles are {d:.3g} m apart; allowed: more than dhat = {model.options.dhat:g} m")

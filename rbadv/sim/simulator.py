@@ -1,0 +1,370 @@
+"""The forward simulator: one BDF step = one projected-Newton solve of the incremental potential.
+
+    E(q) = 1/2 (q - q~)^T M (q - q~) + w (Psi(q) - g^T M (q - q_n)) + kappa B(q) + D(q) / c_v
+
+with w the BDF weight (``integrator.BDFStep``), B ipctk's barrier over active pairs, and D
+the lagged friction potential on U = h v(q) (c_v = dU/dq). Newton: per-element PSD
+projection, sparse Cholesky (symbolic analysis reused while the pattern is unchanged),
+CCD-bounded backtracking line search (Armijo). Converged when max |dq| / h < newton_tol
+[m/s] on the free DOFs. Pinned (Dirichlet) DOFs are set to their prescribed positions
+first and eliminated from the system.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from ..errors import SimulationError
+from ..materials import stable_neo_hookean_params, validate_material_arrays
+from ..trajectory import Trajectory
+from .energies import gravity as grav
+from .energies import inertia, neo_hookean
+from .integrator import BDFStep
+from .linear import make_solver
+from .model import Model
+from .state import State
+
+PHASES = ("assembly", "factorization", "solve", "contact", "ccd", "line_search", "other")
+
+
+@dataclass
+class Material:
+    """Per-tet material tensors (float64, shape (T,)); may require grad (the adjoint)."""
+
+    E: torch.Tensor
+    """Young's modulus [Pa]"""
+    nu: torch.Tensor
+    """Poisson ratio"""
+    rho: torch.Tensor
+    """density [kg/m^3]"""
+    alpha: torch.Tensor
+    """occupancy in (0, 1]: stiffness x alpha^3, density x alpha"""
+
+    @staticmethod
+    def uniform(num_tets: int, E: float, nu: float, rho: float, alpha: float = 1.0) -> "Material":
+        f = lambda x: torch.full((num_tets,), float(x), dtype=torch.float64)  # noqa: E731
+        return Material(f(E), f(nu), f(rho), f(alpha))
+
+    def validate(self, num_tets: int) -> None:
+        validate_material_arrays(self.E, self.nu, self.rho, self.alpha, num_tets)
+
+
+class Simulator:
+    """Steps a model with one material field."""
+
+    def __init__(self, model: Model, material: Material):
+        material.validate(model.num_tets)
+        self.model = model
+        self.material = material
+        self.opts = model.options
+        with torch.no_grad():
+            self._set_material(material)
+        self.solver = make_solver(self.opts.linear_solver)
+        self.g = None if self.opts.gravity is None else torch.tensor(self.opts.gravity, dtype=torch.float64)
+
+    def _set_material(self, m: Material):
+        mdl = self.model
+        mu, lam = stable_neo_hookean_params(m.E, m.nu)
+        self.mu, self.lam = mu.detach(), lam.detach()
+        self.a3 = (m.alpha**3).detach()
+        self.w = (m.rho * m.alpha * mdl.volumes).detach()  # per-tet mass [kg]
+        self.lumped = inertia.lumped_masses(mdl.tets_t, self.w, mdl.num_vertices)
+        self.mass_blocks = inertia.mass_blocks(self.w.numpy())
+        self.avg_mass = float(self.lumped.mean())
+
+    # ---------------------------------------------------------------- initial state
+    def initial_state(self) -> State:
+        mdl = self.model
+        st = State(0.0, mdl.rest.copy(), mdl.initial_velocity.copy())
+        if mdl.mesh_obstacles:
+            st.obstacle = np.concatenate([np.asarray(o.vertices, float) for o in mdl.mesh_obstacles])
+        return st
+
+    # ---------------------------------------------------------------- energies
+    def _elastic_energy(self, q: np.ndarray) -> float:
+        m = self.model
+        return float(neo_hookean.energy(torch.from_numpy(q), m.tets_t, m.dm_inv, m.volumes, self.mu, self.lam, self.a3))
+
+    def kinetic_energy(self, v: np.ndarray) -> float:
+        Mv = inertia.mass_times(torch.from_numpy(v), self.model.tets_t, self.w).numpy()
+        return 0.5 * float((v * Mv).sum())
+
+    def mechanical_energy(self, q: np.ndarray, v: np.ndarray) -> float:
+        """kinetic + strain + gravitational potential (relative to z = 0) [J]."""
+        e = self.kinetic_energy(v) + self._elastic_energy(q)
+        if self.g is not None:
+            e += float(grav.gravity_energy(torch.from_numpy(q), self.lumped, self.g))
+        return e
+
+    # ---------------------------------------------------------------- one step
+    def step(self, st: State) -> tuple[State, dict]:
+        mdl, o = self.model, self.opts
+        order = 1 if (st.q_prev is None or o.bdf_order == 1) else 2
+        bdf = BDFStep(order, o.h)
+        wgt = bdf.weight
+        t1 = st.t + o.h
+        timer = {k: 0.0 for k in PHASES}
+        t_start = time.perf_counter()
+        q_tilde = bdf.predictor(st.q, st.v, st.q_prev, st.v_prev)
+        q = st.q.copy()
+        for ids, motion in mdl.handles:
+            q[ids] = motion(t1, mdl.rest[ids])
+        c = mdl.contact
+        obstacle = st.obstacle
+        kappa = st.kappa
+        fric = None
+        if c is not None:
+            obstacle = self._move_obstacles(st, t1)
+            tc0 = time.perf_counter()
+            V = c.collision_vertices(q, obstacle)
+            cands = c.candidates(V)
+            col = c.collisions(cands, V)
+            if o.kappa == "adaptive":
+                g_e = self._smooth_gradient(q, q_tilde, st.q, wgt)
+                k0, kmax = c.initial_kappa(c.barrier(1.0), col, V, g_e, self.avg_mass, mdl.bbox_diagonal)
+                kappa = max(k0, kappa or 0.0) if not col.empty() else k0
+                self._kappa_max = kmax
+            else:
+                kappa = float(o.kappa)
+                self._kappa_max = kappa
+            pot = c.barrier(kappa)
+            if o.friction > 0 and not col.empty():
+                V_lag = c.collision_vertices(st.q, obstacle)
+                col_lag = c.collisions(c.candidates(V_lag), V_lag)
+                tcol = c.friction_collisions(col_lag, V_lag, pot, o.friction)
+                if not tcol.empty():
+                    fric = (c.ipctk.FrictionPotential(o.eps_v * o.h), tcol)
+            timer["contact"] += time.perf_counter() - tc0
+        else:
+            pot = None
+        ctx = dict(q_tilde=q_tilde, q_n=st.q, q_prev=st.q_prev, bdf=bdf, pot=pot, fric=fric, obstacle=obstacle)
+        free = mdl.free_index >= 0
+        it, res, min_d, prev_min_d = 0, np.inf, np.inf, np.inf
+        converged = False
+        for it in range(1, o.max_newton_iterations + 1):
+            tc0 = time.perf_counter()
+            if c is not None:
+                V = c.collision_vertices(q, obstacle)
+                cands = c.candidates(V)
+                col = c.collisions(cands, V)
+                min_d = c.min_distance(col, V)
+            else:
+                V = col = None
+            timer["contact"] += time.perf_counter() - tc0
+            grad, Hdata = self._grad_hess(q, ctx, col, V, timer)
+            tc0 = time.perf_counter()
+            A = mdl.pattern.matrix(Hdata)
+            try:
+                self.solver.factorize(A, mdl.pattern.version)
+            except Exception as exc:  # not SPD: should not happen with the PSD policy
+                raise SimulationError(f"step {st.step}: factorisation failed: {exc}",
+                                      diagnostics=dict(iteration=it)) from exc
+            timer["factorization"] += time.perf_counter() - tc0
+            tc0 = time.perf_counter()
+            gf = grad.reshape(-1)[free]
+            dq_free = -self.solver.solve(gf)
+            timer["solve"] += time.perf_counter() - tc0
+            if not np.isfinite(dq_free).all():
+                raise SimulationError(f"step {st.step}: Newton direction is not finite (NaN/Inf)",
+                                      diagnostics=dict(iteration=it))
+            res = float(np.abs(dq_free).max()) / o.h
+            if res < o.newton_tol:
+                converged = True
+                break
+            dq = np.zeros(3 * mdl.num_vertices)
+            dq[free] = dq_free
+            dq = dq.reshape(-1, 3)
+            # CCD bound
+            alpha = 1.0
+            if c is not None:
+                tc0 = time.perf_counter()
+                V1 = c.collision_vertices(q + dq, obstacle)
+                sweep = c.candidates(V, V1)
+                alpha = min(1.0, c.max_step(sweep, V, V1))
+                timer["ccd"] += time.perf_counter() - tc0
+                if alpha <= 0:
+                    raise SimulationError(f"step {st.step}: CCD allows no motion (stuck at contact)",
+                                          diagnostics=dict(iteration=it, min_distance_m=min_d))
+            else:
+                sweep = None
+            tc0 = time.perf_counter()
+            e0 = self._energy(q, ctx, col, V)
+            slope = float((grad * dq).sum())
+            accepted = False
+            for _ in range(40):
+                qt = q + alpha * dq
+                if c is not None:
+                    Vt = c.collision_vertices(qt, obstacle)
+                    colt = c.collisions(sweep, Vt)
+                else:
+                    Vt = colt = None
+                et = self._energy(qt, ctx, colt, Vt)
+                if np.isfinite(et) and et <= e0 + 1e-4 * alpha * slope + 1e-14 * abs(e0):
+                    accepted = True
+                    break
+                alpha *= 0.5
+            timer["line_search"] += time.perf_counter() - tc0
+            if not accepted:
+                raise SimulationError(f"step {st.step}: line search failed (no decrease along the Newton direction;"
+                                      f" residual {res:.3g} m/s)", diagnostics=dict(iteration=it, residual=res))
+            q = qt
+            if c is not None and o.kappa == "adaptive":
+                d_new = c.min_distance(colt, Vt)
+                if np.isfinite(d_new) and np.isfinite(prev_min_d):
+                    kappa_new = c.ipctk.update_barrier_stiffness(prev_min_d, d_new, self._kappa_max, kappa, mdl.bbox_diagonal)
+                    if kappa_new != kappa:
+                        kappa = kappa_new
+                        ctx["pot"] = c.barrier(kappa)
+                prev_min_d = d_new
+        v_new = bdf.velocity(q, st.q, st.q_prev)
+        with torch.no_grad():
+            F = neo_hookean.deformation_gradient(torch.from_numpy(q), mdl.tets_t, mdl.dm_inv)
+            min_det = float(torch.linalg.det(F).min())
+        diag = dict(newton_iterations=it, residual=res, min_distance_m=min_d, min_det_F=min_det,
+                    energy_J=self.mechanical_energy(q, v_new), kappa=kappa if kappa is not None else 0.0,
+                    bdf_order=order, converged=converged)
+        if c is not None:
+            Vf = c.collision_vertices(q, obstacle)
+            diag["min_distance_m"] = c.min_distance(c.collisions(c.candidates(Vf), Vf), Vf)
+        total = time.perf_counter() - t_start
+        timer["other"] = max(0.0, total - sum(timer[k] for k in PHASES if k != "other"))
+        diag["wall_s"] = total
+        diag["time_split"] = timer
+        if not converged:
+            raise SimulationError(f"step {st.step} (t = {t1:.4g} s): Newton did not converge in"
+                                  f" {o.max_newton_iterations} iterations (residual {res:.3g} m/s, tol {o.newton_tol:g})",
+                                  diagnostics=diag)
+        if not (np.isfinite(q).all() and np.isfinite(v_new).all()):
+            raise SimulationError(f"step {st.step}: NaN or Inf in the state", diagnostics=diag)
+        new = State(t1, q, v_new, st.q.copy(), st.v.copy(), kappa, obstacle, st.step + 1)
+        return new, diag
+
+    def _move_obstacles(self, st: State, t1: float):
+        mdl = self.model
+        if not any(ob.motion is not None for ob in mdl.mesh_obstacles):
+            return st.obstacle
+        new = []
+        for ob in mdl.mesh_obstacles:
+            new.append(np.asarray(ob.motion(t1), float) if ob.motion is not None else np.asarray(ob.vertices, float))
+        new = np.concatenate(new)
+        c = mdl.contact
+        V0 = c.collision_vertices(st.q, st.obstacle)
+        V1 = c.collision_vertices(st.q, new)
+        if c.max_step(c.candidates(V0, V1), V0, V1) < 1.0:
+            raise SimulationError(f"step {st.step}: a kinematic obstacle's prescribed motion would pass through a body"
+                                  " within one step; reduce h")
+        return new
+
+    def _smooth_gradient(self, q, q_tilde, q_n, wgt) -> np.ndarray:
+        """Gradient of inertia + w (strain + gravity) (no contact), (N, 3)."""
+        mdl = self.model
+        qt = torch.from_numpy(q)
+        g = inertia.mass_times(qt - torch.from_numpy(q_tilde), mdl.tets_t, self.w)
+        g = g + wgt * neo_hookean.gradient(qt, mdl.tets_t, mdl.dm_inv, mdl.volumes, self.mu, self.lam, self.a3, mdl.num_vertices)
+        if self.g is not None:
+            g = g + wgt * grav.gravity_gradient(self.lumped, self.g)
+        return g.numpy()
+
+    def _friction_U(self, q, ctx):
+        bdf = ctx["bdf"]
+        return bdf.velocity(q, ctx["q_n"], ctx["q_prev"]) * bdf.h
+
+    def _grad_hess(self, q, ctx, col, V, timer):
+        mdl = self.model
+        tc0 = time.perf_counter()
+        wgt = ctx["bdf"].weight
+        grad = self._smooth_gradient(q, ctx["q_tilde"], ctx["q_n"], wgt)
+        shift = None
+        from .assembly import psd_shift
+
+        shift = torch.from_numpy(psd_shift(self.w.numpy(), mdl.volumes.numpy(), self.a3.numpy(), mdl.d_norm2, wgt,
+                                           mdl.options.psd_theta))
+        H12, _ = neo_hookean.hessian_blocks(torch.from_numpy(q), mdl.tets_t, mdl.dm_inv, mdl.volumes, self.mu, self.lam,
+                                            self.a3, psd_shift=shift)
+        data = mdl.pattern.scatter_blocks(self.mass_blocks + wgt * H12.numpy())
+        timer["assembly"] += time.perf_counter() - tc0
+        c = mdl.contact
+        if c is not None and not col.empty():
+            tc0 = time.perf_counter()
+            pot = ctx["pot"]
+            grad = grad + c.barrier_grad(pot, col, V)
+            Hc = c.barrier_hess(pot, col, V)
+            if ctx["fric"] is not None:
+                fp, tcol = ctx["fric"]
+                cv = ctx["bdf"].velocity_gain
+                U = c.collision_vertices(self._friction_U(q, ctx), np.zeros_like(ctx["obstacle"]) if ctx["obstacle"] is not None else None)
+                grad = grad + c.to_full_grad(fp.gradient(tcol, c.mesh, U))
+                Hc = Hc + cv * c.to_full_hess(fp.hessian(tcol, c.mesh, U, c.ipctk.PSDProjectionMethod.CLAMP))
+            Hc = self._restrict(Hc)
+            data = mdl.pattern.add_sparse(data, Hc)
+            timer["contact"] += time.perf_counter() - tc0
+        return grad, data
+
+    def _restrict(self, H):
+        free = np.flatnonzero(self.model.free_index >= 0)
+        if len(free) == H.shape[0]:
+            return H
+        return H[free][:, free]
+
+    def _energy(self, q, ctx, col, V) -> float:
+        mdl = self.model
+        bdf = ctx["bdf"]
+        qt = torch.from_numpy(q)
+        d = qt - torch.from_numpy(ctx["q_tilde"])
+        e = 0.5 * float((d * inertia.mass_times(d, mdl.tets_t, self.w)).sum())
+        es = self._elastic_energy(q)
+        if self.g is not None:
+            es += float(grav.gravity_energy(qt - torch.from_numpy(ctx["q_n"]), self.lumped, self.g))
+        e += bdf.weight * es
+        c = mdl.contact
+        if c is not None and col is not None and not col.empty():
+            e += c.barrier_value(ctx["pot"], col, V)
+            if ctx["fric"] is not None:
+                fp, tcol = ctx["fric"]
+                U = c.collision_vertices(self._friction_U(q, ctx), np.zeros_like(ctx["obstacle"]) if ctx["obstacle"] is not None else None)
+                e += float(fp(tcol, c.mesh, U)) / bdf.velocity_gain
+        return e
+
+    # ---------------------------------------------------------------- rollout
+    def rollout(self, steps: int, state: State | None = None, *, progress: bool = False, callback=None) -> Trajectory:
+        """Simulate ``steps`` steps; on failure raise SimulationError carrying the trajectory so far."""
+        st = state or self.initial_state()
+        qs, vs, ts, diags = [st.q.copy()], [st.v.copy()], [st.t], []
+        it = range(steps)
+        if progress:
+            from tqdm import tqdm
+
+            it = tqdm(it, desc="simulate", unit="step", leave=False)
+        for _ in it:
+            try:
+                st, d = self.step(st)
+            except SimulationError as e:
+                e.trajectory = self._trajectory(ts, qs, vs, diags)
+                raise
+            qs.append(st.q.copy())
+            vs.append(st.v.copy())
+            ts.append(st.t)
+            diags.append(d)
+            if callback is not None:
+                callback(st, d)
+        self.final_state = st
+        return self._trajectory(ts, qs, vs, diags)
+
+    def _trajectory(self, ts, qs, vs, diags) -> Trajectory:
+        mdl = self.model
+        keys = ("newton_iterations", "residual", "min_distance_m", "min_det_F", "energy_J", "wall_s", "kappa")
+        dg = {k: np.array([d[k] for d in diags], float) for k in keys} if diags else {k: np.zeros(0) for k in keys}
+        if diags:
+            for ph in PHASES:
+                dg["time_" + ph] = np.array([d["time_split"][ph] for d in diags])
+        obstacles = [dict(name=p.name, kind="plane", normal=np.asarray(p.normal, float), point=np.asarray(p.point, float))
+                     for p in mdl.planes]
+        obstacles += [dict(name=m.name, kind="mesh", vertices=np.asarray(m.vertices, float), faces=np.asarray(m.faces))
+                      for m in mdl.mesh_obstacles]
+        return Trajectory(times=np.array(ts), positions=np.array(qs), velocities=np.array(vs), tets=mdl.tets.copy(),
+                          surface_faces=mdl.faces.copy(), body_names=list(mdl.body_names),
+                          body_vertex_ranges=list(mdl.body_vertex_ranges), vertex_masses=self.lumped.numpy().copy(),
+                          diagnostics=dg, obstacles=obstacles, metadata={})
