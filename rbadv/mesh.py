@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 
 # tet faces opposite vertex 0,1,2,3, ordered so that for a positive tet the normal points out
-_TET_FACES = np.array([[1, 3, 2], [0, 2, 3], [0, 3, 1], [0, 1, 2]], dtype=np.int64)
+_TET_FACES = np.array([[1, 2, 3], [0, 3, 2], [0, 1, 3], [0, 2, 1]], dtype=np.int64)
 
 
 def signed_volumes(vertices: np.ndarray, tets: np.ndarray) -> np.ndarray:
@@ -170,7 +170,10 @@ def tetrahedralize(
     tg = tetgen.TetGen(np.asarray(surface_vertices, np.float64), np.asarray(surface_faces, np.int32))
     kw = dict(order=1, mindihedral=10.0, minratio=min_ratio, quality=True, verbose=0)
     if max_volume is not None:
+        if not (np.isfinite(max_volume) and max_volume > 0):
+            raise ValueError(f"max_volume: {max_volume!r} outside the allowed range (0, inf) m^3")
         kw["maxvolume"] = float(max_volume)
+        kw["fixedvolume"] = True  # the tetgen wrapper ignores maxvolume without it
     out = tg.tetrahedralize(**kw)
     v, t = out[0], out[1]
     v = np.asarray(v, np.float64)

@@ -73,19 +73,3 @@ class Pattern:
 
     def matrix(self, data: np.ndarray) -> sp.csc_matrix:
         return sp.csc_matrix((data, self.indices, self.indptr), shape=(self.n, self.n))
-
-
-def vertex_matrix_norms(dm_inv: np.ndarray) -> np.ndarray:
-    """Largest squared singular value of the per-tet 4x3 map D (dF_ij/dx_ai = D[a, j])."""
-    D = np.concatenate([-dm_inv.sum(1, keepdims=True), dm_inv], axis=1)
-    return np.linalg.eigvalsh(np.einsum("taj,tak->tjk", D, D))[:, -1]
-
-
-def psd_shift(w_tet: np.ndarray, vol: np.ndarray, stiff_scale: np.ndarray, d_norm2: np.ndarray,
-              weight: float, theta: float = 0.5) -> np.ndarray:
-    """Per-tet shift s such that lambda_min(H9) >= -s keeps the tet's element
-    incremental-potential Hessian M_e + weight * V * a^3 * B^T H9 B at least (1 - theta) M_e.
-
-    lambda_min(M_e) = w / 20 and ||B||^2 = d_norm2, so s = theta * w / (20 weight V a^3 d_norm2).
-    """
-    return theta * w_tet / (20.0 * weight * vol * stiff_scale * d_norm2)

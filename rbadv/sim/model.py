@@ -16,7 +16,7 @@ import numpy as np
 import torch
 
 from ..mesh import TetMesh, validate_mesh
-from .assembly import Pattern, vertex_matrix_norms
+from .assembly import Pattern
 from .contact import ContactGeometry, ContactSystem
 from .energies import neo_hookean
 
@@ -90,9 +90,6 @@ class SimOptions:
     """convergence: max |dq| / h below this [m/s]"""
     max_newton_iterations: int = 60
     linear_solver: str = "auto"
-    psd_theta: float = 0.5
-    """fraction of each tet's mass block allowed to absorb indefiniteness of its strain
-    block before that tet's Hessian is projected (0: project every indefinite tet)"""
 
     def validate(self) -> None:
         def bad(key, val, rng):
@@ -116,8 +113,6 @@ class SimOptions:
             bad("max_newton_iterations", self.max_newton_iterations, "integers >= 1")
         if self.linear_solver not in LINEAR_SOLVERS:
             bad("linear_solver", self.linear_solver, str(LINEAR_SOLVERS))
-        if not (0 <= self.psd_theta < 1):
-            bad("psd_theta", self.psd_theta, "[0, 1)")
         if self.gravity is not None:
             g = np.asarray(self.gravity, float)
             if g.shape != (3,) or not np.isfinite(g).all():
@@ -143,8 +138,6 @@ class Model:
     """(T, 3, 3) inverse rest edge matrices"""
     volumes: torch.Tensor
     """(T,) rest volumes [m^3]"""
-    d_norm2: np.ndarray
-    """(T,) ||dF/dx||^2 per tet (for the PSD policy)"""
     pattern: Pattern
     free_index: np.ndarray
     """(3N,) full DOF -> free DOF index, -1 where pinned"""
@@ -257,7 +250,7 @@ def build_model(bodies: list[BodySpec], *, planes=(), meshes=(), handles=(), opt
     model = Model(
         body_names=names, body_vertex_ranges=ranges, rest=rest, tets=tets, tet_body=np.concatenate(tet_body),
         faces=faces, initial_velocity=np.concatenate(vel), options=options, dm_inv=dm_inv, volumes=vol,
-        d_norm2=vertex_matrix_norms(dm_inv.numpy()), pattern=Pattern(tets, free_index), free_index=free_index,
+pattern=Pattern(tets, free_index), free_index=free_index,
         handles=hs, contact=contact, planes=list(planes), mesh_obstacles=list(meshes),
         bbox_diagonal=float(np.linalg.norm(hi - lo)), tets_t=tets_t,
     )

@@ -64,6 +64,9 @@ class Simulator:
             self._set_material(material)
         self.solver = make_solver(self.opts.linear_solver)
         self.g = None if self.opts.gravity is None else torch.tensor(self.opts.gravity, dtype=torch.float64)
+        self.iterate_hook = None
+        self._project = True
+        """optional callable(q (N, 3), collision vertices or None) run on every accepted Newton iterate"""
 
     def _set_material(self, m: Material):
         mdl = self.model
@@ -72,8 +75,16 @@ class Simulator:
         self.a3 = (m.alpha**3).detach()
         self.w = (m.rho * m.alpha * mdl.volumes).detach()  # per-tet mass [kg]
         self.lumped = inertia.lumped_masses(mdl.tets_t, self.w, mdl.num_vertices)
-        self.mass_blocks = inertia.mass_blocks(self.w.numpy())
+        self._mass_cache = None
         self.avg_mass = float(self.lumped.mean())
+        self._strain_scale = float((mdl.volumes * self.a3 * (2.5 * self.mu + self.lam)).sum())
+
+    def _mass_data(self) -> np.ndarray:
+        """M scattered into the Hessian pattern (cached per pattern version)."""
+        pat = self.model.pattern
+        if self._mass_cache is None or self._mass_cache[0] != pat.version:
+            self._mass_cache = (pat.version, pat.scatter_blocks(inertia.mass_blocks(self.w.numpy())))
+        return self._mass_cache[1]
 
     # ---------------------------------------------------------------- initial state
     def initial_state(self) -> State:
@@ -109,15 +120,17 @@ class Simulator:
         timer = {k: 0.0 for k in PHASES}
         t_start = time.perf_counter()
         q_tilde = bdf.predictor(st.q, st.v, st.q_prev, st.v_prev)
-        q = st.q.copy()
-        for ids, motion in mdl.handles:
-            q[ids] = motion(t1, mdl.rest[ids])
         c = mdl.contact
         obstacle = st.obstacle
         kappa = st.kappa
-        fric = None
         if c is not None:
             obstacle = self._move_obstacles(st, t1)
+        self._obstacle_now = obstacle
+        q = self._initial_guess(st.q, q_tilde)
+        for ids, motion in mdl.handles:
+            q[ids] = motion(t1, mdl.rest[ids])
+        fric = None
+        if c is not None:
             tc0 = time.perf_counter()
             V = c.collision_vertices(q, obstacle)
             cands = c.candidates(V)
@@ -193,6 +206,8 @@ class Simulator:
             tc0 = time.perf_counter()
             e0 = self._energy(q, ctx, col, V)
             slope = float((grad * dq).sum())
+            # energy differences below this are round-off (the strain energy is a sum of O(mu V) terms)
+            e_round = 1e-13 * (abs(e0) + wgt * self._strain_scale)
             accepted = False
             for _ in range(40):
                 qt = q + alpha * dq
@@ -202,7 +217,7 @@ class Simulator:
                 else:
                     Vt = colt = None
                 et = self._energy(qt, ctx, colt, Vt)
-                if np.isfinite(et) and et <= e0 + 1e-4 * alpha * slope + 1e-14 * abs(e0):
+                if np.isfinite(et) and et <= e0 + 1e-4 * alpha * slope + e_round:
                     accepted = True
                     break
                 alpha *= 0.5
@@ -211,6 +226,8 @@ class Simulator:
                 raise SimulationError(f"step {st.step}: line search failed (no decrease along the Newton direction;"
                                       f" residual {res:.3g} m/s)", diagnostics=dict(iteration=it, residual=res))
             q = qt
+            if self.iterate_hook is not None:
+                self.iterate_hook(q, Vt)
             if c is not None and o.kappa == "adaptive":
                 d_new = c.min_distance(colt, Vt)
                 if np.isfinite(d_new) and np.isfinite(prev_min_d):
@@ -222,7 +239,7 @@ class Simulator:
         v_new = bdf.velocity(q, st.q, st.q_prev)
         with torch.no_grad():
             F = neo_hookean.deformation_gradient(torch.from_numpy(q), mdl.tets_t, mdl.dm_inv)
-            min_det = float(torch.linalg.det(F).min())
+            min_det = float(neo_hookean.det3(F).min())
         diag = dict(newton_iterations=it, residual=res, min_distance_m=min_d, min_det_F=min_det,
                     energy_J=self.mechanical_energy(q, v_new), kappa=kappa if kappa is not None else 0.0,
                     bdf_order=order, converged=converged)
@@ -241,6 +258,35 @@ class Simulator:
             raise SimulationError(f"step {st.step}: NaN or Inf in the state", diagnostics=diag)
         new = State(t1, q, v_new, st.q.copy(), st.v.copy(), kappa, obstacle, st.step + 1)
         return new, diag
+
+    def _initial_guess(self, q_n: np.ndarray, q_tilde: np.ndarray) -> np.ndarray:
+        """Newton's start: each free body moved by the rigid motion that best fits its
+        predictor q~ (shape matching, mass weighted), keeping its current deformation.
+        Stiff bodies then start on their rigid manifold; a linear start (q_n) makes
+        Newton crawl (tens of iterations) through the stiff stretching a linearised
+        rotation causes. Contact scenes keep the CCD-safe part of the move."""
+        mdl = self.model
+        q0 = q_n.copy()
+        m = self.lumped.numpy()
+        pinned = set(mdl.pinned.tolist())
+        for s, e in mdl.body_vertex_ranges:
+            if pinned and any(s <= i < e for i in pinned):
+                continue  # handle-driven bodies start at q_n (their handles move first)
+            w = m[s:e, None]
+            cn = (w * q_n[s:e]).sum(0) / w.sum()
+            ct = (w * q_tilde[s:e]).sum(0) / w.sum()
+            A = ((q_tilde[s:e] - ct) * w).T @ (q_n[s:e] - cn)
+            U, _, Vt = np.linalg.svd(A)
+            R = U @ np.diag([1.0, 1.0, np.linalg.det(U @ Vt)]) @ Vt
+            q0[s:e] = (q_n[s:e] - cn) @ R.T + ct
+        c = mdl.contact
+        if c is not None:
+            V0 = c.collision_vertices(q_n, self._obstacle_now)
+            V1 = c.collision_vertices(q0, self._obstacle_now)
+            a = c.max_step(c.candidates(V0, V1), V0, V1)
+            if a < 1.0:
+                q0 = q_n + 0.5 * a * (q0 - q_n)
+        return q0
 
     def _move_obstacles(self, st: State, t1: float):
         mdl = self.model
@@ -277,17 +323,12 @@ class Simulator:
         tc0 = time.perf_counter()
         wgt = ctx["bdf"].weight
         grad = self._smooth_gradient(q, ctx["q_tilde"], ctx["q_n"], wgt)
-        shift = None
-        from .assembly import psd_shift
-
-        shift = torch.from_numpy(psd_shift(self.w.numpy(), mdl.volumes.numpy(), self.a3.numpy(), mdl.d_norm2, wgt,
-                                           mdl.options.psd_theta))
-        H12, _ = neo_hookean.hessian_blocks(torch.from_numpy(q), mdl.tets_t, mdl.dm_inv, mdl.volumes, self.mu, self.lam,
-                                            self.a3, psd_shift=shift)
-        data = mdl.pattern.scatter_blocks(self.mass_blocks + wgt * H12.numpy())
+        H12 = neo_hookean.hessian_blocks(torch.from_numpy(q), mdl.tets_t, mdl.dm_inv, mdl.volumes, self.mu, self.lam,
+                                         self.a3, project_psd=self._project)
+        data = self._mass_data() + wgt * mdl.pattern.scatter_blocks(H12.numpy())
         timer["assembly"] += time.perf_counter() - tc0
         c = mdl.contact
-        if c is not None and not col.empty():
+        if c is not None and col is not None and not col.empty():
             tc0 = time.perf_counter()
             pot = ctx["pot"]
             grad = grad + c.barrier_grad(pot, col, V)

@@ -18,7 +18,7 @@ def rest_shape_inverse(rest: torch.Tensor, tets: torch.Tensor):
     """(D_m^-1 (T, 3, 3), rest volumes V (T,) [m^3]) from rest positions (N, 3)."""
     x = rest[tets]
     dm = (x[:, 1:] - x[:, :1]).transpose(1, 2)  # columns x_k - x_0
-    vol = torch.linalg.det(dm) / 6.0
+    vol = det3(dm) / 6.0
     return torch.linalg.inv(dm), vol
 
 
@@ -27,6 +27,12 @@ def deformation_gradient(q: torch.Tensor, tets: torch.Tensor, dm_inv: torch.Tens
     x = q[tets]
     ds = (x[:, 1:] - x[:, :1]).transpose(1, 2)
     return ds @ dm_inv
+
+
+def det3(F: torch.Tensor) -> torch.Tensor:
+    """det of a batch of 3x3 matrices by the triple product (torch.linalg.det's batched LU
+    is ~100x slower on small batches here)."""
+    return (F[:, :, 0] * torch.linalg.cross(F[:, :, 1], F[:, :, 2], dim=-1)).sum(-1)
 
 
 def cofactor(F: torch.Tensor) -> torch.Tensor:
@@ -39,7 +45,7 @@ def cofactor(F: torch.Tensor) -> torch.Tensor:
 
 def energy_density(F, mu, lam):
     """Psi per tet [Pa], shape (T,)."""
-    J = torch.linalg.det(F)
+    J = det3(F)
     I2 = (F * F).sum((1, 2))
     return 0.5 * mu * (I2 - 3.0) - mu * (J - 1.0) + 0.5 * lam * (J - 1.0) ** 2
 
@@ -58,7 +64,7 @@ def _vertex_matrix(dm_inv: torch.Tensor) -> torch.Tensor:
 def gradient(q, tets, dm_inv, vol, mu, lam, stiff_scale, num_vertices: int):
     """d(energy)/dq, shape (N, 3) [N]. Differentiable in mu, lam, stiff_scale, q."""
     F = deformation_gradient(q, tets, dm_inv)
-    J = torch.linalg.det(F)
+    J = det3(F)
     P = mu[:, None, None] * F + (lam * (J - 1.0) - mu)[:, None, None] * cofactor(F)
     P = (vol * stiff_scale)[:, None, None] * P
     D = _vertex_matrix(dm_inv)
@@ -68,34 +74,76 @@ def gradient(q, tets, dm_inv, vol, mu, lam, stiff_scale, num_vertices: int):
     return out
 
 
-def hessian_blocks(q, tets, dm_inv, vol, mu, lam, stiff_scale, *, psd_shift=None):
-    """Per-tet 12x12 Hessians (T, 12, 12) in (vertex, xyz) order, and det F per tet.
+def _rotation_variant_svd(F: torch.Tensor):
+    """F = U diag(S) V^T with U, V proper rotations (the sign goes into S[:, 2])."""
+    U, S, Vh = torch.linalg.svd(F)
+    V = Vh.transpose(1, 2).clone()
+    U = U.clone()
+    S = S.clone()
+    fix = det3(U) < 0
+    U[fix, :, 2] *= -1
+    S[fix, 2] *= -1
+    fix = det3(V) < 0
+    V[fix, :, 2] *= -1
+    S[fix, 2] *= -1
+    return U, S, V
 
-    PSD projection (``psd_shift`` not None): a tet's 9x9 dP/dF Hessian H9 is replaced by
-    its eigenvalue-clamped projection unless H9 + psd_shift[t] * I is positive definite
-    (tested by a batched Cholesky, ~4 ms for 9k tets). The shift is chosen by the caller
-    so that a tet it leaves alone has an element incremental-potential Hessian
-    (mass block + weighted strain block) that is still PSD — see
-    ``rbadv.sim.assembly.psd_shift`` — so the assembled matrix is SPD. ``psd_shift=0``
-    projects every indefinite tet; ``None`` projects nothing (the exact Hessian).
+
+_R = 2.0**-0.5
+_TWIST = torch.zeros(3, 3, 3, dtype=torch.float64)
+_FLIP = torch.zeros(3, 3, 3, dtype=torch.float64)
+for _n, (_a, _b) in enumerate(((1, 2), (0, 2), (0, 1))):
+    _TWIST[_n, _a, _b], _TWIST[_n, _b, _a] = -_R, _R
+    _FLIP[_n, _a, _b], _FLIP[_n, _b, _a] = _R, _R
+
+
+def eigensystem(F, mu, lam):
+    """Analytic eigen-decomposition of d^2 Psi / dF^2 (Kim & Eberle, Dynamic Deformables §7):
+    returns (Q (T, 9, 3, 3) eigenmatrices, eigenvalues (T, 9)), with
+    H9 = sum_n lambda_n vec(Q_n) vec(Q_n)^T (row-major vec)."""
+    T = F.shape[0]
+    U, S, V = _rotation_variant_svd(F)
+    s0, s1, s2 = S[:, 0], S[:, 1], S[:, 2]
+    J = s0 * s1 * s2
+    c = lam * (J - 1.0) - mu
+    k = lam * (2.0 * J - 1.0) - mu
+    A = torch.empty(T, 3, 3, dtype=F.dtype)
+    A[:, 0, 0] = mu + lam * (s1 * s2) ** 2
+    A[:, 1, 1] = mu + lam * (s0 * s2) ** 2
+    A[:, 2, 2] = mu + lam * (s0 * s1) ** 2
+    A[:, 0, 1] = A[:, 1, 0] = s2 * k
+    A[:, 0, 2] = A[:, 2, 0] = s1 * k
+    A[:, 1, 2] = A[:, 2, 1] = s0 * k
+    ea, va = torch.linalg.eigh(A)
+    M = torch.cat([torch.diag_embed(va.transpose(1, 2)), _TWIST.expand(T, 3, 3, 3), _FLIP.expand(T, 3, 3, 3)], dim=1)
+    lams = torch.cat([ea, mu[:, None] + c[:, None] * S, mu[:, None] - c[:, None] * S], dim=1)
+    Q = torch.einsum("tij,tnjk,tlk->tnil", U, M, V)
+    return Q, lams
+
+
+def hessian_blocks(q, tets, dm_inv, vol, mu, lam, stiff_scale, *, project_psd: bool = True):
+    """Per-tet 12x12 strain Hessians (T, 12, 12) in (vertex, xyz) order.
+
+    ``project_psd``: each tet's Hessian is projected to PSD by clamping the negative
+    eigenvalues of its analytic 9x9 eigensystem (``eigensystem``); B^T H9 B then stays
+    PSD. ``False`` gives the exact Hessian (the adjoint uses it).
     """
     with torch.no_grad():
         F = deformation_gradient(q, tets, dm_inv)
-        J = torch.linalg.det(F)
-        g = cofactor(F).reshape(-1, 9)  # row-major (i, j) -> 3 i + j
         T = F.shape[0]
+        D = _vertex_matrix(dm_inv)
+        scale = vol * stiff_scale
+        if project_psd:
+            Q, lams = eigensystem(F, mu, lam)
+            G = torch.einsum("tnij,taj->tnai", Q, D).reshape(T, 9, 12)
+            w = lams.clamp_min(0.0) * scale[:, None]
+            return torch.einsum("tnx,tn,tny->txy", G, w, G)
+        J = det3(F)
+        g = cofactor(F).reshape(-1, 9)  # row-major (i, j) -> 3 i + j
         HJ = torch.einsum("ilp,jmq,tpq->tijlm", _EPS, _EPS, F).reshape(T, 9, 9)
         H = (lam * (J - 1.0) - mu)[:, None, None] * HJ
         H = H + lam[:, None, None] * g[:, :, None] * g[:, None, :]
         H = H + mu[:, None, None] * torch.eye(9, dtype=q.dtype)[None]
-        if psd_shift is not None:
-            eye = torch.eye(9, dtype=q.dtype)[None]
-            _, info = torch.linalg.cholesky_ex(H + (psd_shift + 1e-300)[:, None, None] * eye)
-            bad = torch.nonzero(info != 0).flatten()
-            if len(bad):
-                evals, evecs = torch.linalg.eigh(H[bad])
-                H[bad] = (evecs * evals.clamp_min(0.0)[:, None, :]) @ evecs.transpose(1, 2)
-        H = H * (vol * stiff_scale)[:, None, None]
-        D = _vertex_matrix(dm_inv)
+        H = H * scale[:, None, None]
         H12 = torch.einsum("taj,tijlm,tbm->taibl", D, H.reshape(T, 3, 3, 3, 3), D)
-        return H12.reshape(T, 12, 12), J
+        return H12.reshape(T, 12, 12)

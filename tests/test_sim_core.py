@@ -1,0 +1,310 @@
+"""Simulator core: material law, free flight, contact, friction, Dirichlet, convergence order."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from rbadv.errors import SimulationError
+from rbadv.materials import stable_neo_hookean_params
+from rbadv.sim.energies import neo_hookean as nh
+from rbadv.sim.model import BodySpec, Handle, MeshObstacle, Plane, SimOptions, build_model
+from rbadv.sim.simulator import Material, Simulator
+
+from simhelpers import ball, grid_box
+
+Z = np.array([0.0, 0.0, 1.0])
+
+
+def _sim(bodies, mat_kw=None, planes=(), meshes=(), handles=(), **opts):
+    model = build_model(bodies, planes=planes, meshes=meshes, handles=handles, options=SimOptions(**opts))
+    kw = dict(E=1e9, nu=0.3, rho=1000.0)
+    kw.update(mat_kw or {})
+    return Simulator(model, Material.uniform(model.num_tets, **kw))
+
+
+def test_uniaxial_stretch_recovers_E_and_nu():
+    """A homogeneous small stretch of a bar mesh, laterally stress-free, gives back E and nu (1 %)."""
+    E, nu, eps = 2.0e9, 0.3, 1e-4
+    m = grid_box(size=(0.2, 0.02, 0.02), cells=(10, 2, 2))
+    rest = torch.tensor(m.vertices)
+    tets = torch.tensor(m.tets)
+    dmi, vol = nh.rest_shape_inverse(rest, tets)
+    T = m.num_tets
+    mu, lam = stable_neo_hookean_params(torch.full((T,), E), torch.full((T,), nu))
+    one = torch.ones(T)
+
+    def energy(delta):
+        q = rest * torch.tensor([1 + eps, 1 + delta, 1 + delta])
+        return float(nh.energy(q, tets, dmi, vol, mu, lam, one))
+
+    # lateral contraction that makes lateral stress vanish: minimise energy over delta
+    from scipy.optimize import minimize_scalar
+
+    delta = minimize_scalar(energy, bounds=(-2 * eps, 0), method="bounded", options=dict(xatol=1e-14)).x
+    q = rest * torch.tensor([1 + eps, 1 + delta, 1 + delta])
+    f = nh.gradient(q, tets, dmi, vol, mu, lam, one, m.num_vertices).numpy()
+    end = np.isclose(m.vertices[:, 0], 0.2)
+    force = f[end, 0].sum()  # total axial force on the pulled face [N]
+    area = 0.02 * 0.02 * (1 + delta) ** 2
+    E_meas = force / area / eps
+    nu_meas = -delta / eps
+    assert abs(E_meas / E - 1) < 0.01, E_meas
+    assert abs(nu_meas / nu - 1) < 0.01, nu_meas
+
+
+@pytest.mark.parametrize("order", [1, 2])
+def test_free_flight_parabola_error_shrinks_with_h(order):
+    """With gravity the centre of mass follows the parabola; the error is tiny and shrinks with h."""
+    errs = []
+    v0 = np.array([1.0, 0.5, 2.0])
+    for h in (0.02, 0.01):
+        sim = _sim([BodySpec("b", grid_box(cells=(1, 1, 1)), velocity=v0)], mat_kw=dict(E=1e10), h=h,
+                   bdf_order=order, newton_tol=1e-9)
+        steps = int(round(0.2 / h))
+        tr = sim.rollout(steps)
+        c = tr.centre_of_mass(0)
+        t = tr.times
+        exact = c[0] + v0 * t[:, None] + 0.5 * np.array([0, 0, -9.8]) * t[:, None] ** 2
+        errs.append(np.abs(c - exact).max())
+    assert errs[0] < 2e-2
+    assert errs[1] <= errs[0] + 1e-12
+    if order == 1:
+        assert errs[1] < 0.6 * errs[0]
+
+
+def test_momentum_conserved_without_gravity():
+    """Without gravity linear momentum is conserved to 1e-10 relative (a deforming, spinning body)."""
+    m = ball(radius=0.05)
+    sim = _sim([BodySpec("b", m, velocity=np.array([0.3, -0.2, 0.1]), angular_velocity=np.array([0, 0, 20.0]))],
+               mat_kw=dict(E=1e7), gravity=None, newton_tol=1e-10)
+    tr = sim.rollout(10)
+    mass = tr.vertex_masses
+    p = np.einsum("n,snk->sk", mass, tr.velocities)
+    assert np.abs(p - p[0]).max() <= 1e-10 * np.linalg.norm(p[0])
+
+
+def test_spinning_stiff_body_stays_rigid():
+    """A stiff body spinning fast keeps its edge lengths (relative change < 1e-5) and spins on."""
+    m = grid_box(size=(0.1, 0.05, 0.02), cells=(2, 1, 1))
+    w = np.array([0.0, 0.0, 10.0])
+    sim = _sim([BodySpec("b", m, angular_velocity=w)], mat_kw=dict(E=6.5e11, rho=2500.0), gravity=None, h=0.005)
+    tr = sim.rollout(20)
+    e = m.edges
+    L0 = np.linalg.norm(m.vertices[e[:, 0]] - m.vertices[e[:, 1]], axis=1)
+    L1 = np.linalg.norm(tr.positions[-1][e[:, 0]] - tr.positions[-1][e[:, 1]], axis=1)
+    assert np.abs(L1 / L0 - 1).max() < 1e-5
+    # it rotated about z by roughly w t (BDF damps a little)
+    x0 = m.vertices[1] - m.vertices.mean(0)
+    x1 = tr.positions[-1][1] - tr.positions[-1].mean(0)
+    ang = np.arctan2(np.cross(x0[:2], x1[:2]), x0[:2] @ x1[:2])
+    assert abs(ang - 10.0 * 0.1) < 0.05
+
+
+def test_stiff_sphere_bounces_without_penetration():
+    """E = 6.5e11 Pa sphere dropped on a plane: it bounces, every accepted iterate keeps
+    all distances > 0, no NaN."""
+    r = 0.05
+    m = ball(radius=r, center=(0, 0, r + 0.01))
+    sim = _sim([BodySpec("b", m, velocity=np.array([0, 0, -3.0]))], mat_kw=dict(E=6.5e11, rho=2500.0),
+               planes=[Plane(Z, np.zeros(3))], h=0.005)
+    seen = []
+
+    def hook(q, V):
+        seen.append(q[:, 2].min())
+        assert sim.model.contact.all_distances_positive(V)
+
+    sim.iterate_hook = hook
+    tr = sim.rollout(30)
+    assert np.isfinite(tr.positions).all()
+    assert min(seen) > 0 and tr.positions[:, :, 2].min() > 0
+    assert np.nanmin(tr.diagnostics["min_distance_m"]) > 0
+    vz = (tr.centre_of_mass(0)[-1, 2] - tr.centre_of_mass(0)[-2, 2]) / 0.005
+    assert vz > 0.5  # rebounded upward
+
+
+def test_triangle_mesh_obstacle_contact():
+    """A ball falls on a ground made of triangles and is stopped above it (no tunnelling)."""
+    g = np.array([[-1, -1, 0], [1, -1, 0], [1, 1, 0], [-1, 1, 0]], float)
+    f = np.array([[0, 1, 2], [0, 2, 3]])
+    m = ball(radius=0.05, center=(0.1, 0.05, 0.06))
+    sim = _sim([BodySpec("b", m, velocity=np.array([0, 0, -2.0]))], mat_kw=dict(E=1e10, rho=2500.0),
+               meshes=[MeshObstacle(g, f, name="ground")], h=0.005)
+    tr = sim.rollout(25)
+    assert tr.positions[:, :, 2].min() > 0
+    assert "contact:meshes" in sim.model.active_terms
+    c = tr.centre_of_mass(0)
+    assert c[:, 2].min() < 0.052  # it did reach the ground
+    assert np.nanmin(tr.diagnostics["min_distance_m"]) > 0
+
+
+def test_two_bodies_collide_and_separate():
+    """Two balls meet head-on without gravity: no intersection, momentum conserved, they part."""
+    a = ball(radius=0.05, center=(-0.06, 0, 0))
+    b = ball(radius=0.05, center=(0.06, 0, 0))
+    sim = _sim([BodySpec("a", a, velocity=np.array([2.0, 0, 0])), BodySpec("b", b, velocity=np.array([-2.0, 0, 0]))],
+               mat_kw=dict(E=1e10, rho=2500.0), gravity=None, h=0.002, newton_tol=1e-8)
+    assert "contact:body-body" in sim.model.active_terms
+
+    def hook(q, V):
+        assert sim.model.contact.all_distances_positive(V)
+
+    sim.iterate_hook = hook
+    tr = sim.rollout(30)
+    ca, cb = tr.centre_of_mass(0), tr.centre_of_mass(1)
+    assert (cb[:, 0] - ca[:, 0]).min() < 0.1 + 1e-3  # they touched (within dhat of each other)
+    va = (ca[-1, 0] - ca[-2, 0]) / 0.002
+    assert va < 0  # a bounced back
+    p = np.einsum("n,snk->sk", tr.vertex_masses, tr.velocities)
+    assert np.abs(p[-1] - p[0]).max() < 1e-8 * np.abs(tr.vertex_masses).sum() * 2.0
+
+
+@pytest.mark.parametrize("theta_deg,mu,slides", [(20.0, 0.5, False), (30.0, 0.2, True)])
+def test_friction_incline(theta_deg, mu, slides):
+    """Block on an incline (gravity tilted by theta): sticks when tan(theta) < mu, else slides
+    with a = g (sin theta - mu cos theta) within 5 %."""
+    th = np.radians(theta_deg)
+    g = 9.8 * np.array([np.sin(th), 0.0, -np.cos(th)])
+    m = grid_box(size=(0.04, 0.04, 0.02), cells=(2, 2, 1), origin=(0, 0, 0.0015))
+    h = 0.005
+    sim = _sim([BodySpec("blk", m)], mat_kw=dict(E=1e9, rho=1000.0), planes=[Plane(Z, np.zeros(3))], h=h,
+               gravity=tuple(g), friction=mu, eps_v=1e-4, newton_tol=1e-7)
+    steps = 60
+    tr = sim.rollout(steps)
+    x = tr.centre_of_mass(0)[:, 0]
+    t = tr.times
+    k = steps // 3  # the block first falls 0.5 mm (drifting along x) onto the plane
+    if not slides:
+        assert abs(x[-1] - x[k]) < 1e-4 * (t[-1] - t[k])  # creeps below eps_v at most
+    else:
+        # fit x = x0 + a t^2 / 2 after the block has settled on the plane
+        a = np.polyfit(t[k:], x[k:], 2)[0] * 2
+        a_exact = 9.8 * (np.sin(th) - mu * np.cos(th))
+        assert abs(a / a_exact - 1) < 0.05, (a, a_exact)
+
+
+def test_dirichlet_vertices_follow_prescribed_rotation():
+    """Pinned vertices follow a prescribed rotation about z exactly; the rest follows elastically."""
+    m = grid_box(size=(0.2, 0.02, 0.02), cells=(4, 1, 1))
+    ids = np.flatnonzero(m.vertices[:, 0] < 1e-9)
+    omega = 3.0
+
+    def motion(t, X):
+        c, s = np.cos(omega * t), np.sin(omega * t)
+        R = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])
+        return X @ R.T
+
+    sim = _sim([BodySpec("bar", m)], mat_kw=dict(E=1e9), gravity=None, handles=[Handle("bar", ids, motion)], h=0.01)
+    assert "dirichlet" in sim.model.active_terms
+    tr = sim.rollout(10)
+    for k in range(tr.num_samples):
+        assert np.abs(tr.positions[k, ids] - motion(tr.times[k], m.vertices[ids])).max() < 1e-14
+    tip = tr.positions[-1, np.argmax(m.vertices[:, 0])]
+    assert np.arctan2(tip[1], tip[0]) > 0.5 * omega * 0.1  # the free end was dragged round
+
+
+_REF = {}
+
+
+def _convergence_reference(run):
+    if "ref" not in _REF:
+        _REF["ref"] = run(512, 2)
+    return _REF["ref"]
+
+
+@pytest.mark.parametrize("order,expected", [(1, 2.0), (2, 4.0)])
+def test_convergence_order(order, expected):
+    """Halving h divides the error by about 2 (BDF-1) or 4 (BDF-2) on a smooth elastic oscillation."""
+    m = grid_box(size=(0.1, 0.1, 0.1), cells=(1, 1, 1))
+    v = np.zeros_like(m.vertices)
+    v[:, 0] = 5.0 * (m.vertices[:, 0] - 0.05)  # stretch mode
+    T_end = 0.05
+
+    def run(n, ord_):
+        model = build_model([BodySpec("b", m)], options=SimOptions(h=T_end / n, bdf_order=ord_, gravity=None,
+                                                                     newton_tol=1e-11))
+        model.initial_velocity[:] = v
+        sim = Simulator(model, Material.uniform(model.num_tets, 2e3, 0.3, 1000.0))  # period ~ 0.1 s
+        return sim.rollout(n).positions[-1]
+
+    ref = _convergence_reference(run)
+    e1 = np.abs(run(32, order) - ref).max()
+    e2 = np.abs(run(64, order) - ref).max()
+    assert 0.75 * expected < e1 / e2 < 1.3 * expected, e1 / e2
+
+
+class TestBadInput:
+    """Each bad input gets a ValueError naming the field and the allowed range."""
+
+    def _model(self, **kw):
+        return build_model([BodySpec("b", grid_box(cells=(1, 1, 1), origin=(0, 0, 0.1)))], **kw)
+
+    @pytest.mark.parametrize("field,value,words", [
+        ("E", 0.0, "E"), ("E", -1.0, "E"), ("nu", 0.5, "nu"), ("nu", -1.0, "nu"), ("rho", 0.0, "rho"),
+        ("alpha", 0.0, "alpha"), ("alpha", 1.5, "alpha"), ("E", float("nan"), "NaN")])
+    def test_material(self, field, value, words):
+        model = self._model()
+        mat = Material.uniform(model.num_tets, 1e9, 0.3, 1000.0)
+        getattr(mat, field)[0] = value
+        with pytest.raises(ValueError, match=words):
+            Simulator(model, mat)
+
+    def test_inverted_tet(self):
+        m = grid_box(cells=(1, 1, 1))
+        m.tets[0, [2, 3]] = m.tets[0, [3, 2]]
+        with pytest.raises(ValueError, match="inverted"):
+            build_model([BodySpec("b", m)])
+
+    def test_start_closer_than_dhat(self):
+        m = grid_box(cells=(1, 1, 1), origin=(0, 0, 0.0005))
+        with pytest.raises(ValueError, match="dhat"):
+            build_model([BodySpec("b", m)], planes=[Plane(Z, np.zeros(3))])
+
+    def test_bodies_intersecting(self):
+        a = grid_box(cells=(1, 1, 1))
+        b = grid_box(cells=(1, 1, 1), origin=(0.05, 0.05, 0.05))
+        with pytest.raises(ValueError, match="intersect|apart"):
+            build_model([BodySpec("a", a), BodySpec("b", b)])
+
+    def test_nan_vertex(self):
+        m = grid_box(cells=(1, 1, 1))
+        m.vertices[0, 0] = np.nan
+        with pytest.raises(ValueError, match="NaN"):
+            build_model([BodySpec("b", m)])
+
+    def test_nan_velocity(self):
+        with pytest.raises(ValueError, match="velocity"):
+            build_model([BodySpec("b", grid_box(cells=(1, 1, 1)), velocity=np.array([np.nan, 0, 0]))])
+
+    @pytest.mark.parametrize("key,value", [("h", 0.0), ("bdf_order", 3), ("dhat", -1.0), ("kappa", -5.0),
+                                           ("friction", -0.1), ("newton_tol", 0.0), ("linear_solver", "magic")])
+    def test_options(self, key, value):
+        with pytest.raises(ValueError, match=key):
+            self._model(options=SimOptions(**{key: value}))
+
+
+def test_newton_failure_raises_with_trajectory():
+    """A Newton budget too small raises SimulationError carrying the steps done so far."""
+    m = ball(radius=0.05, center=(0, 0, 0.06))
+    sim = _sim([BodySpec("b", m, velocity=np.array([0, 0, -3.0]))], planes=[Plane(Z, np.zeros(3))], h=0.005,
+               max_newton_iterations=1)
+    with pytest.raises(SimulationError) as ei:
+        sim.rollout(40)
+    assert ei.value.trajectory is not None and ei.value.trajectory.num_samples >= 1
+    assert "newton_iterations" in ei.value.diagnostics
+
+
+@pytest.mark.parametrize("backend", ["cholespy", "scipy", "cholmod"])
+def test_linear_backends_agree(backend):
+    """Every installed sparse solver backend gives the same step."""
+    from rbadv.sim.linear import available_backends
+
+    if backend not in available_backends():
+        pytest.skip(f"{backend} not installed")
+    m = ball(radius=0.05, center=(0, 0, 0.052))
+    out = []
+    for be in ("scipy", backend):
+        sim = _sim([BodySpec("b", m, velocity=np.array([0, 0, -1.0]))], planes=[Plane(Z, np.zeros(3))], h=0.005,
+                   linear_solver=be, newton_tol=1e-10)
+        out.append(sim.rollout(3).positions[-1])
+    assert np.abs(out[0] - out[1]).max() < 1e-10
