@@ -1,0 +1,81 @@
+"""Benchmark of the forward simulator: the sphere drop (DESIGN/issue 2).
+
+A sphere of radius 0.121 m with about 9,000 tets (E = 6.5e10 Pa, nu = 0.3,
+rho = 2500 kg/m^3) starts 2 cm above z = 0 moving down at 5 m/s; 0.25 s at h = 0.01 s,
+BDF-2. Prints a summary and writes JSON. Targets (read from the JSON, not asserted):
+per_iteration_ms_median / factorization_ms_median <= 1.5, min_distance_m > 0, no NaN.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--json", type=Path, default=Path("logs/bench_sim.json"))
+    ap.add_argument("--tets", type=int, default=9000)
+    ap.add_argument("--steps", type=int, default=25)
+    ap.add_argument("--h", type=float, default=0.01)
+    ap.add_argument("--linear-solver", default="auto")
+    ap.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
+    args = ap.parse_args(argv)
+    import torch
+
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    from rbadv.sim.drop import drop_simulator
+    from rbadv.sim.model import SimOptions
+
+    sim = drop_simulator(target_tets=args.tets, options=SimOptions(h=args.h, linear_solver=args.linear_solver))
+    mdl = sim.model
+    fact_ms = []
+    solver = sim.solver
+    orig = solver.factorize
+
+    def timed(A, v):
+        t0 = time.perf_counter()
+        orig(A, v)
+        fact_ms.append((time.perf_counter() - t0) * 1e3)
+
+    solver.factorize = timed
+    t0 = time.perf_counter()
+    tr = sim.rollout(args.steps, progress=True)
+    wall = time.perf_counter() - t0
+    d = tr.diagnostics
+    iters = int(d["newton_iterations"].sum())
+    phases = ("assembly", "factorization", "solve", "contact", "ccd", "line_search", "other")
+    split = {p: float(d["time_" + p].sum()) for p in phases}
+    per_iter = np.array([d["wall_s"][k] / d["newton_iterations"][k] for k in range(len(d["wall_s"]))]) * 1e3
+    com = tr.centre_of_mass(0)
+    vz = np.diff(com[:, 2]) / args.h
+    out = dict(
+        tets=mdl.num_tets, vertices=mdl.num_vertices, dofs=3 * mdl.num_vertices, steps=args.steps,
+        newton_iterations=iters, wall_s=wall, linear_solver=solver.name,
+        torch_threads=torch.get_num_threads(),
+        factorization_ms_median=float(np.median(fact_ms)),
+        per_iteration_ms_median=float(np.median(per_iter)),
+        time_split=split,
+        time_split_fraction={k: v / max(sum(split.values()), 1e-12) for k, v in split.items()},
+        min_distance_m=float(np.nanmin(d["min_distance_m"])),
+        min_det_F=float(d["min_det_F"].min()),
+        rebound_speed=float(vz.max()),
+        impact_speed=float(-vz.min()),
+        nan_seen=bool(not np.isfinite(tr.positions).all()),
+    )
+    out["per_iteration_over_factorization"] = out["per_iteration_ms_median"] / out["factorization_ms_median"]
+    args.json.parent.mkdir(parents=True, exist_ok=True)
+    args.json.write_text(json.dumps(out, indent=2))
+    for k, v in out.items():
+        print(f"{k:>34}: {v}")
+    print(f"wrote {args.json}", file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
