@@ -35,7 +35,6 @@ from rbadv.logging import (
     check_name,
     check_obstacles,
     check_quat,
-    check_times,
     fem_bodies,
     normalise_fem,
     normalise_rigid,
@@ -125,10 +124,6 @@ class RrdWriter:
         width = int(np.prod(a.shape[1:])) if a.ndim > 1 else 1
         # a pyarrow array skips AnyValues' per-element Python conversion of numpy input
         return self._rr.AnyValues.columns(**{name: pa.array(a.reshape(-1))}).partition(np.full(rows, width))
-
-    def _set_time(self, k: int, t: float):
-        self._rec.set_time("step", sequence=int(k))
-        self._rec.set_time("sim_time", duration=float(t))
 
     def _log_obstacles(self, obstacles: list[dict], half: float):
         rr = self._rr
