@@ -1,0 +1,273 @@
+"""Measure a body's first rebound and calibrate an engine's contact parameter to it.
+
+Neither rigid engine takes a restitution the way the FEM produces it, so each engine's
+contact parameter is calibrated per scene (on the uniform reference object only) so that
+its first rebound matches the stiff FEM baseline's. The measurement works on any
+:class:`~rbadv.trajectory.RigidTrajectory` (rigid engine or read off an FEM body), from the
+centre-of-mass velocity alone:
+
+- the impact is the first run of sample intervals whose mean acceleration departs from
+  gravity by more than ``accel_tol``, from sample t_in to sample t_out;
+- the contact impulse per unit mass is J = v(t_out) − v(t_in) − g (t_out − t_in), its
+  direction n = J/|J| the impact normal;
+- the instant t* of an equivalent instantaneous impulse follows from the positions,
+  x(t_out) = x(t_in) + v(t_in) τ + ½ g τ² + J (t_out − t*), so that coarse samples
+  (the scenes' 0.01 s) do not bias the result by gravity: v_in = v(t_in) + g (t* − t_in),
+  v_out = v_in + J;
+- e_normal = −v_out·n / v_in·n and tangential_ratio = v_out·t / |v_in,t|, with t the unit
+  tangential part of v_in (None when v_in has no tangential part);
+- a body still in contact at the last sample with no normal velocity left (it came to rest
+  on the surface or slides along it) has e_normal = 0.
+
+The impact normal n should be given when there is friction (it tilts the impulse).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+
+from rbadv.errors import check_finite
+from rbadv.rigid.spec import MujocoContactParams, Plane, PybulletContactParams, RigidScene
+from rbadv.trajectory import RigidTrajectory
+
+
+@dataclass(frozen=True)
+class ImpactMeasure:
+    """The first impact of a trajectory (see the module docstring for the definitions)."""
+
+    e_normal: float
+    """normal restitution of the com velocity (0: no rebound, 1: elastic)"""
+    tangential_ratio: float | None
+    """outgoing / incoming tangential com velocity (signed; None if no tangential part)"""
+    normal: np.ndarray
+    """impact normal (direction of the contact impulse), unit, shape (3,)"""
+    t_in: float
+    """last sample time before the contact [s]"""
+    t_out: float
+    """first sample time after the contact [s]"""
+    t_impact: float
+    """instant of the equivalent instantaneous impulse, in [t_in, t_out] [s]"""
+    v_in: np.ndarray
+    """com velocity just before the impact (free flight from t_in to t_impact) [m/s], (3,)"""
+    v_out: np.ndarray
+    """com velocity just after the impact (v_in + J) [m/s], shape (3,)"""
+    ang_vel_in: np.ndarray
+    """angular velocity at t_in [rad/s], shape (3,)"""
+    ang_vel_out: np.ndarray
+    """angular velocity at t_out [rad/s], shape (3,)"""
+
+
+def first_impact(
+    traj: RigidTrajectory,
+    gravity,
+    *,
+    normal=None,
+    accel_tol: float = 0.5,
+    max_gap: int = 0,
+) -> ImpactMeasure:
+    """The first impact in ``traj`` (ValueError if there is none).
+
+    gravity: (3,) [m/s²]; normal: (3,) the surface normal at the impact if known (pointing
+    away from the obstacle); None: the direction of the contact impulse, which is the
+    normal only for frictionless contact (friction tilts it); accel_tol: departure of an
+    interval's mean acceleration from gravity that marks contact [m/s²]; max_gap: flagged
+    intervals separated by at most this many unflagged ones belong to the same impact.
+    """
+    if normal is not None:
+        normal = np.asarray(normal, dtype=np.float64)
+        if normal.shape != (3,) or not np.isfinite(normal).all() or np.linalg.norm(normal) < 1e-12:
+            raise ValueError("normal: expected a finite nonzero direction of shape (3,)")
+        normal = normal / np.linalg.norm(normal)
+    g = np.asarray(gravity, dtype=np.float64)
+    if g.shape != (3,):
+        raise ValueError(f"gravity: expected shape (3,), got {g.shape}")
+    if not accel_tol > 0:
+        raise ValueError(f"accel_tol: must be > 0 m/s², got {accel_tol}")
+    t = np.asarray(traj.times, dtype=np.float64)
+    v = np.asarray(traj.lin_vel, dtype=np.float64)
+    check_finite("traj.lin_vel", v)
+    if t.ndim != 1 or v.shape != (t.size, 3) or t.size < 3:
+        raise ValueError("traj: need at least 3 samples with lin_vel of shape (S, 3)")
+    dt = np.diff(t)
+    acc = np.diff(v, axis=0) / dt[:, None] - g
+    flag = np.linalg.norm(acc, axis=1) > accel_tol
+    idx = np.flatnonzero(flag)
+    if idx.size == 0:
+        raise ValueError("traj: no impact found (com acceleration never departs from gravity)")
+    k0 = k1 = int(idx[0])
+    for k in idx[1:]:
+        if k - k1 - 1 <= max_gap:
+            k1 = int(k)
+        else:
+            break
+    w = np.asarray(traj.ang_vel, dtype=np.float64)
+    if k1 == t.size - 2:
+        # still in contact at the last sample: a body that came to rest on (or slides
+        # along) the surface has e = 0; anything else is not a finished impact
+        J0 = v[k0 + 1] - v[k0] - g * dt[k0]
+        n = J0 / np.linalg.norm(J0) if normal is None else normal
+        v_in = v[k0]
+        vn_in = float(v_in @ n)
+        if vn_in >= 0 or abs(float(v[-1] @ n)) > 1e-3 * abs(vn_in):
+            raise ValueError("traj: the first impact has not ended by the last sample")
+        vt = v_in - vn_in * n
+        nvt = np.linalg.norm(vt)
+        ratio = float(v[-1] @ (vt / nvt)) / nvt if nvt > 1e-9 * np.linalg.norm(v_in) else None
+        return ImpactMeasure(0.0, ratio, n, float(t[k0]), float(t[-1]), float(t[k0]),
+                             v_in.copy(), v[-1].copy(), w[k0].copy(), w[-1].copy())
+    v_in, v_out = v[k0], v[k1 + 1]
+    t_in, t_out = float(t[k0]), float(t[k1 + 1])
+    tau = t_out - t_in
+    J = v_out - v_in - g * tau
+    n = J / np.linalg.norm(J) if normal is None else normal
+    # impact instant t* of an equivalent instantaneous impulse, from the positions:
+    # x_out = x_in + v_in τ + ½ g τ² + J (t_out − t*)
+    x = np.asarray(traj.com, dtype=np.float64)
+    check_finite("traj.com", x)
+    miss = x[k1 + 1] - x[k0] - v_in * tau - 0.5 * g * tau**2
+    t_star = t_out - float(miss @ J) / float(J @ J)
+    t_star = min(max(t_star, t_in), t_out)
+    v_before = v_in + g * (t_star - t_in)
+    vn_in = float(v_before @ n)
+    if vn_in >= 0:
+        raise ValueError("traj: the impact's incoming velocity does not approach the surface")
+    v_after = v_before + J
+    e = -float(v_after @ n) / vn_in
+    vt = v_before - vn_in * n
+    nvt = np.linalg.norm(vt)
+    ratio = float(v_after @ (vt / nvt)) / nvt if nvt > 1e-9 * np.linalg.norm(v_before) else None
+    return ImpactMeasure(
+        e_normal=e,
+        tangential_ratio=ratio,
+        normal=n,
+        t_in=t_in,
+        t_out=t_out,
+        t_impact=t_star,
+        v_in=v_before,
+        v_out=v_after,
+        ang_vel_in=w[k0].copy(),
+        ang_vel_out=w[k1 + 1].copy(),
+    )
+
+
+def simulate(engine: str, scene: RigidScene, params=None) -> dict[str, RigidTrajectory]:
+    """Run ``scene`` in ``engine`` ("mujoco" or "pybullet")."""
+    if engine == "mujoco":
+        from rbadv.rigid.mujoco_engine import simulate_mujoco
+
+        return simulate_mujoco(scene, params)
+    if engine == "pybullet":
+        from rbadv.rigid.pybullet_engine import simulate_pybullet
+
+        return simulate_pybullet(scene, params)
+    raise ValueError(f"engine: 'mujoco' or 'pybullet', got {engine!r}")
+
+
+def measure_restitution(
+    engine: str,
+    scene_factory: Callable[[], RigidScene],
+    params=None,
+    *,
+    body: str | None = None,
+    normal=None,
+    accel_tol: float = 0.5,
+) -> tuple[float, float | None]:
+    """(e_normal, tangential_ratio) of the first impact of ``body`` (default: the scene's
+    first body) in ``scene_factory()`` run by ``engine`` with ``params``.
+
+    normal: (3,) surface normal of the impact; None: the normal of the scene's only plane if
+    it has exactly one obstacle and that is a plane, else the impulse direction (see
+    :func:`first_impact`)."""
+    scene = scene_factory()
+    trajs = simulate(engine, scene, params)
+    name = body if body is not None else scene.bodies[0].name
+    if name not in trajs:
+        raise ValueError(f"body: {name!r} is not a body of the scene ({sorted(trajs)})")
+    if normal is None and len(scene.obstacles) == 1 and isinstance(scene.obstacles[0], Plane):
+        normal = scene.obstacles[0].normal
+    m = first_impact(trajs[name], scene.gravity, normal=normal, accel_tol=accel_tol)
+    return m.e_normal, m.tangential_ratio
+
+
+def _knob(engine: str, base):
+    """(params from a scalar x, lower, upper) with e decreasing in x on [lower, upper]."""
+    import dataclasses
+
+    if engine == "mujoco":
+        base = base or MujocoContactParams()
+        if not isinstance(base, MujocoContactParams):
+            raise ValueError("base_params: expected MujocoContactParams for engine 'mujoco'")
+        # damping ratio ζ = damping / (2 √stiffness): e ≈ 1 at 0, falling to ≈ 0.04 at 2;
+        # larger ζ stops being monotone (damping·h too large for the step)
+        crit = 2.0 * np.sqrt(base.stiffness)
+        return (lambda x: dataclasses.replace(base, damping=float(x) * crit)), 0.0, 2.0
+    if engine == "pybullet":
+        base = base or PybulletContactParams()
+        if not isinstance(base, PybulletContactParams):
+            raise ValueError("base_params: expected PybulletContactParams for engine 'pybullet'")
+        # restitution itself: e increasing in it, so the knob is 1 - restitution
+        return (lambda x: dataclasses.replace(base, restitution=1.0 - float(x))), 0.0, 1.0
+    raise ValueError(f"engine: 'mujoco' or 'pybullet', got {engine!r}")
+
+
+def calibrate_restitution(
+    engine: str,
+    target_e: float,
+    make_scene: Callable[[], RigidScene],
+    *,
+    base_params=None,
+    body: str | None = None,
+    normal=None,
+    tol: float = 1e-4,
+    max_iter: int = 60,
+    return_measure: bool = False,
+):
+    """Contact parameters for ``engine`` whose first rebound in ``make_scene()`` has normal
+    restitution ``target_e`` (to ``tol``), by bisection on one knob, others as in
+    ``base_params``:
+
+    - mujoco: ``damping`` (as a damping ratio of ``stiffness``, ζ in [0, 2]);
+    - pybullet: ``restitution`` in [0, 1].
+
+    Returns the params (``(params, e_measured)`` with ``return_measure=True``). ValueError if
+    target_e is out of reach.
+    """
+    target_e = float(target_e)
+    check_finite("target_e", target_e)
+    if not 0.0 <= target_e <= 1.0:
+        raise ValueError(f"target_e: must lie in [0, 1], got {target_e}")
+    make, lo, hi = _knob(engine, base_params)
+
+    def e_of(x):
+        return measure_restitution(engine, make_scene, make(x), body=body, normal=normal)[0]
+
+    e_lo, e_hi = e_of(lo), e_of(hi)
+    if not e_hi - tol <= target_e <= e_lo + tol:
+        raise ValueError(
+            f"target_e: {target_e} is outside what {engine} reaches here, [{e_hi:.4f}, {e_lo:.4f}]"
+        )
+    def done(x, e):
+        return (make(x), e) if return_measure else make(x)
+
+    if abs(e_lo - target_e) <= tol:
+        return done(lo, e_lo)
+    if abs(e_hi - target_e) <= tol:
+        return done(hi, e_hi)
+    x_best, e_best = lo, e_lo
+    for _ in range(max_iter):
+        # secant step safeguarded by bisection (e is monotone in the knob)
+        x = lo + (hi - lo) * (e_lo - target_e) / (e_lo - e_hi) if e_lo != e_hi else 0.5 * (lo + hi)
+        if not lo + 0.02 * (hi - lo) < x < hi - 0.02 * (hi - lo):
+            x = 0.5 * (lo + hi)
+        e = e_of(x)
+        if abs(e - target_e) < abs(e_best - target_e):
+            x_best, e_best = x, e
+        if abs(e - target_e) <= tol:
+            break
+        if e > target_e:
+            lo, e_lo = x, e
+        else:
+            hi, e_hi = x, e
+    return done(x_best, e_best)
