@@ -194,6 +194,16 @@ def test_free_flight_parabola(engine):
     assert tr.source == engine and tr.quat.shape == (len(t), 4)
 
 
+@pytest.mark.parametrize("engine", ENGINES)
+def test_no_speed_clamp(engine):
+    """Nothing caps speeds: 150 m/s and a 150 rad/s spin stay (PyBullet's multibody clamps
+    every coordinate velocity to 100 unless told otherwise)."""
+    body = _ball(lin_vel=[150.0, 0, 0], ang_vel=[0, 0, 150.0])
+    scene = RigidScene([body], gravity=[0, 0, 0], dt=0.01, substeps=10, duration=0.05)
+    tr = simulate(engine, scene)["ball"]
+    assert np.allclose(tr.lin_vel[-1], [150.0, 0, 0]) and np.allclose(tr.ang_vel[-1], [0, 0, 150.0])
+
+
 def test_torque_free_spin_conserves_momentum_and_engines_agree():
     """An asymmetric body tumbling without gravity: MuJoCo (RK4) conserves L = R I Rᵀ ω to
     1e-10; PyBullet (first order in rotation) to O(h); the engines' orientations agree to

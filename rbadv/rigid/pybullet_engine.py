@@ -60,6 +60,9 @@ from rbadv.trajectory import RigidTrajectory
 
 _GROUP_DYN, _GROUP_STATIC = 1, 2
 _MAX_COMPOUND = 16
+# btMultiBody clamps every coordinate velocity (base included) to 100 by default: a body
+# thrown at 150 m/s or spun at 150 rad/s came out at 100
+_MAX_SPEED = 1.0e6
 
 
 def _xyzw(q_wxyz) -> list[float]:
@@ -140,6 +143,7 @@ def _configure(sess: _Session, body: int, mu_obj: float, e_obj: float, params: P
         collisionMargin=0.0,
         activationState=p.ACTIVATION_STATE_DISABLE_SLEEPING,
         frictionAnchor=0,
+        maxJointVelocity=_MAX_SPEED,
     )
     if params.contact_stiffness is not None:
         kw.update(contactStiffness=params.contact_stiffness, contactDamping=params.contact_damping)
