@@ -452,10 +452,10 @@ class RigidScene:
         for o in obstacles:
             if not isinstance(o, (Plane, Box, Torus, StaticMesh, KinematicBody)):
                 raise ValueError(f"obstacles: unsupported type {type(o).__name__}")
-        names = [b.name for b in bodies] + [o.name for o in obstacles]
+        names = [b.name for b in bodies] + [o.name for o in obstacles if isinstance(o, KinematicBody)]
         dup = {n for n in names if names.count(n) > 1}
         if dup:
-            raise ValueError(f"names: must be unique across bodies and obstacles, repeated: {sorted(dup)}")
+            raise ValueError(f"names: bodies and kinematic bodies need unique names, repeated: {sorted(dup)}")
         object.__setattr__(self, "bodies", bodies)
         object.__setattr__(self, "obstacles", obstacles)
         object.__setattr__(self, "gravity", _vec("gravity", self.gravity, (3,)))
