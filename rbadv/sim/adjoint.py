@@ -23,14 +23,20 @@ iterations and P's relative residual are in the backward statistics.
 
 What is held constant (not differentiated):
 - the barrier stiffness kappa of each step (the adaptive policy picks it from the state
-  and the masses; with ``SimOptions(kappa=<number>)`` nothing is lost);
+  and the masses, so rho and alpha lose its dependence: measured 1e-4 / 6e-5 relative
+  gradient error on a ball bouncing on a plane; none with ``SimOptions(kappa=<number>)``);
 - with ``friction_lag="frozen"``, the lagged friction data built from q_n: normal force
-  magnitudes, tangent bases and closest-point coordinates. The default
-  ``"differentiate"`` differentiates them through ipctk's friction-force Jacobian with
-  respect to the lagged positions (exact for a fixed kappa). Either way the friction's
-  dependence on q_{n+1}, q_n, q_{n-1} through U is exact.
+  magnitudes, tangent bases and closest-point coordinates. Measured on a sliding block:
+  gradients off by 30 % to 8x (the lagged normal force is as sensitive to q_n as the
+  stiff barrier). The default ``"differentiate"`` differentiates them through ipctk's
+  friction-force Jacobian with respect to the lagged positions (agrees with FD to ~1e-6).
+  Either way the friction's dependence on q_{n+1}, q_n, q_{n-1} through U is exact; the
+  set of lagged pairs (those within dhat at q_n) is fixed, which is smooth: a pair's
+  normal force vanishes as it reaches dhat.
 - Pinned (Dirichlet) DOFs follow their prescribed motion: they are eliminated and get no
   gradient (their motion is not a parameter); kinematic obstacles likewise.
+The adjoint linearises at the forward's converged state: its accuracy is that of the
+forward's convergence (the residual force left is in the backward statistics).
 
 Memory: by default each step keeps its factor P (CHOLMOD: copied after the step).
 ``checkpoint=True`` keeps only the states and the small per-step contact sets, and in
@@ -44,6 +50,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import scipy.sparse as sp
 import torch
+from torch.autograd.function import once_differentiable
 
 from ..errors import SimulationError
 from ..materials import stable_neo_hookean_params
@@ -56,7 +63,7 @@ from .simulator import Material, Simulator
 from .state import State
 
 FRICTION_LAG_MODES = ("differentiate", "frozen")
-CG_RTOL = 1e-11
+CG_RTOL = 1e-10
 """CG stops when sqrt(r^T P^-1 r / g^T P^-1 g) is below this"""
 CG_MAX_ITERATIONS = 200
 
@@ -226,9 +233,7 @@ class _StepBackward:
     def exact_matrix(self) -> sp.csc_matrix:
         """The exact Hessian over the free DOFs, assembled (checkpoint mode)."""
         sim, mdl, t = self.sim, self.model, self.tape
-        q = torch.from_numpy(t.q_new)
-        H12 = neo_hookean.hessian_blocks(q, mdl.tets_t, mdl.dm_inv, mdl.volumes, sim.mu, sim.lam, sim.a3,
-                                         project_psd=False)
+        H12 = _exact_strain_blocks(torch.from_numpy(t.q_new), mdl, sim)
         pat = mdl.pattern
         data = pat.scatter_blocks(inertia.mass_blocks(sim.w.numpy())) + t.bdf.weight * pat.scatter_blocks(H12.numpy())
         if self.Hc is not None:
@@ -255,6 +260,16 @@ class _StepBackward:
                                   fp.LAGGED_DISPLACEMENTS)
             g_qn_col = g_qn_col - J.T @ y_col  # r_f = -force(x_lag, U)
         return c.to_full_grad(g_qn_col), g_qp
+
+
+def _exact_strain_blocks(q: torch.Tensor, mdl: Model, sim: Simulator) -> torch.Tensor:
+    """Unprojected per-tet strain Hessians (T, 12, 12) (either signature of hessian_blocks)."""
+    try:
+        return neo_hookean.hessian_blocks(q, mdl.tets_t, mdl.dm_inv, mdl.volumes, sim.mu, sim.lam, sim.a3,
+                                          project_psd=False)
+    except TypeError:  # the first committed signature: psd_shift=None means exact, returns (H12, J)
+        return neo_hookean.hessian_blocks(q, mdl.tets_t, mdl.dm_inv, mdl.volumes, sim.mu, sim.lam, sim.a3,
+                                          psd_shift=None)[0]
 
 
 def _pcg(b: np.ndarray, precond, matvec, rtol: float = CG_RTOL, max_iter: int = CG_MAX_ITERATIONS):
@@ -330,6 +345,7 @@ class StepFunction(torch.autograd.Function):
         return torch.from_numpy(new.q.copy()), torch.from_numpy(new.v.copy())
 
     @staticmethod
+    @once_differentiable
     def backward(ctx, gq, gv):
         t0 = time.perf_counter()
         runner, tape = ctx.runner, ctx.tape
@@ -439,13 +455,35 @@ def _gmres(b, precond, matvec, why):
     from scipy.sparse.linalg import LinearOperator, gmres
 
     n = len(b)
-    A = LinearOperator((n, n), matvec=lambda p: matvec(p)[0])
-    M = LinearOperator((n, n), matvec=precond)
+    A = LinearOperator((n, n), matvec=lambda p: matvec(p)[0], dtype=np.float64)
+    M = LinearOperator((n, n), matvec=precond, dtype=np.float64)
     x, info = gmres(A, b, M=M, rtol=CG_RTOL, atol=0.0, restart=50, maxiter=20)
     if info != 0:
         raise SimulationError(f"adjoint: CG failed ({why}) and GMRES did not converge (info {info})")
     _, extra = matvec(x)
     return x, extra, -1, float("nan")
+
+
+# ------------------------------------------------------------------------------ public entry points
+def differentiable_step(sim: AdjointSimulator, state: State, q_n, v_n, q_prev, v_prev, material: Material, *,
+                        friction_lag: str = "differentiate", checkpoint: bool = False):
+    """One step (q_{n+1}, v_{n+1}) as a torch function of q_n, v_n, q_prev, v_prev (N, 3)
+    [m], [m/s] (q_prev, v_prev None for a BDF-1 step) and the material tensors (T,).
+
+    ``state`` supplies what is not differentiated: time, barrier stiffness carried from the
+    previous step, obstacle positions, step index (it is not modified). ``sim``'s own
+    material must equal ``material``'s values (the forward solves with it).
+    """
+    if friction_lag not in FRICTION_LAG_MODES:
+        raise ValueError(f"friction_lag: {friction_lag!r} is not one of {FRICTION_LAG_MODES}")
+    if not isinstance(sim, AdjointSimulator):
+        raise ValueError(f"sim: expected an AdjointSimulator, got {type(sim).__name__}")
+    for key in ("E", "nu", "rho", "alpha"):
+        if not torch.equal(getattr(sim.material, key).detach(), getattr(material, key).detach()):
+            raise ValueError(f"material.{key}: differs from the simulator's material (the forward solves with it)")
+    runner = _Runner(sim, state.copy(), checkpoint, friction_lag)
+    return StepFunction.apply(runner, q_n, v_n, q_prev, v_prev, material.E, material.nu, material.rho,
+                              material.alpha)
 
 
 # ------------------------------------------------------------------------------ rollout
@@ -508,8 +546,8 @@ def differentiable_rollout(sim_or_model, material: Material | None = None, steps
     q_prev = v_prev = None
     order2 = model.options.bdf_order == 2
     for _ in range(steps):
-        q1, v1 = StepFunction.apply(runner, q, v, q_prev if order2 else None, v_prev if order2 else None, material.E, material.nu, material.rho,
-                                    material.alpha)
+        hist = (q_prev, v_prev) if order2 else (None, None)
+        q1, v1 = StepFunction.apply(runner, q, v, *hist, material.E, material.nu, material.rho, material.alpha)
         q_prev, v_prev, q, v = q, v, q1, v1
         qs.append(q)
         vs.append(v)

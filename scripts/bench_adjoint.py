@@ -1,0 +1,218 @@
+"""Benchmark the adjoint: the 9k-tet sphere drop, gradients of a final-pose loss w.r.t. E, nu, rho, alpha.
+
+    python scripts/bench_adjoint.py [--tets 9000] [--steps 25] [--json PATH] [--no-fd] [--checkpoint]
+                                    [--compare-checkpoint] [--newton-tol TOL] [--fd-newton-tol TOL]
+
+Scene (as scripts/bench_sim.py): sphere r = 0.121 m, E = 6.5e10 Pa, nu = 0.3, rho = 2500 kg/m^3,
+lowest point 2 cm above the plane z = 0, moving down at 5 m/s, h = 0.01 s, BDF-2, adaptive
+barrier stiffness. Loss: a fixed random linear function of the final centre of mass [m] and
+of the final orientation (rotation matrix of the polar decomposition, DESIGN §7).
+Timed: the differentiable forward (``differentiable_rollout``, which also copies each
+step's factor) and ``loss.backward()``. ``fd_check_rel_error``: central finite difference
+of the loss along one random direction of all four fields (relative steps 1e-4; one-sided,
+second order, as alpha = 1 is its upper bound) against the adjoint's directional derivative,
+both at ``--fd-newton-tol`` (1e-9 m/s: at the default tolerance the impact steps keep ~0.5 N
+residual forces and FD is noise). Memory: peak RSS, and the resident-set growth over the
+forward (what the tape holds: states, per-step factors). ``--compare-checkpoint`` reruns
+forward + backward in checkpoint mode in a child process and adds its figures under
+"checkpoint_mode". The machines are shared and noisy: the load average is recorded.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import resource
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from rbadv.mesh import TetMesh, orient_tets  # noqa: E402
+from rbadv.sim.adjoint import differentiable_rollout  # noqa: E402
+from rbadv.sim.model import BodySpec, Plane, SimOptions, build_model  # noqa: E402
+from rbadv.sim.simulator import Material, Simulator  # noqa: E402
+
+RADIUS = 0.121
+
+
+def sphere_mesh(target_tets: int) -> TetMesh:
+    """rbadv.meshgen.sphere when present, else a TetGen ball of about ``target_tets`` tets."""
+    try:
+        from rbadv.meshgen.sphere import sphere
+
+        return sphere(RADIUS, target_tets)
+    except ImportError:
+        import tetgen
+        import trimesh
+
+        s = trimesh.creation.icosphere(4, radius=RADIUS)
+        tg = tetgen.TetGen(np.asarray(s.vertices, np.float64), np.asarray(s.faces, np.int32))
+        vol = 4.0 / 3.0 * np.pi * RADIUS**3
+        v, t = tg.tetrahedralize(order=1, quality=True, minratio=1.5, mindihedral=10.0, fixedvolume=True,
+                                 maxvolume=1.9 * vol / target_tets, verbose=0)[:2]
+        v = np.asarray(v, np.float64)
+        return TetMesh(v, orient_tets(v, np.asarray(t, np.int64)))
+
+
+def polar_rotation(A: torch.Tensor, iterations: int = 30) -> torch.Tensor:
+    """Rotation factor of A (3, 3) by the scaled Newton iteration R <- (R + R^-T) / 2
+    (differentiable, unlike an SVD with repeated singular values: a ball's A is ~ s R)."""
+    R = A / torch.linalg.matrix_norm(A) * np.sqrt(3.0)
+    for _ in range(iterations):
+        R = 0.5 * (R + torch.linalg.inv(R).transpose(0, 1))
+    return R
+
+
+def final_pose_loss(q: torch.Tensor, rest: torch.Tensor, masses: torch.Tensor, a: torch.Tensor,
+                    B: torch.Tensor) -> torch.Tensor:
+    """a . c + sum(B * R): c the centre of mass [m] of q (N, 3), R the best-fit rotation to rest."""
+    m = masses / masses.sum()
+    c = (m[:, None] * q).sum(0)
+    C = (m[:, None] * rest).sum(0)
+    R = polar_rotation(((q - c) * m[:, None]).T @ (rest - C))
+    return (a * c).sum() + (B * R).sum()
+
+
+def lumped(model, rho, alpha):
+    w = rho * alpha * model.volumes
+    out = torch.zeros(model.num_vertices, dtype=torch.float64)
+    return out.index_add(0, model.tets_t.reshape(-1), (w / 4.0).repeat_interleave(4))
+
+
+def current_rss_mb() -> float:
+    """Resident set size now [MB] (Linux /proc)."""
+    with open("/proc/self/statm") as f:
+        return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--tets", type=int, default=9000)
+    ap.add_argument("--steps", type=int, default=25)
+    ap.add_argument("--json", type=Path, default=None)
+    ap.add_argument("--no-fd", action="store_true", help="skip the finite-difference check (2 more rollouts)")
+    ap.add_argument("--checkpoint", action="store_true", help="checkpoint mode (keep only states)")
+    ap.add_argument("--compare-checkpoint", action="store_true", help="also run checkpoint mode in a child process")
+    ap.add_argument("--newton-tol", type=float, default=SimOptions().newton_tol, help="[m/s], timed run")
+    ap.add_argument("--fd-newton-tol", type=float, default=1e-9,
+                    help="[m/s] for the FD check (the default tolerance leaves ~0.5 N residual forces after"
+                         " impact: FD noise would swamp the check); the adjoint is rerun at this tolerance")
+    ap.add_argument("--seed", type=int, default=0)
+    args = ap.parse_args(argv)
+
+    # warm-up: torch imports sympy on the first autograd.grad with grad_outputs (~0.5 s, once per process)
+    x = torch.ones(3, dtype=torch.float64, requires_grad=True)
+    torch.autograd.grad(2.0 * x, [x], grad_outputs=torch.ones(3, dtype=torch.float64))
+    mesh = sphere_mesh(args.tets)
+    mesh = mesh.transformed(translation=[0.0, 0.0, -mesh.vertices[:, 2].min() + 0.02])
+
+    def make_model(tol):
+        return build_model([BodySpec("ball", mesh, velocity=np.array([0.0, 0.0, -5.0]))],
+                           planes=[Plane(np.array([0.0, 0.0, 1.0]), np.zeros(3))],
+                           options=SimOptions(h=0.01, newton_tol=tol))
+
+    model = make_model(args.newton_tol)
+    T = model.num_tets
+    rng = np.random.default_rng(args.seed)
+    base = Material.uniform(T, 6.5e10, 0.3, 2500.0, 1.0)
+    a = torch.tensor(rng.standard_normal(3))
+    B = torch.tensor(rng.standard_normal((3, 3)))
+    rest = torch.from_numpy(model.rest)
+    print(f"sphere: {mesh.num_vertices} vertices, {T} tets; {args.steps} steps; checkpoint={args.checkpoint}",
+          flush=True)
+
+    leaves = [getattr(base, k).clone().requires_grad_(True) for k in ("E", "nu", "rho", "alpha")]
+    mat = Material(*leaves)
+    rec = {}
+    load0 = os.getloadavg()[0]
+    rss0 = current_rss_mb()
+    t0 = time.perf_counter()
+    qs, vs = differentiable_rollout(model, mat, args.steps, checkpoint=args.checkpoint, record=rec)
+    loss = final_pose_loss(qs[-1], rest, lumped(model, mat.rho, mat.alpha), a, B)
+    t1 = time.perf_counter()
+    rss1 = current_rss_mb()
+    loss.backward()
+    t2 = time.perf_counter()
+    forward_s, backward_s = t1 - t0, t2 - t1
+    grads = [x.grad.detach().clone() for x in leaves]
+    grad_norm = float(torch.sqrt(sum((g**2).sum() for g in grads)))
+    bwd = rec["backward"]
+    out = dict(
+        tets=T, vertices=mesh.num_vertices, steps=args.steps, checkpoint=args.checkpoint, newton_tol=args.newton_tol,
+        forward_s=forward_s, backward_s=backward_s, backward_over_forward=backward_s / forward_s,
+        peak_rss_mb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0, loss=float(loss.detach()),
+        grad_norm=grad_norm, rss_growth_over_forward_mb=rss1 - rss0, load_average_1min=[load0, os.getloadavg()[0]],
+        grad_norms={k: float(g.norm()) for k, g in zip(("E", "nu", "rho", "alpha"), grads)},
+        newton_iterations=[s["newton_iterations"] for s in rec["forward"]],
+        cg_iterations=[s["cg_iterations"] for s in bwd][::-1],
+        projected_rel_residual=[float(s["projected_rel_residual"]) for s in bwd][::-1],
+        forward_residual_N=[s["residual_N"] for s in bwd][::-1],
+        backward_step_s=[s["wall_s"] for s in bwd][::-1],
+        backward_refactor_s=float(sum(s["refactor_s"] for s in bwd)),
+        kappa_held_constant=True, machine=platform.machine(), python=platform.python_version(),
+    )
+    print(f"forward {forward_s:.2f} s, backward {backward_s:.3f} s, ratio {out['backward_over_forward']:.4f}, "
+          f"peak RSS {out['peak_rss_mb']:.0f} MB (+{rss1 - rss0:.0f} MB over the forward), |grad| {grad_norm:.4g}",
+          flush=True)
+    print(f"CG iterations per step {out['cg_iterations']}", flush=True)
+
+    if not args.no_fd:
+        d = [torch.tensor(rng.standard_normal(T)) * getattr(base, k) for k in ("E", "nu", "rho", "alpha")]
+        d[3] = -d[3].abs()  # alpha stays <= 1
+        adj = float(sum((g * di).sum() for g, di in zip(grads, d)))
+        fmodel = model
+        adj_fd = adj
+        if args.fd_newton_tol != args.newton_tol:
+            fmodel = make_model(args.fd_newton_tol)
+            fl = [getattr(base, k).clone().requires_grad_(True) for k in ("E", "nu", "rho", "alpha")]
+            fm = Material(*fl)
+            qf, _ = differentiable_rollout(fmodel, fm, args.steps)
+            loss_fd0 = final_pose_loss(qf[-1], rest, lumped(fmodel, fm.rho, fm.alpha), a, B)
+            loss_fd0.backward()
+            loss_fd0 = loss_fd0.detach()
+            adj_fd = float(sum((x.grad * di).sum() for x, di in zip(fl, d)))
+        else:
+            loss_fd0 = loss.detach()
+        eps = 1e-4
+
+        def loss_at(s):
+            m = Material(*(getattr(base, k) + s * di for k, di in zip(("E", "nu", "rho", "alpha"), d)))
+            tr = Simulator(fmodel, m).rollout(args.steps)
+            qf = torch.from_numpy(tr.positions[-1])
+            return float(final_pose_loss(qf, rest, lumped(fmodel, m.rho, m.alpha), a, B))
+
+        # alpha = 1 is the upper bound: one-sided second-order difference along d (alpha part <= 0)
+        fd = (-3.0 * float(loss_fd0) + 4.0 * loss_at(eps) - loss_at(2.0 * eps)) / (2.0 * eps)
+        out.update(fd_check_rel_error=abs(fd - adj_fd) / abs(fd), fd_directional=fd, adjoint_directional=adj_fd,
+                   fd_eps=eps, fd_newton_tol=args.fd_newton_tol, adjoint_directional_at_newton_tol=adj,
+                   adjoint_rel_change_from_tolerance=abs(adj - adj_fd) / abs(adj_fd))
+        print(f"FD check (newton_tol {args.fd_newton_tol:g}): adjoint {adj_fd:.10g}, FD {fd:.10g}, relative error "
+              f"{out['fd_check_rel_error']:.3g}; adjoint at newton_tol {args.newton_tol:g}: {adj:.10g}", flush=True)
+
+    if args.compare_checkpoint and not args.checkpoint:
+        with tempfile.TemporaryDirectory() as tmp:
+            p = Path(tmp) / "ckpt.json"
+            cmd = [sys.executable, __file__, "--tets", str(args.tets), "--steps", str(args.steps), "--checkpoint",
+                   "--no-fd", "--json", str(p), "--newton-tol", repr(args.newton_tol), "--seed", str(args.seed)]
+            subprocess.run(cmd, check=True)
+            ck = json.loads(p.read_text())
+        keys = ("forward_s", "backward_s", "backward_over_forward", "peak_rss_mb", "rss_growth_over_forward_mb",
+                "grad_norm", "backward_refactor_s", "cg_iterations", "load_average_1min")
+        out["checkpoint_mode"] = {k: ck[k] for k in keys}
+        print(f"checkpoint mode: forward {ck['forward_s']:.2f} s, backward {ck['backward_s']:.3f} s, "
+              f"peak RSS {ck['peak_rss_mb']:.0f} MB", flush=True)
+    if args.json is not None:
+        args.json.write_text(json.dumps(out, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,399 @@
+"""Adjoint gradients (rbadv.sim.adjoint) against central finite differences of the forward.
+
+Small meshes (80-200 tets), a few steps, tight Newton tolerances (the finite differences
+must resolve parameter effects far below the default convergence threshold). The loss is a
+fixed random linear function of the final positions and velocities. Fields are perturbed
+along random relative directions (dE = E * n, ...) with relative steps 1e-3 (E: its effect
+on a stiff body is tiny, so the noise of a smaller step would dominate), 3e-4 (nu: larger
+steps cost truncation error) or 1e-4. Measured errors: 1e-10..1e-5 (the largest for E and nu,
+whose effects on these stiff bodies are ~1e-5 of rho's).
+"""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+import trimesh
+
+from rbadv.mesh import TetMesh, orient_tets, tetrahedralize
+from rbadv.sim.adjoint import (
+    AdjointSimulator,
+    _StepBackward,
+    differentiable_rollout,
+    differentiable_step,
+    smooth_residual,
+)
+from rbadv.sim.integrator import BDFStep
+from rbadv.sim.model import BodySpec, Handle, MeshObstacle, Plane, SimOptions, build_model
+from rbadv.sim.simulator import Material
+
+Z = np.array([0.0, 0.0, 1.0])
+FIELDS = ("E", "nu", "rho", "alpha", "v0")
+EPS = {"E": 1e-3, "nu": 3e-4, "rho": 1e-4, "alpha": 1e-4, "v0": 1e-4, "q0": 1e-4}
+TOL = 1e-4
+
+
+_KUHN = np.array([[0, 1, 3, 7], [0, 1, 5, 7], [0, 2, 3, 7], [0, 2, 6, 7], [0, 4, 5, 7], [0, 4, 6, 7]])
+
+
+def grid_box(size, cells, origin=(0.0, 0.0, 0.0)) -> TetMesh:
+    """Structured tet mesh of the box [origin, origin + size] [m], 6 tets per cell."""
+    xs = [np.linspace(0, s, n + 1) + o for s, n, o in zip(size, cells, origin)]
+    V = np.stack([a.ravel() for a in np.meshgrid(*xs, indexing="ij")], 1)
+    idx = np.arange(len(V)).reshape(*(n + 1 for n in cells))
+    tets = []
+    for i, j, k in np.ndindex(*cells):
+        c = np.array([idx[i + a, j + b, k + d] for a in (0, 1) for b in (0, 1) for d in (0, 1)])
+        tets.append(c[[0, 4, 2, 6, 1, 5, 3, 7]][_KUHN])
+    return TetMesh(V, orient_tets(V, np.concatenate(tets)))
+
+
+def ball(radius, subdivisions=1, center=(0.0, 0.0, 0.0)) -> TetMesh:
+    """TetGen ball (80 tets at subdivisions=1) of ``radius`` [m] centred at ``center``."""
+    s = trimesh.creation.icosphere(subdivisions=subdivisions, radius=radius)
+    return tetrahedralize(s.vertices, s.faces).transformed(translation=np.asarray(center, float))
+
+
+def _fields(T, E=1e8, nu=0.3, rho=1000.0, alpha=0.9):
+    f = lambda x: torch.full((T,), float(x), dtype=torch.float64)  # noqa: E731
+    return [f(E), f(nu), f(rho), f(alpha)]
+
+
+def _scene(name):
+    """(model, [E, nu, rho, alpha], steps, scale of the random initial velocity field [m/s])."""
+    tight = dict(h=0.01, newton_tol=3e-11 if name == "extreme" else 1e-12)  # [m/s]; 1e-12 is below the
+    # round-off floor of the E = 6.5e11 body (~3e-12 m/s)
+    if name == "free":
+        m = ball(0.05, subdivisions=1)
+        model = build_model([BodySpec("b", m, velocity=np.array([0.3, 0, 1.0]))], options=SimOptions(**tight))
+        return model, _fields(m.num_tets, E=1e7), 6, 0.3
+    if name in ("plane", "plane_adaptive", "extreme"):
+        m = ball(0.05, subdivisions=1, center=(0, 0, 0.052))
+        kappa = "adaptive" if name == "plane_adaptive" else 1e3
+        model = build_model([BodySpec("b", m, velocity=np.array([0.3, 0, -1.0]))], planes=[Plane(Z, np.zeros(3))],
+                            options=SimOptions(kappa=kappa, **tight))
+        if name != "extreme":
+            return model, _fields(m.num_tets), 6, 0.1
+        E, nu, rho, al = _fields(m.num_tets, E=2.5e9)
+        c = torch.tensor(m.vertices[m.tets].mean(1))
+        E[c[:, 0] > 0] = 6.5e11
+        nu[c[:, 1] > 0] = 0.4
+        al[c[:, 2] - 0.052 > 0.01] = 1e-3
+        return model, [E, nu, rho, al], 6, 0.1
+    if name == "mesh":  # a pyramid of triangles: vertex-triangle and edge-edge pairs
+        g = np.array([[-0.2, -0.2, 0], [0.2, -0.2, 0], [0.2, 0.2, 0], [-0.2, 0.2, 0], [0.01, 0.005, 0.02]])
+        f = np.array([[0, 1, 4], [1, 2, 4], [2, 3, 4], [3, 0, 4]])
+        m = ball(0.05, subdivisions=1, center=(0, 0, 0.0715))
+        model = build_model([BodySpec("b", m, velocity=np.array([0.0, 0, -0.3]))], meshes=[MeshObstacle(g, f)],
+                            options=SimOptions(kappa=1e3, **tight))
+        return model, _fields(m.num_tets), 6, 0.1
+    if name == "friction":
+        m = grid_box(size=(0.06, 0.06, 0.02), cells=(3, 3, 1), origin=(0, 0, 0.0012))
+        model = build_model([BodySpec("b", m, velocity=np.array([0.5, 0.1, -0.1]))], planes=[Plane(Z, np.zeros(3))],
+                            options=SimOptions(kappa=1e3, friction=0.5, **tight))
+        return model, _fields(m.num_tets, E=1e7), 6, 0.1
+    if name == "handle":
+        m = grid_box(size=(0.2, 0.02, 0.02), cells=(6, 1, 1))
+        ids = np.flatnonzero(m.vertices[:, 0] < 1e-9)
+
+        def motion(t, X, om=3.0):
+            c, s = np.cos(om * t), np.sin(om * t)
+            return X @ np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]]).T
+
+        model = build_model([BodySpec("b", m)], handles=[Handle("b", ids, motion)], options=SimOptions(**tight))
+        return model, _fields(m.num_tets, E=1e7), 6, 0.1
+    if name == "two":
+        a = ball(0.05, subdivisions=1, center=(-0.0508, 0.01, 0))
+        b = ball(0.05, subdivisions=1, center=(0.0508, -0.01, 0))
+        model = build_model([BodySpec("a", a, velocity=np.array([0.3, 0, 0])),
+                             BodySpec("b", b, velocity=np.array([-0.3, 0, 0]))],
+                            options=SimOptions(kappa=1e3, gravity=None, **tight))
+        return model, _fields(model.num_tets), 5, 0.1
+    raise KeyError(name)
+
+
+class _Check:
+    """A scene, a random loss and its adjoint gradient, with FD along random directions."""
+
+    def __init__(self, name, friction_lag="differentiate", seed=0, checkpoint=False):
+        self.model, self.m0, self.steps, vscale = _scene(name)
+        self.lag, self.checkpoint = friction_lag, checkpoint
+        self.seed = seed
+        self.rng = np.random.default_rng(seed)
+        N = self.model.num_vertices
+        self.q0 = torch.from_numpy(self.model.rest.copy())
+        self.v0 = torch.tensor(self.model.initial_velocity + vscale * self.rng.standard_normal((N, 3)))
+        self.Wq = torch.tensor(self.rng.standard_normal((N, 3)))
+        self.Wv = torch.tensor(self.rng.standard_normal((N, 3)))
+        self.base = [x.clone() for x in self.m0] + [self.v0, self.q0]
+        leaves = [x.clone().requires_grad_(True) for x in self.base]
+        self.record = {}
+        L = self.loss(*leaves, record=self.record)
+        L.backward()
+        self.grads = [x.grad for x in leaves]
+
+    def loss(self, E, nu, rho, alpha, v0, q0, record=None):
+        qs, vs = differentiable_rollout(self.model, Material(E, nu, rho, alpha), self.steps, q0=q0, v0=v0,
+                                        friction_lag=self.lag, checkpoint=self.checkpoint, record=record)
+        return 20.0 * (self.Wq * qs[-1]).sum() + 0.1 * (self.Wv * vs[-1]).sum()
+
+    def direction(self, field):
+        i = ("E", "nu", "rho", "alpha", "v0", "q0").index(field)
+        n = torch.tensor(np.random.default_rng([self.seed, 1 + i]).standard_normal(self.base[i].shape))
+        if field in ("v0", "q0"):
+            return i, n * (1.0 if field == "v0" else 1e-3)  # [m/s], [m]
+        return i, n * self.base[i] * (0.5 if field == "alpha" else 1.0)
+
+    def compare(self, fields, eps=None):
+        """(adjoint, FD) directional derivatives along one random direction of all ``fields``."""
+        dirs = [self.direction(f) for f in fields]
+        eps = eps or min(EPS[f] for f in fields)
+        adj = sum(float((self.grads[i] * d).sum()) for i, d in dirs)
+
+        def at(s):
+            args = list(self.base)
+            for i, d in dirs:
+                args[i] = args[i] + s * d
+            with torch.no_grad():
+                return float(self.loss(*args))
+
+        fd = (at(eps) - at(-eps)) / (2 * eps)
+        return adj, fd
+
+
+def _rel(adj, fd):
+    return abs(adj - fd) / abs(fd)
+
+
+_CACHE = {}
+
+
+def _check(name, **kw):
+    key = (name, tuple(sorted(kw.items())))
+    if key not in _CACHE:
+        _CACHE[key] = _Check(name, **kw)
+    return _CACHE[key]
+
+
+@pytest.mark.parametrize("scene", ["free", "plane", "extreme", "mesh", "friction", "handle"])
+@pytest.mark.parametrize("field", FIELDS)
+def test_adjoint_matches_finite_differences(scene, field):
+    """Each field's (and the initial velocity's) gradient along a random direction agrees
+    with a central FD of the whole rollout to 1e-4 relative: free flight, plane contact,
+    E = 6.5e11 / nu = 0.4 / alpha = 1e-3 regions on a plane, a triangle-mesh obstacle,
+    friction (mu = 0.5, sliding), a Dirichlet handle."""
+    c = _check(scene)
+    adj, fd = c.compare([field])
+    assert np.isfinite(adj) and abs(fd) > 0
+    assert _rel(adj, fd) < TOL, (scene, field, adj, fd)
+
+
+def test_scenes_exercise_what_they_claim():
+    """The contact scenes have active pairs, the handle has pinned DOFs, and the forward's
+    projected Hessian is not exact somewhere (so the exact-Hessian CG is really tested)."""
+    for name in ("plane", "mesh", "friction"):
+        st = _check(name).record["backward"]
+        assert max(s["contact_pairs"] for s in st) > 0, name
+        assert max(s["projected_rel_residual"] for s in st) > 1e-3, name
+    assert "contact:meshes" in _check("mesh").model.active_terms
+    assert "friction" in _check("friction").model.active_terms
+    assert (_check("handle").model.free_index < 0).any()
+    c = _check("extreme")
+    assert c.m0[0].max() == 6.5e11 and c.m0[1].max() == 0.4 and c.m0[3].min() == 1e-3
+
+
+def test_two_bodies_in_contact():
+    """Two balls colliding off-centre (body-body pairs): a joint random direction of all
+    four fields and the initial velocity agrees with FD to 1e-4."""
+    c = _check("two")
+    assert "contact:body-body" in c.model.active_terms
+    assert max(s["contact_pairs"] for s in c.record["backward"]) > 0
+    adj, fd = c.compare(["E", "nu", "rho", "alpha", "v0"], eps=1e-4)
+    assert _rel(adj, fd) < TOL, (adj, fd)
+
+
+def test_initial_position_gradient():
+    """The initial positions are a differentiable input too (plane contact scene)."""
+    adj, fd = _check("plane").compare(["q0"])
+    assert _rel(adj, fd) < TOL, (adj, fd)
+
+
+def test_frozen_friction_lag_costs_accuracy():
+    """Holding the lagged normal forces and tangent bases constant ("frozen") is far off
+    FD on a sliding block (measured: relative errors 0.3 to 8), while differentiating
+    them ("differentiate", the default) agrees to 1e-4 (measured ~1e-6)."""
+    full = _check("friction")
+    frozen = _check("friction", friction_lag="frozen")
+    worst = 0.0
+    for field in ("rho", "v0"):
+        adj_full, fd = full.compare([field])
+        adj_frozen, fd2 = frozen.compare([field])
+        assert _rel(adj_full, fd) < TOL
+        worst = max(worst, _rel(adj_frozen, fd2))
+    assert worst > 1e-2
+
+
+def test_adaptive_kappa_held_constant_costs_little():
+    """With the adaptive barrier stiffness (kappa depends on the masses, not differentiated)
+    the rho and alpha gradients differ from FD by a measured 1e-4 and 6e-5 (bound 1e-3);
+    E's is unaffected."""
+    c = _check("plane_adaptive")
+    for field, tol in (("rho", 1e-3), ("alpha", 1e-3), ("E", TOL)):
+        adj, fd = c.compare([field])
+        assert _rel(adj, fd) < tol, (field, adj, fd)
+
+
+def test_checkpoint_mode_gives_the_same_gradient():
+    """Checkpointing (refactorise the exact Hessian in backward) reproduces the default
+    mode's gradients to 1e-9 relative, with contact and friction."""
+    for name in ("friction", "mesh"):
+        a = _check(name)
+        b = _Check(name, checkpoint=True)
+        ga = torch.cat([g.reshape(-1) for g in a.grads])
+        gb = torch.cat([g.reshape(-1) for g in b.grads])
+        assert float((ga - gb).norm() / ga.norm()) < 1e-9
+        assert all(s["cg_iterations"] <= 2 for s in b.record["backward"])  # exact factor: CG converges at once
+
+
+def test_bdf1_rollout():
+    """BDF-1 (implicit Euler) rollouts differentiate too (joint random direction, plane)."""
+    m = ball(0.05, subdivisions=1, center=(0, 0, 0.052))
+    model = build_model([BodySpec("b", m, velocity=np.array([0.3, 0, -1.0]))], planes=[Plane(Z, np.zeros(3))],
+                        options=SimOptions(h=0.01, newton_tol=1e-10, kappa=1e3, bdf_order=1))
+    rng = np.random.default_rng(3)
+    W = torch.tensor(rng.standard_normal((model.num_vertices, 3)))
+    base = _fields(m.num_tets)
+    dirs = [torch.tensor(rng.standard_normal(m.num_tets)) * x for x in base]
+
+    def loss(fields):
+        qs, vs = differentiable_rollout(model, Material(*fields), 4)
+        return (W * qs[-1]).sum() * 20 + (W * vs[-1]).sum() * 0.1
+
+    leaves = [x.clone().requires_grad_(True) for x in base]
+    loss(leaves).backward()
+    adj = sum(float((x.grad * d).sum()) for x, d in zip(leaves, dirs))
+    eps = 1e-4
+    with torch.no_grad():
+        fd = (float(loss([x + eps * d for x, d in zip(base, dirs)])) -
+              float(loss([x - eps * d for x, d in zip(base, dirs)]))) / (2 * eps)
+    assert _rel(adj, fd) < TOL, (adj, fd)
+
+
+def _contact_state(friction=0.5):
+    """A 6-tet block resting on a plane after two steps (BDF-2 history, active contact)."""
+    m = grid_box(size=(0.04, 0.04, 0.02), cells=(1, 1, 1), origin=(0, 0, 0.0012))
+    model = build_model([BodySpec("blk", m, velocity=np.array([0.3, 0.1, -0.12]))], planes=[Plane(Z, np.zeros(3))],
+                        options=SimOptions(h=0.01, newton_tol=1e-12, kappa=1e3, friction=friction))
+    mat = Material.uniform(m.num_tets, 1e7, 0.3, 1000.0, 0.9)
+    sim = AdjointSimulator(model, mat)
+    st = sim.initial_state()
+    for _ in range(2):
+        st, _ = sim.step(st)
+    return sim, mat, st
+
+
+def test_gradcheck_one_step():
+    """torch.autograd.gradcheck (fast mode: random projections, three seeds) of one BDF-2
+    step in frictional contact, every input: q_n, v_n, q_{n-1}, v_{n-1} and the four
+    material fields (relative perturbations)."""
+    sim, mat, st = _contact_state()
+    c = sim.model.contact
+    V = c.collision_vertices(st.q)
+    assert not c.collisions(c.candidates(V), V).empty()
+    T = sim.model.num_tets
+    base = [getattr(mat, k) for k in ("E", "nu", "rho", "alpha")]
+
+    def f(sE, snu, srho, sal, q_n, v_n, q_p, v_p):
+        m = Material(*(b * (1.0 + s) for b, s in zip(base, (sE, snu, srho, sal))))
+        s = AdjointSimulator(sim.model, Material(*(x.detach() for x in (m.E, m.nu, m.rho, m.alpha))))
+        return differentiable_step(s, st, q_n, v_n, q_p, v_p, m)
+
+    z = [torch.zeros(T, dtype=torch.float64, requires_grad=True) for _ in range(4)]
+    hist = [torch.tensor(x, requires_grad=True) for x in (st.q, st.v, st.q_prev, st.v_prev)]
+    # eps = 1e-7 m: the barrier's curvature scale is the gap (~2e-4 m here), and 1e-6 m
+    # already costs ~1e-4 relative truncation error in the q_n column (measured)
+    for seed in range(3):
+        torch.manual_seed(seed)
+        assert torch.autograd.gradcheck(f, (*z, *hist), eps=1e-7, atol=1e-4, rtol=1e-4, fast_mode=True)
+
+
+def test_residual_and_exact_hessian_are_consistent():
+    """The torch residual equals the simulator's smooth gradient, and the CG's Hessian
+    products (torch VJP + unprojected ipctk contact Hessians) equal the independently
+    assembled exact Hessian (unprojected per-tet blocks) to 1e-10."""
+    sim, mat, st = _contact_state()
+    mdl = sim.model
+    new, _, tape = sim.taped_step(st)
+    bdf = BDFStep(2, mdl.options.h)
+    t = lambda x: torch.from_numpy(x)  # noqa: E731
+    r = smooth_residual(mdl, bdf, sim.g, t(new.q), t(st.q), t(st.v), t(st.q_prev), t(st.v_prev), mat.E, mat.nu,
+                        mat.rho, mat.alpha)
+    q_tilde = bdf.predictor(st.q, st.v, st.q_prev, st.v_prev)
+    ref = sim._smooth_gradient(new.q, q_tilde, st.q, bdf.weight)
+    assert np.abs(r.numpy() - ref).max() <= 1e-10 * np.abs(ref).max()
+    pieces = _StepBackward(sim, tape, "differentiate")
+    assert pieces.Hc is not None
+    A = pieces.exact_matrix()
+    rng = np.random.default_rng(0)
+    x = rng.standard_normal(A.shape[0])
+    q1 = t(new.q).requires_grad_(True)
+    r = smooth_residual(mdl, bdf, sim.g, q1, t(st.q), t(st.v), t(st.q_prev), t(st.v_prev), mat.E, mat.nu, mat.rho,
+                        mat.alpha)
+    (Hx,) = torch.autograd.grad(r, q1, grad_outputs=t(x.reshape(-1, 3)))
+    Hx = Hx.numpy().reshape(-1) + pieces.Hc @ x
+    assert np.abs(Hx - A @ x).max() <= 1e-10 * np.abs(A @ x).max()
+
+
+class TestBadInput:
+    def test_friction_lag(self):
+        """An unknown friction_lag mode is a ValueError naming the allowed ones."""
+        model, m0, _, _ = _scene("free")
+        with pytest.raises(ValueError, match="friction_lag"):
+            differentiable_rollout(model, Material(*m0), 1, friction_lag="lagged")
+
+    def test_initial_velocity_shape_and_nan(self):
+        """v0 of the wrong shape or with a NaN is a ValueError naming v0."""
+        model, m0, _, _ = _scene("free")
+        with pytest.raises(ValueError, match="v0"):
+            differentiable_rollout(model, Material(*m0), 1, v0=torch.zeros(3, dtype=torch.float64))
+        v = torch.zeros(model.num_vertices, 3, dtype=torch.float64)
+        v[0, 0] = float("nan")
+        with pytest.raises(ValueError, match="v0"):
+            differentiable_rollout(model, Material(*m0), 1, v0=v)
+
+    def test_material(self):
+        """Out-of-range or non-float64 material tensors are ValueErrors naming the field."""
+        model, m0, _, _ = _scene("free")
+        bad = [x.clone() for x in m0]
+        bad[3][0] = 1.5
+        with pytest.raises(ValueError, match="alpha"):
+            differentiable_rollout(model, Material(*bad), 1)
+        with pytest.raises(ValueError, match="material.E"):
+            differentiable_rollout(model, Material(m0[0].float(), *m0[1:]), 1)
+
+
+def test_cg_and_gmres_solve_with_an_inexact_preconditioner():
+    """The adjoint's CG (and its GMRES fallback) solve H x = b with a preconditioner that is
+    only close to H, and return the fused extra products summed with the CG weights."""
+    from rbadv.sim.adjoint import _gmres, _pcg
+
+    rng = np.random.default_rng(1)
+    n = 40
+    Q = np.linalg.qr(rng.standard_normal((n, n)))[0]
+    H = Q @ np.diag(np.logspace(0, 6, n)) @ Q.T
+    P = H + 1e-2 * np.diag(np.diag(H))  # a "projected" matrix: close, not equal
+    Pinv = np.linalg.inv(P)
+    b = rng.standard_normal(n)
+    W = torch.tensor(rng.standard_normal((3, n)))
+
+    def matvec(p):
+        return H @ p, [W @ torch.from_numpy(p)]
+
+    x, extra, iters, first = _pcg(b, lambda r: Pinv @ r, matvec)
+    exact = np.linalg.solve(H, b)
+    assert np.abs(x - exact).max() <= 1e-8 * np.abs(exact).max()
+    assert iters > 1 and first > 1e-6
+    assert torch.allclose(extra[0], W @ torch.from_numpy(x), rtol=1e-10, atol=1e-14)
+    xg, extra_g, _, _ = _gmres(b, lambda r: Pinv @ r, matvec, "test")
+    assert np.abs(xg - exact).max() <= 1e-7 * np.abs(exact).max()
+    assert torch.allclose(extra_g[0], W @ torch.from_numpy(xg), rtol=1e-10, atol=1e-14)
