@@ -1,0 +1,50 @@
+"""Hypothesis settings for the stability suite (tests/test_stability.py).
+
+Two profiles, picked by the environment variable ``RBADV_HYPOTHESIS_PROFILE``:
+
+- ``default`` (variable unset or empty): few examples per property, derandomised
+  (the same examples on every run, for CI), no example database, no deadline.
+- ``thorough``: many more examples (``THOROUGH_FACTOR`` times each property's default
+  count), random seeds (a failure prints its falsifying example and a
+  ``@reproduce_failure`` blob), still no database and no deadline.
+
+    RBADV_HYPOTHESIS_PROFILE=thorough .venv/bin/python -m pytest tests/test_stability.py \
+        --hypothesis-show-statistics
+
+The profiles are applied per test (``stability_settings``), never loaded globally, so
+other modules' hypothesis tests keep their own settings. (hypothesis' own
+``--hypothesis-profile`` option cannot name them: it is read in ``pytest_configure``,
+before test modules are imported, and tests/conftest.py is not ours to edit.)
+"""
+from __future__ import annotations
+
+import os
+
+from hypothesis import HealthCheck, settings
+
+PROFILE_VARIABLE = "RBADV_HYPOTHESIS_PROFILE"
+PROFILES = ("default", "thorough")
+THOROUGH_FACTOR = 12
+"""examples in the thorough profile per example in the default one"""
+
+
+def profile_name() -> str:
+    """The selected profile ("default" or "thorough"); ValueError for anything else."""
+    name = os.environ.get(PROFILE_VARIABLE, "").strip() or "default"
+    if name not in PROFILES:
+        raise ValueError(f"{PROFILE_VARIABLE}: {name!r} is not one of {PROFILES}")
+    return name
+
+
+def stability_settings(max_examples: int) -> settings:
+    """Settings for one property: ``max_examples`` in the default profile, that times
+    ``THOROUGH_FACTOR`` in the thorough one."""
+    thorough = profile_name() == "thorough"
+    return settings(
+        max_examples=max_examples * (THOROUGH_FACTOR if thorough else 1),
+        deadline=None,
+        derandomize=not thorough,
+        database=None,
+        print_blob=True,
+        suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large, HealthCheck.filter_too_much],
+    )

@@ -1,0 +1,587 @@
+"""Stability at the extremes: property-based tests (hypothesis) of the forward simulator.
+
+Inputs drawn: E in [1e6, 1e13] Pa (log-uniform), nu in [0, 0.49], rho in [100, 20000]
+kg/m^3 (the scenes use 800-11300), alpha in [1e-3, 1] (log-uniform); each field either
+uniform, or scattered over its two extremes tet by tet (neighbouring tets differing by the
+whole range), or independent per tet. Speeds up to 30 m/s, h in [1e-4, 0.05] s
+(log-uniform), BDF-1 and BDF-2, grazing incidence (large tangential, small normal
+velocity), corner-, edge- and face-first contacts of a rotated box with an analytic
+plane, a triangle-mesh ground and a ridge (edge-edge contact), and two bodies colliding.
+Meshes are small (6-24 tets), rollouts a few steps.
+
+Every case must satisfy (``_check_rollout``):
+- Newton converged on every returned step (residual < newton_tol), or the rollout raised
+  ``SimulationError`` carrying a non-empty ``diagnostics`` dict and the trajectory so far
+  (which must obey the rest of this list too); any other exception fails the test;
+- positions, velocities and the energy/determinant diagnostics are finite;
+- no intersection, checked on every accepted Newton iterate (``Simulator.iterate_hook``),
+  on every Newton start and on every accepted state: every vertex strictly on the normal
+  side of each plane, ``ipctk.has_intersections`` false, active-pair distances > 0;
+- no inverted element where the material is stiff: det F > 0 in every tet with effective
+  modulus E alpha^3 >= ``E_STIFF_PA`` on every accepted state;
+- linear momentum: without contact with obstacles (free flight, or bodies hitting each
+  other), sum m_i v_i = p_0 + m g t within ``MOMENTUM_RTOL`` times sum m_i |v_i(0)| (+ the
+  momentum a Newton tolerance's velocity error can carry, m_total newton_tol);
+- energy: the mechanical energy (kinetic + strain + gravity about z = 0) never exceeds its
+  initial value by more than ``ENERGY_RTOL`` |E_0| + ``ENERGY_ATOL_PER_TOL`` m_total
+  newton_tol v_max (free flight: BDF-1/2 dissipate; impacts: restitution <= 1).
+
+Profiles (tests/stability_profiles.py): the default runs a few derandomised examples per
+property (this module's share of the suite: about a minute on 2 cores);
+``RBADV_HYPOTHESIS_PROFILE=thorough`` runs ``THOROUGH_FACTOR`` times as many, with random
+seeds. ``--hypothesis-show-statistics`` shows per property how many examples converged
+and how many ended in ``SimulationError`` (hypothesis ``event``).
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+from hypothesis import event, given, note
+from hypothesis import strategies as st
+from scipy.spatial.transform import Rotation
+
+from rbadv.errors import SimulationError
+from rbadv.sim.energies import neo_hookean as nh
+from rbadv.sim.model import BodySpec, MeshObstacle, Plane, SimOptions, build_model
+from rbadv.sim.simulator import Material, Simulator
+
+from simhelpers import grid_box
+from stability_profiles import stability_settings
+
+# ------------------------------------------------------------------------------ bounds
+E_RANGE = (1e6, 1e13)
+"""Young's modulus [Pa]"""
+NU_RANGE = (0.0, 0.49)
+RHO_RANGE = (100.0, 20000.0)
+"""density [kg/m^3]"""
+ALPHA_RANGE = (1e-3, 1.0)
+H_RANGE = (1e-4, 0.05)
+"""time step [s]"""
+SPEED_MAX = 30.0
+"""impact and flight speeds [m/s]"""
+
+E_STIFF_PA = 1e9
+"""tets with E alpha^3 at or above this [Pa] must never invert (det F > 0)"""
+MOMENTUM_RTOL = 1e-9
+"""|p_k - p_0 - m g t_k| <= MOMENTUM_RTOL sum m_i |v_i(0)| + m_total newton_tol"""
+ENERGY_RTOL = 1e-6
+"""mechanical energy may exceed E_0 by this fraction of |E_0| (round-off) ..."""
+ENERGY_ATOL_PER_TOL = 4.0
+"""... plus this times m_total * newton_tol * v_max [J] (Newton's velocity error)"""
+
+Z = np.array([0.0, 0.0, 1.0])
+BOXES = ((1, 1, 1), (2, 1, 1), (2, 2, 1))
+"""cells of the box meshes drawn (6, 12, 24 tets)"""
+
+
+# ------------------------------------------------------------------------------ strategies
+def log_uniform(lo: float, hi: float):
+    """Floats in [lo, hi], uniform in log10."""
+    return st.floats(math.log10(lo), math.log10(hi)).map(lambda x: float(10.0**x))
+
+
+@st.composite
+def field_values(draw, num_tets: int, values, lo: float, hi: float) -> np.ndarray:
+    """One per-tet field (T,): uniform, the two extremes scattered over the tets, or
+    independent per tet."""
+    mode = draw(st.sampled_from(("uniform", "extremes", "independent")))
+    if mode == "uniform":
+        return np.full(num_tets, draw(values))
+    if mode == "extremes":
+        bits = draw(st.lists(st.booleans(), min_size=num_tets, max_size=num_tets))
+        return np.where(bits, hi, lo).astype(float)
+    return np.array(draw(st.lists(values, min_size=num_tets, max_size=num_tets)), float)
+
+
+@st.composite
+def materials(draw, num_tets: int, E_range=E_RANGE, alpha_range=ALPHA_RANGE) -> dict:
+    """Per-tet (E [Pa], nu, rho [kg/m^3], alpha) arrays (T,)."""
+    return dict(
+        E=draw(field_values(num_tets, log_uniform(*E_range), *E_range)),
+        nu=draw(field_values(num_tets, st.floats(*NU_RANGE), *NU_RANGE)),
+        rho=draw(field_values(num_tets, log_uniform(*RHO_RANGE), *RHO_RANGE)),
+        alpha=draw(field_values(num_tets, log_uniform(*alpha_range), *alpha_range)),
+    )
+
+
+def to_material(m: dict) -> Material:
+    return Material(*(torch.tensor(m[k], dtype=torch.float64) for k in ("E", "nu", "rho", "alpha")))
+
+
+def vectors(max_norm: float):
+    """3-vectors with norm <= max_norm (a direction times a length)."""
+    return st.tuples(st.floats(-1, 1), st.floats(-1, 1), st.floats(-1, 1), st.floats(0, max_norm)).map(
+        lambda t: np.array(t[:3]) / max(np.linalg.norm(t[:3]), 1e-12) * t[3] if np.linalg.norm(t[:3]) > 1e-6
+        else np.zeros(3))
+
+
+@st.composite
+def orientations(draw) -> tuple[str, np.ndarray]:
+    """(kind, rotation matrix): corner-, edge- or face-first onto the xy plane, or random."""
+    kind = draw(st.sampled_from(("corner", "edge", "face", "random")))
+    spin = Rotation.from_euler("z", draw(st.floats(0, 2 * np.pi)))
+    tilt = Rotation.from_rotvec(draw(vectors(0.05)))  # slightly off the symmetric pose
+    if kind == "corner":
+        base = Rotation.align_vectors([[0, 0, -1]], [[-1, -1, -1]])[0]
+    elif kind == "edge":
+        base = Rotation.from_euler("x", np.pi / 4)
+    elif kind == "face":
+        base = Rotation.identity()
+    else:
+        base = Rotation.from_rotvec(draw(vectors(np.pi)))
+    return kind, (spin * tilt * base).as_matrix()
+
+
+@st.composite
+def box_meshes(draw):
+    cells = draw(st.sampled_from(BOXES))
+    size = tuple(draw(st.floats(0.03, 0.15)) for _ in range(3))
+    return grid_box(size=size, cells=cells, origin=tuple(-0.5 * s for s in size))
+
+
+def approach_shift(moving: np.ndarray, moving_faces: np.ndarray, fixed: np.ndarray, fixed_faces: np.ndarray,
+                   direction: np.ndarray, gap: float, max_shift: float = 1.0) -> float | None:
+    """How far [m] the surface (moving, moving_faces) can translate along ``direction``
+    (unit) until it is ``gap`` [m] from (fixed, fixed_faces) (both convex): the touching
+    shift by exact-time CCD, then bisection on the surface distance. None if they do not
+    touch within max_shift or start closer than gap."""
+    import ipctk
+
+    V = np.concatenate([fixed, moving])
+    F = np.concatenate([fixed_faces, moving_faces + len(fixed)]).astype(np.int32)
+    E = np.unique(np.sort(np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]]), axis=1), axis=0)
+    mesh = ipctk.CollisionMesh(np.asfortranarray(V), np.asfortranarray(E.astype(np.int32)), np.asfortranarray(F))
+    mesh.can_collide = ipctk.make_connected_components_filter(np.asfortranarray(F))
+    k = len(fixed)
+
+    def at(shift):
+        W = V.copy()
+        W[k:] += shift * np.asarray(direction, float)
+        return np.asfortranarray(W)
+
+    c = ipctk.Candidates()
+    c.build(mesh, at(0.0), at(max_shift), 0.0)
+    if c.empty():
+        return None
+    t = float(c.compute_collision_free_stepsize(mesh, at(0.0), at(max_shift), 0.0,
+                                                ipctk.TightInclusionCCD(1e-9, 10_000_000, 1.0)))
+    if t >= 1.0:
+        return None
+
+    def dist(shift):
+        W = at(shift)
+        cand = ipctk.Candidates()
+        cand.build(mesh, W, 2 * gap)
+        col = ipctk.NormalCollisions()
+        col.build(cand, mesh, W, 2 * gap)
+        return np.inf if col.empty() else float(np.sqrt(col.compute_minimum_distance(mesh, W)))
+
+    lo, hi = 0.0, t * max_shift  # dist(lo) > gap > dist(hi) = 0 (convex: one crossing)
+    if dist(lo) <= gap:
+        return None
+    for _ in range(60):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if dist(mid) > gap else (lo, mid)
+    return lo
+
+
+def time_steps():
+    return log_uniform(*H_RANGE)
+
+
+# ------------------------------------------------------------------------------ checks
+class Watch:
+    """Asserts no intersection on every Newton start and accepted iterate, and on the
+    straight segment between consecutive ones (an exact-time CCD: no conservative
+    rescaling), so a step that tunnels through an obstacle and ends on the far side is
+    caught too. Records whether any configuration came within dhat (``touched``)."""
+
+    def __init__(self, sim: Simulator, sides=()):
+        self.sim = sim
+        self.iterates = 0
+        self.touched = False
+        self.prev = None
+        self.sides = list(sides)
+        """[(name, f(q (N, 3)) -> signed clearance (N,) [m])]: must stay > 0 (e.g. above a finite ground)"""
+        m = sim.model
+        self.planes = [(np.asarray(p.normal, float) / np.linalg.norm(p.normal), np.asarray(p.point, float))
+                       for p in m.planes]
+        self.meshy = m.contact is not None and (bool(m.mesh_obstacles) or len(m.body_names) > 1)
+        if self.meshy:
+            import ipctk
+
+            self.ccd = ipctk.TightInclusionCCD(1e-6, 10_000_000, 1.0)
+        sim.iterate_hook = self.on_iterate
+        if m.contact is not None and hasattr(sim, "_initial_guess"):
+            start = sim._initial_guess
+
+            def checked_start(q_n, *args, **kwargs):  # a private method: pass its arguments through
+                q0 = start(q_n, *args, **kwargs)
+                self.prev = q_n.copy()
+                self.check(q0, None, "Newton start")
+                return q0
+
+            sim._initial_guess = checked_start
+
+    def on_iterate(self, q, V):
+        self.iterates += 1
+        self.check(q, V, f"accepted Newton iterate {self.iterates}")
+
+    def _V(self, q):
+        return self.sim.model.contact.collision_vertices(q, getattr(self.sim, "_obstacle_now", None))
+
+    def check(self, q: np.ndarray, V, where: str, segment: bool = True) -> None:
+        assert np.isfinite(q).all(), f"{where}: non-finite positions"
+        dhat = self.sim.opts.dhat
+        for i, (n, p) in enumerate(self.planes):
+            d = float(((q - p) @ n).min())
+            assert d > 0, f"{where}: a vertex is {d:.3g} m from plane {i} (must be > 0)"
+            self.touched |= d < dhat
+        for name, f in self.sides:
+            d = float(np.min(f(q)))
+            assert d > 0, f"{where}: a vertex is {d:.3g} m on the wrong side of the {name}"
+        if self.meshy:
+            c = self.sim.model.contact
+            V = self._V(q) if V is None else V
+            assert c.all_distances_positive(V), f"{where}: surfaces intersect"
+            col = c.collisions(c.candidates(V), V)
+            if not col.empty():
+                d = c.min_distance(col, V)
+                assert d > 0, f"{where}: active-pair distance {d:.3g} m (must be > 0)"
+                self.touched = True
+            if segment and self.prev is not None:
+                V0 = self._V(self.prev)
+                cands = c.candidates(V0, V)
+                if not cands.empty():
+                    t = float(cands.compute_collision_free_stepsize(c.mesh, V0, V, 0.0, self.ccd))
+                    assert t >= 1.0 - 1e-4, f"{where}: the straight move from the previous iterate collides at t = {t:.6g}"
+        self.prev = q.copy()
+
+
+def momentum(tr) -> np.ndarray:
+    """Linear momentum at every sample (S, 3) [kg m/s] (lumped masses = consistent row sums)."""
+    return np.einsum("n,snk->sk", tr.vertex_masses, tr.velocities)
+
+
+def _check_states(sim: Simulator, tr, watch: Watch) -> None:
+    """Finite, converged, non-intersecting, stiff tets not inverted, on every returned sample."""
+    m, o = sim.model, sim.opts
+    assert np.isfinite(tr.positions).all() and np.isfinite(tr.velocities).all(), "non-finite state"
+    dg = tr.diagnostics
+    for key in ("energy_J", "min_det_F", "residual"):
+        assert np.isfinite(dg[key]).all(), f"diagnostics {key} not finite: {dg[key]}"
+    assert (dg["residual"] < o.newton_tol).all(), f"a returned step did not converge: {dg['residual']}"
+    assert not np.isnan(dg["min_distance_m"]).any() and (dg["min_distance_m"] > 0).all(), dg["min_distance_m"]
+    stiff = torch.from_numpy(sim.a3.numpy() * sim.material.E.detach().numpy() >= E_STIFF_PA)
+    for k in range(1, tr.num_samples):
+        q = tr.positions[k]
+        watch.check(q, None, f"state {k}", segment=False)
+        if bool(stiff.any()):
+            J = nh.det3(nh.deformation_gradient(torch.from_numpy(q), m.tets_t, m.dm_inv))
+            Js = J[stiff]
+            assert bool((Js > 0).all()), (
+                f"state {k}: a stiff tet (E alpha^3 >= {E_STIFF_PA:g} Pa) inverted: det F = {float(Js.min()):.3g}")
+
+
+def run_checked(sim: Simulator, steps: int, sides=()):
+    """Roll out with every check; returns (trajectory, SimulationError or None)."""
+    watch = Watch(sim, sides)
+    try:
+        tr = sim.rollout(steps)
+        err = None
+        event("converged")
+    except SimulationError as e:
+        assert e.diagnostics, f"SimulationError without diagnostics: {e}"
+        assert e.trajectory is not None and e.trajectory.num_samples >= 1, "SimulationError without trajectory"
+        tr, err = e.trajectory, e
+        event("SimulationError: " + str(e).split(":", 1)[-1].split("(")[0].strip()[:60])
+        note(f"SimulationError: {e}; diagnostics {e.diagnostics}")
+    _check_states(sim, tr, watch)
+    if watch.touched:
+        event("contact reached")
+    return tr, err
+
+
+def check_energy(sim: Simulator, tr, e0: float, v_max: float) -> None:
+    """Mechanical energy never above E_0 + ENERGY_RTOL |E_0| + ENERGY_ATOL_PER_TOL m newton_tol v_max."""
+    e = tr.diagnostics["energy_J"]
+    if e.size == 0:
+        return
+    m_tot = float(tr.vertex_masses.sum())
+    bound = e0 + ENERGY_RTOL * abs(e0) + ENERGY_ATOL_PER_TOL * m_tot * sim.opts.newton_tol * max(v_max, 1.0)
+    note(f"energy E0 = {e0:.6g} J, max = {e.max():.6g} J, bound {bound:.6g} J")
+    assert e.max() <= bound, f"mechanical energy grew: {e0:.9g} -> {e.max():.9g} J (bound {bound:.9g} J)"
+
+
+def check_momentum(sim: Simulator, tr) -> None:
+    """p_k = p_0 + m_total g t_k within MOMENTUM_RTOL sum m_i |v_i(0)| + m_total newton_tol."""
+    p = momentum(tr)
+    m = tr.vertex_masses
+    g = np.zeros(3) if sim.opts.gravity is None else np.asarray(sim.opts.gravity, float)
+    expect = p[0] + m.sum() * g * (tr.times - tr.times[0])[:, None]
+    scale = float((m * np.linalg.norm(tr.velocities[0], axis=1)).sum())
+    bound = MOMENTUM_RTOL * scale + m.sum() * sim.opts.newton_tol
+    err = float(np.abs(p - expect).max())
+    note(f"momentum error {err:.3g} kg m/s, bound {bound:.3g}")
+    assert err <= bound, f"linear momentum drifted by {err:.3g} kg m/s (bound {bound:.3g})"
+
+
+def speed_max(tr) -> float:
+    return float(np.linalg.norm(tr.velocities, axis=2).max())
+
+
+# ------------------------------------------------------------------------------ properties
+@stability_settings(max_examples=8)
+@given(data=st.data())
+def test_free_flight(data):
+    """Free flight (spinning, deforming, with or without gravity): finite, converged or
+    SimulationError, stiff tets not inverted, momentum = p_0 + m g t, energy not growing."""
+    mesh = data.draw(box_meshes(), label="mesh")
+    mat = data.draw(materials(mesh.num_tets), label="material")
+    h = data.draw(time_steps(), label="h")
+    order = data.draw(st.sampled_from((1, 2)), label="bdf_order")
+    gravity = data.draw(st.sampled_from((None, (0.0, 0.0, -9.8))), label="gravity")
+    v = data.draw(vectors(SPEED_MAX), label="velocity")
+    w = data.draw(vectors(100.0), label="angular_velocity")
+    wiggle = data.draw(st.floats(0, 2.0), label="vertex velocity noise [m/s]")
+    steps = data.draw(st.integers(2, 6), label="steps")
+    model = build_model([BodySpec("b", mesh, velocity=v, angular_velocity=w)],
+                        options=SimOptions(h=h, bdf_order=order, gravity=gravity))
+    rng = np.random.default_rng(data.draw(st.integers(0, 2**31), label="noise seed"))
+    model.initial_velocity += wiggle * rng.uniform(-1, 1, model.initial_velocity.shape)
+    sim = Simulator(model, to_material(mat))
+    e0 = sim.mechanical_energy(model.rest, model.initial_velocity)
+    tr, err = run_checked(sim, steps)
+    check_momentum(sim, tr)
+    check_energy(sim, tr, e0, speed_max(tr))
+
+
+def _ground(kind: str):
+    """(planes, meshes, sides) for an obstacle whose top is at z = 0; sides: the clearance
+    above a mesh obstacle where it lies below the vertex (+inf beyond its edges)."""
+    if kind == "plane":
+        return [Plane(Z, np.zeros(3))], [], []
+    if kind == "ground-mesh":
+        g = np.array([[-2, -2, 0], [2, -2, 0], [2, 2, 0], [-2, 2, 0]], float)
+
+        def above(q):
+            inside = (np.abs(q[:, 0]) < 2) & (np.abs(q[:, 1]) < 2)
+            return np.where(inside, q[:, 2], np.inf)
+
+        return [], [MeshObstacle(g, np.array([[0, 1, 2], [0, 2, 3]]), name="ground")], [("ground mesh", above)]
+    # ridge along y at z = 0, slopes down to z = -0.5 at x = +-1 (edge-edge contacts)
+    r = np.array([[0, -2, 0], [0, 2, 0], [1, -2, -0.5], [1, 2, -0.5], [-1, -2, -0.5], [-1, 2, -0.5]], float)
+
+    def above_ridge(q):
+        inside = (np.abs(q[:, 0]) < 1) & (np.abs(q[:, 1]) < 2)
+        return np.where(inside, q[:, 2] + 0.5 * np.abs(q[:, 0]), np.inf)
+
+    return [], [MeshObstacle(r, np.array([[0, 2, 3], [0, 3, 1], [0, 1, 5], [0, 5, 4]]), name="ridge")], \
+        [("ridge", above_ridge)]
+
+
+@stability_settings(max_examples=12)
+@given(data=st.data())
+def test_impact_on_ground(data):
+    """A rotated box (corner-, edge- or face-first) hits a plane, a triangle ground or a
+    ridge at up to 30 m/s, head-on or grazing, with or without friction: no intersection
+    on any iterate, converged or SimulationError, energy not above its initial value."""
+    mesh = data.draw(box_meshes(), label="mesh")
+    kind, R = data.draw(orientations(), label="orientation")
+    ground = data.draw(st.sampled_from(("plane", "ground-mesh", "ridge")), label="ground")
+    mat = data.draw(materials(mesh.num_tets), label="material")
+    h = data.draw(time_steps(), label="h")
+    order = data.draw(st.sampled_from((1, 2)), label="bdf_order")
+    incidence = data.draw(st.sampled_from(("grazing", "general")), label="incidence")
+    if incidence == "grazing":
+        vn = data.draw(st.floats(0.0, 0.5), label="normal speed")
+        vt = data.draw(st.floats(5.0, SPEED_MAX), label="tangential speed")
+    else:
+        vn = data.draw(log_uniform(0.01, SPEED_MAX), label="normal speed")
+        vt = data.draw(st.floats(0.0, SPEED_MAX), label="tangential speed")
+    phi = data.draw(st.floats(0, 2 * np.pi), label="tangential direction")
+    w = data.draw(vectors(50.0), label="angular_velocity")
+    mu = data.draw(st.sampled_from((0.0, 0.2, 1.0)), label="friction")
+    steps = data.draw(st.integers(2, 8), label="steps")
+    dhat = 1e-3
+    # start dhat + a bit above the ground, so that contact starts within the rollout
+    frac = data.draw(st.floats(0.0, 1.0), label="approach fraction")
+    gap = dhat * 1.01 + frac * vn * h * (steps - 1)
+    V = mesh.vertices @ R.T
+    V = V + np.array([0.0, 0.0, gap + 0.2 - V[:, 2].min()])
+    planes, meshes, sides = _ground(ground)
+    if meshes:  # lower it until its surface is gap from the mesh (the ridge: not straight under the lowest vertex)
+        down = approach_shift(V, mesh.faces, meshes[0].vertices, meshes[0].faces, -Z, gap)
+        assert down is not None
+        V[:, 2] -= down
+    else:
+        V[:, 2] -= 0.2
+    moved = type(mesh)(V, mesh.tets.copy())
+    vel = np.array([vt * np.cos(phi), vt * np.sin(phi), -vn])
+    model = build_model([BodySpec("b", moved, velocity=vel, angular_velocity=w)], planes=planes, meshes=meshes,
+                        options=SimOptions(h=h, bdf_order=order, friction=mu, dhat=dhat))
+    sim = Simulator(model, to_material(mat))
+    e0 = sim.mechanical_energy(model.rest, model.initial_velocity)
+    tr, err = run_checked(sim, steps, sides)
+    check_energy(sim, tr, e0, speed_max(tr))
+
+
+@stability_settings(max_examples=6)
+@given(data=st.data())
+def test_two_bodies_collide(data):
+    """Two rotated boxes with mixed fields meet at up to 30 m/s relative speed, head-on or
+    offset, without gravity: no intersection on any iterate, momentum conserved (contact
+    forces are internal), energy not above its initial value."""
+    ma = data.draw(box_meshes(), label="mesh a")
+    mb = data.draw(box_meshes(), label="mesh b")
+    _, Ra = data.draw(orientations(), label="orientation a")
+    _, Rb = data.draw(orientations(), label="orientation b")
+    mat_a = data.draw(materials(ma.num_tets), label="material a")
+    mat_b = data.draw(materials(mb.num_tets), label="material b")
+    h = data.draw(time_steps(), label="h")
+    order = data.draw(st.sampled_from((1, 2)), label="bdf_order")
+    speed = data.draw(log_uniform(0.01, SPEED_MAX), label="relative speed")
+    offset = data.draw(st.tuples(st.floats(-0.05, 0.05), st.floats(-0.05, 0.05)), label="offset y, z")
+    mu = data.draw(st.sampled_from((0.0, 0.5)), label="friction")
+    steps = data.draw(st.integers(2, 6), label="steps")
+    dhat = 1e-3
+    frac = data.draw(st.floats(0.0, 1.0), label="approach fraction")
+    gap = dhat * 1.05 + frac * speed * h * (steps - 1)
+    A = ma.vertices @ Ra.T
+    B = mb.vertices @ Rb.T
+    B = B + np.array([A[:, 0].max() - B[:, 0].min() + gap + 0.3, offset[0], offset[1]])
+    shift = approach_shift(B, mb.faces, A, ma.faces, np.array([-1.0, 0, 0]), gap)
+    if shift is not None:  # head-on enough to touch: put b gap from a
+        B[:, 0] -= shift
+    else:  # they pass each other: start as close along x as the boxes allow
+        B[:, 0] -= 0.3
+    T = type(ma)
+    bodies = [BodySpec("a", T(A, ma.tets.copy()), velocity=np.array([0.5 * speed, 0, 0])),
+              BodySpec("b", T(B, mb.tets.copy()), velocity=np.array([-0.5 * speed, 0, 0]))]
+    model = build_model(bodies, options=SimOptions(h=h, bdf_order=order, gravity=None, friction=mu, dhat=dhat))
+    mat = {k: np.concatenate([mat_a[k], mat_b[k]]) for k in mat_a}
+    sim = Simulator(model, to_material(mat))
+    e0 = sim.mechanical_energy(model.rest, model.initial_velocity)
+    tr, err = run_checked(sim, steps)
+    check_momentum(sim, tr)
+    check_energy(sim, tr, e0, speed_max(tr))
+
+
+# ------------------------------------------------------------------------------ gradients
+def _adjoint():
+    """rbadv.sim.adjoint.differentiable_rollout, or skip the gradient tests without it."""
+    mod = pytest.importorskip("rbadv.sim.adjoint")
+    if not hasattr(mod, "differentiable_rollout"):
+        pytest.skip("rbadv.sim.adjoint has no differentiable_rollout")
+    return mod.differentiable_rollout
+
+
+GRAD_FD_RTOL = 1e-4
+"""FD truncation allowance: |adjoint - central FD| <= GRAD_FD_RTOL |FD| + FD noise, where the
+noise is (GRAD_FD_ROUNDOFF eps_machine sum |terms of L| + newton_tol h (|W_q|_1 + 2 |W_v|_1 / h)) / eps
+(round-off of the loss and Newton's stopping error, divided by the FD step eps)"""
+GRAD_FD_ROUNDOFF = 100.0
+
+@stability_settings(max_examples=3)
+@given(data=st.data())
+def test_gradients_match_finite_differences_in_free_flight(data):
+    """Free flight (smooth: no contact): the adjoint gradient of a random linear function of
+    the final positions and velocities w.r.t. log E, nu, rho, alpha (per tet) and the
+    initial velocities agrees with central finite differences along a random direction."""
+    rollout = _adjoint()
+    mesh = data.draw(box_meshes(), label="mesh")
+    T = mesh.num_tets
+    mat = data.draw(materials(T, E_range=(1e6, 1e9), alpha_range=(0.3, 1.0)), label="material")
+    mat["nu"] = np.minimum(mat["nu"], 0.45)  # lambda ~ 1/(1 - 2 nu): keep FD truncation small
+    h = data.draw(log_uniform(1e-3, 1e-2), label="h")
+    order = data.draw(st.sampled_from((1, 2)), label="bdf_order")
+    steps = data.draw(st.integers(1, 3), label="steps")
+    seed = data.draw(st.integers(0, 2**31), label="seed")
+    rng = np.random.default_rng(seed)
+    model = build_model([BodySpec("b", mesh, velocity=rng.uniform(-2, 2, 3), angular_velocity=rng.uniform(-10, 10, 3))],
+                        options=SimOptions(h=h, bdf_order=order, gravity=(0.0, 0.0, -9.8), newton_tol=1e-11))
+    v0 = model.initial_velocity + 0.5 * rng.uniform(-1, 1, model.initial_velocity.shape)
+    N = model.num_vertices
+    Wq = torch.tensor(rng.normal(size=(N, 3))) / 0.1  # per metre over the body size
+    Wv = torch.tensor(rng.normal(size=(N, 3)))
+
+    def loss(logE, nu, rho, alpha, v, terms=False):
+        qs, vs = rollout(model, Material(torch.exp(logE), nu, rho, alpha), steps, v0=v)
+        if terms:
+            return float((Wq * qs[-1]).abs().sum() + (Wv * vs[-1]).abs().sum())
+        return (Wq * qs[-1]).sum() + (Wv * vs[-1]).sum()
+
+    xs = [torch.tensor(np.log(mat["E"])), torch.tensor(mat["nu"]), torch.tensor(mat["rho"]), torch.tensor(mat["alpha"]),
+          torch.tensor(v0)]
+    xs = [x.clone().requires_grad_(True) for x in xs]
+    loss(*xs).backward()
+    with torch.no_grad():
+        L_abs = loss(*xs, terms=True)
+    noise = (GRAD_FD_ROUNDOFF * np.finfo(float).eps * L_abs
+             + model.options.newton_tol * h * float(Wq.abs().sum() + 2.0 * Wv.abs().sum() / h))
+    names = ("log E", "nu", "rho", "alpha", "v0")
+    # FD steps (rho: relative per tet): truncation ~ eps^2 against noise / eps
+    steps_fd = (1e-3, 1e-4, 1e-3, 1e-4, 1e-3)
+    for i, (name, eps) in enumerate(zip(names, steps_fd)):
+        g = xs[i].grad
+        assert g is not None and bool(torch.isfinite(g).all()), f"gradient w.r.t. {name} missing or not finite"
+        d = torch.tensor(rng.normal(size=tuple(xs[i].shape)))
+        if name == "rho":  # relative perturbation per tet (rho spans 200x)
+            d = d * xs[i].detach()
+        if name == "nu":  # stay inside [0, 0.5)
+            d = d * torch.tensor((mat["nu"] > 1e-4) & (mat["nu"] < 0.49 - 1e-4), dtype=torch.float64)
+        if name == "alpha":
+            d = d * torch.tensor(mat["alpha"] < 1.0 - 1e-4, dtype=torch.float64)
+
+        def at(s):
+            ys = [x.detach().clone() for x in xs]
+            ys[i] = ys[i] + s * eps * d
+            with torch.no_grad():
+                return float(loss(*ys))
+
+        fd = (at(1.0) - at(-1.0)) / (2 * eps)
+        an = float((g * d).sum())
+        tol = GRAD_FD_RTOL * abs(fd) + noise / eps
+        note(f"{name}: adjoint {an:.10g}, FD {fd:.10g}, tol {tol:.3g}")
+        assert abs(an - fd) <= tol, f"d/d {name}: adjoint {an:.10g} vs central FD {fd:.10g} (tol {tol:.3g})"
+
+
+@stability_settings(max_examples=4)
+@given(data=st.data())
+def test_gradients_finite_at_the_extremes(data):
+    """Over the full ranges (mixed fields, E to 1e13 Pa, alpha to 1e-3, h to 0.05 s, 30 m/s):
+    when the forward rollout converges, the adjoint gradients w.r.t. every field and the
+    initial state are finite (or the adjoint raises SimulationError, never NaN)."""
+    rollout = _adjoint()
+    mesh = data.draw(box_meshes(), label="mesh")
+    mat = data.draw(materials(mesh.num_tets), label="material")
+    h = data.draw(time_steps(), label="h")
+    order = data.draw(st.sampled_from((1, 2)), label="bdf_order")
+    v = data.draw(vectors(SPEED_MAX), label="velocity")
+    w = data.draw(vectors(50.0), label="angular_velocity")
+    steps = data.draw(st.integers(1, 3), label="steps")
+    model = build_model([BodySpec("b", mesh, velocity=v, angular_velocity=w)],
+                        options=SimOptions(h=h, bdf_order=order, gravity=(0.0, 0.0, -9.8)))
+    xs = [torch.tensor(mat[k]).requires_grad_(True) for k in ("E", "nu", "rho", "alpha")]
+    q0 = torch.tensor(model.rest).requires_grad_(True)
+    v0 = torch.tensor(model.initial_velocity).requires_grad_(True)
+    try:
+        qs, vs = rollout(model, Material(*xs), steps, q0=q0, v0=v0)
+    except SimulationError as e:
+        assert e.diagnostics or "adjoint" in str(e), f"SimulationError without diagnostics: {e}"
+        event("forward SimulationError")
+        return
+    assert all(bool(torch.isfinite(q).all()) for q in qs) and all(bool(torch.isfinite(x).all()) for x in vs)
+    loss = (qs[-1] ** 2).sum() + (vs[-1] ** 2).sum()
+    try:
+        loss.backward()
+    except SimulationError as e:
+        event("backward SimulationError")
+        note(f"backward SimulationError: {e}")
+        return
+    event("gradients computed")
+    for name, x in zip(("E", "nu", "rho", "alpha", "q0", "v0"), xs + [q0, v0]):
+        assert x.grad is not None and bool(torch.isfinite(x.grad).all()), f"gradient w.r.t. {name} not finite"
