@@ -52,6 +52,9 @@ class ContactSystem:
         self.n_dyn = n_dyn
         self.broad_phase = ipctk.LBVH() if (self.K or geom.multi_body) else None
         self.obstacle_positions = geom.obstacle_vertices.copy()
+        self.psd_method = ipctk.PSDProjectionMethod.CLAMP
+        self.collision_set_type = None
+        self.area_weighting = False
 
     # ---- positions ------------------------------------------------------------------
     def collision_vertices(self, q: np.ndarray, obstacle=None) -> np.ndarray:
@@ -77,6 +80,9 @@ class ContactSystem:
 
     def collisions(self, cands, V: np.ndarray):
         col = self.ipctk.NormalCollisions()
+        if self.collision_set_type is not None:
+            col.collision_set_type = self.collision_set_type
+            col.use_area_weighting = self.area_weighting
         col.build(cands, self.mesh, V, self.dhat)
         return col
 
@@ -114,7 +120,7 @@ class ContactSystem:
     def barrier_hess(self, pot, col, V) -> sp.csc_matrix | None:
         if col.empty():
             return None
-        H = pot.hessian(col, self.mesh, V, self.ipctk.PSDProjectionMethod.CLAMP)
+        H = pot.hessian(col, self.mesh, V, self.psd_method)
         return self.to_full_hess(H)
 
     # ---- adaptive barrier stiffness (IPC, Li et al. 2020, via ipctk) ----------------

@@ -126,9 +126,7 @@ class Simulator:
         if c is not None:
             obstacle = self._move_obstacles(st, t1)
         self._obstacle_now = obstacle
-        q = self._initial_guess(st.q, q_tilde)
-        for ids, motion in mdl.handles:
-            q[ids] = motion(t1, mdl.rest[ids])
+        q = self._initial_guess(st.q, q_tilde, t1)
         fric = None
         if c is not None:
             tc0 = time.perf_counter()
@@ -156,6 +154,7 @@ class Simulator:
         ctx = dict(q_tilde=q_tilde, q_n=st.q, q_prev=st.q_prev, bdf=bdf, pot=pot, fric=fric, obstacle=obstacle)
         free = mdl.free_index >= 0
         it, res, min_d, prev_min_d = 0, np.inf, np.inf, np.inf
+        alphas = []
         converged = False
         for it in range(1, o.max_newton_iterations + 1):
             tc0 = time.perf_counter()
@@ -226,6 +225,7 @@ class Simulator:
                 raise SimulationError(f"step {st.step}: line search failed (no decrease along the Newton direction;"
                                       f" residual {res:.3g} m/s)", diagnostics=dict(iteration=it, residual=res))
             q = qt
+            alphas.append(alpha)
             if self.iterate_hook is not None:
                 self.iterate_hook(q, Vt)
             if c is not None and o.kappa == "adaptive":
@@ -242,7 +242,7 @@ class Simulator:
             min_det = float(neo_hookean.det3(F).min())
         diag = dict(newton_iterations=it, residual=res, min_distance_m=min_d, min_det_F=min_det,
                     energy_J=self.mechanical_energy(q, v_new), kappa=kappa if kappa is not None else 0.0,
-                    bdf_order=order, converged=converged)
+                    bdf_order=order, converged=converged, alphas=alphas)
         if c is not None:
             Vf = c.collision_vertices(q, obstacle)
             diag["min_distance_m"] = c.min_distance(c.collisions(c.candidates(Vf), Vf), Vf)
@@ -259,33 +259,51 @@ class Simulator:
         new = State(t1, q, v_new, st.q.copy(), st.v.copy(), kappa, obstacle, st.step + 1)
         return new, diag
 
-    def _initial_guess(self, q_n: np.ndarray, q_tilde: np.ndarray) -> np.ndarray:
-        """Newton's start: each free body moved by the rigid motion that best fits its
-        predictor q~ (shape matching, mass weighted), keeping its current deformation.
-        Stiff bodies then start on their rigid manifold; a linear start (q_n) makes
-        Newton crawl (tens of iterations) through the stiff stretching a linearised
-        rotation causes. Contact scenes keep the CCD-safe part of the move."""
+    def _initial_guess(self, q_n: np.ndarray, q_tilde: np.ndarray, t1: float) -> np.ndarray:
+        """Newton's start: each body moved by a rigid motion, keeping its current
+        deformation. Free bodies use the rigid motion that best fits their BDF predictor
+        q~ (mass-weighted shape matching); bodies with Dirichlet handles the one that best
+        maps their handle vertices onto the handles' prescribed positions. Stiff bodies
+        then start on their rigid manifold; a linear start (q_n) makes Newton crawl (tens
+        of iterations) through the stiff stretching a linearised rotation causes. Contact
+        scenes keep the CCD-safe part of the move."""
         mdl = self.model
         q0 = q_n.copy()
         m = self.lumped.numpy()
-        pinned = set(mdl.pinned.tolist())
+        handles = [(ids, motion(t1, mdl.rest[ids])) for ids, motion in mdl.handles]
         for s, e in mdl.body_vertex_ranges:
-            if pinned and any(s <= i < e for i in pinned):
-                continue  # handle-driven bodies start at q_n (their handles move first)
-            w = m[s:e, None]
-            cn = (w * q_n[s:e]).sum(0) / w.sum()
-            ct = (w * q_tilde[s:e]).sum(0) / w.sum()
-            A = ((q_tilde[s:e] - ct) * w).T @ (q_n[s:e] - cn)
-            U, _, Vt = np.linalg.svd(A)
+            own = [(ids, tgt) for ids, tgt in handles if s <= ids[0] < e]
+            if own:
+                ids = np.concatenate([i for i, _ in own])
+                src, dst, w = q_n[ids], np.concatenate([t for _, t in own]), np.ones((len(ids), 1))
+            else:
+                src, dst, w = q_n[s:e], q_tilde[s:e], m[s:e, None]
+            cs = (w * src).sum(0) / w.sum()
+            cd = (w * dst).sum(0) / w.sum()
+            U, _, Vt = np.linalg.svd(((dst - cd) * w).T @ (src - cs))
             R = U @ np.diag([1.0, 1.0, np.linalg.det(U @ Vt)]) @ Vt
-            q0[s:e] = (q_n[s:e] - cn) @ R.T + ct
+            q0[s:e] = (q_n[s:e] - cs) @ R.T + cd
         c = mdl.contact
-        if c is not None:
-            V0 = c.collision_vertices(q_n, self._obstacle_now)
-            V1 = c.collision_vertices(q0, self._obstacle_now)
-            a = c.max_step(c.candidates(V0, V1), V0, V1)
-            if a < 1.0:
-                q0 = q_n + 0.5 * a * (q0 - q_n)
+        if c is not None:  # handle-driven bodies move first, then the free ones, each cut by CCD
+            driven = np.zeros(mdl.num_vertices, bool)
+            for s, e in mdl.body_vertex_ranges:
+                if any(s <= ids[0] < e for ids, _ in handles):
+                    driven[s:e] = True
+            start = q_n
+            for group in (driven, ~driven):
+                if not group.any():
+                    continue
+                target = start.copy()
+                target[group] = q0[group]
+                V0 = c.collision_vertices(start, self._obstacle_now)
+                V1 = c.collision_vertices(target, self._obstacle_now)
+                a = c.max_step(c.candidates(V0, V1), V0, V1)
+                if a < 1.0:
+                    target = start + 0.5 * a * (target - start)
+                start = target
+            q0 = start
+        for ids, tgt in handles:
+            q0[ids] = tgt
         return q0
 
     def _move_obstacles(self, st: State, t1: float):

@@ -1,0 +1,357 @@
+"""Scene files (envs/*.toml): schema and validation.
+
+A scene names body templates (mesh + reference material), the physics and integrator,
+the attack's material bounds, and two stages (``construct``: the short simulation an
+attack optimises; ``demo``: the long one that shows it), each with its own body
+instances (initial state, optional ballistic pre-roll, optional Dirichlet swing) and
+obstacles, plus the ``outcome`` rule and the attack ``objective``. Every error names
+the file, the key and the allowed range.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from ..material_field import MaterialBounds
+
+OBSTACLE_TYPES = ("plane", "box", "torus", "bin", "mesh")
+OUTCOME_RULES = ("through_hoop", "in_bin", "stack_standing", "direction")
+OBJECTIVES = ("divergence", "target_x")
+
+
+class SceneError(ValueError):
+    """A scene file is invalid: the message names the file, the key and the allowed range."""
+
+
+class _Reader:
+    def __init__(self, path: str, data: dict, prefix: str = ""):
+        self.path, self.data, self.prefix = path, data, prefix
+
+    def err(self, key: str, msg: str):
+        raise SceneError(f"{self.path}: {self.prefix}{key}: {msg}")
+
+    def sub(self, key: str, required: bool = True) -> "_Reader | None":
+        v = self.data.get(key)
+        if v is None:
+            if required:
+                self.err(key, "missing table")
+            return None
+        if not isinstance(v, dict):
+            self.err(key, f"expected a table, got {type(v).__name__}")
+        return _Reader(self.path, v, f"{self.prefix}{key}.")
+
+    def num(self, key, default=None, *, lo=-math.inf, hi=math.inf, lo_open=False, integer=False):
+        v = self.data.get(key, default)
+        if v is None:
+            self.err(key, f"missing (allowed: a number in {'(' if lo_open else '['}{lo}, {hi}])")
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+            self.err(key, f"{v!r} is not a finite number")
+        if integer and int(v) != v:
+            self.err(key, f"{v!r} is not an integer")
+        if v < lo or v > hi or (lo_open and v == lo):
+            self.err(key, f"{v!r} outside the allowed range {'(' if lo_open else '['}{lo:g}, {hi:g}]")
+        return int(v) if integer else float(v)
+
+    def vec(self, key, default=None, n=3):
+        v = self.data.get(key, default)
+        if v is None:
+            self.err(key, f"missing (allowed: {n} numbers)")
+        a = np.asarray(v, dtype=float) if isinstance(v, (list, tuple)) else None
+        if a is None or a.shape != (n,) or not np.isfinite(a).all():
+            self.err(key, f"{v!r} is not a list of {n} finite numbers")
+        return a
+
+    def str(self, key, default=None, choices=None):
+        v = self.data.get(key, default)
+        if not isinstance(v, str):
+            self.err(key, f"{v!r} is not a string" + (f" (allowed: {', '.join(choices)})" if choices else ""))
+        if choices and v not in choices:
+            self.err(key, f"{v!r} is not one of {', '.join(choices)}")
+        return v
+
+    def bool(self, key, default=None):
+        v = self.data.get(key, default)
+        if not isinstance(v, bool):
+            self.err(key, f"{v!r} is not true/false")
+        return v
+
+    def list(self, key, required=True) -> list["_Reader"]:
+        v = self.data.get(key)
+        if v is None:
+            if required:
+                self.err(key, "missing array of tables")
+            return []
+        if not isinstance(v, list) or not all(isinstance(x, dict) for x in v):
+            self.err(key, "expected an array of tables ([[...]])")
+        return [_Reader(self.path, x, f"{self.prefix}{key}[{i}].") for i, x in enumerate(v)]
+
+    def unknown(self, allowed):
+        extra = sorted(set(self.data) - set(allowed))
+        if extra:
+            self.err(extra[0], f"unknown key (allowed: {', '.join(sorted(allowed))})")
+
+
+@dataclass
+class ReferenceMaterial:
+    E: float
+    nu: float
+    rho: float
+
+
+@dataclass
+class BodyTemplate:
+    name: str
+    mesh: dict
+    """generator name and parameters for rbadv.meshgen.generate (``generator``, ...), or
+    ``{generator = "file", path = ..., target_tets = ...}``"""
+    reference: ReferenceMaterial
+    attacked: bool
+    """whether the attack's material field applies to this body"""
+    small_mesh: dict | None = None
+    """mesh overrides for the reduced-size option (``--size small``)"""
+
+
+@dataclass
+class Swing:
+    """Dirichlet handle: ``count`` handle vertices rotate rigidly at ``omega`` about ``axis``
+    through ``pivot``; the rest of the body starts with the same rigid velocity."""
+
+    count: int
+    axis: np.ndarray
+    omega: float
+    pivot: np.ndarray
+
+
+@dataclass
+class BodyInstance:
+    name: str
+    template: str
+    position: np.ndarray
+    """where the mesh origin goes [m]"""
+    rotation_deg: np.ndarray
+    """extrinsic x, y, z rotation of the mesh [deg]"""
+    velocity: np.ndarray
+    angular_velocity: np.ndarray
+    preroll_clearance: float | None = None
+    """ballistic pre-roll until this close to the stage's obstacles [m] (None: start as given)"""
+    swing: Swing | None = None
+
+
+@dataclass
+class ObstacleDef:
+    name: str
+    type: str
+    params: dict
+
+
+@dataclass
+class Stage:
+    duration: float
+    h: float
+    friction: float
+    bodies: list[BodyInstance]
+    obstacles: list[ObstacleDef]
+
+
+@dataclass
+class Scene:
+    name: str
+    path: str
+    description: str
+    templates: dict[str, BodyTemplate]
+    gravity: np.ndarray | None
+    dhat: float
+    kappa: str | float
+    bdf_order: int
+    newton_tol: float
+    bounds: MaterialBounds
+    construct: Stage
+    demo: Stage
+    outcome: dict
+    objective: dict
+    stiff: ReferenceMaterial = field(default_factory=lambda: ReferenceMaterial(1e13, 0.28, 2500.0))
+
+    def stage(self, name: str) -> Stage:
+        if name not in ("construct", "demo"):
+            raise ValueError(f"stage: {name!r} is not one of construct, demo")
+        return getattr(self, name)
+
+    @property
+    def attacked_template(self) -> str:
+        return next(n for n, t in self.templates.items() if t.attacked)
+
+
+def parse_scene(data: dict, path: str) -> Scene:
+    r = _Reader(path, data)
+    r.unknown(["name", "description", "bodies", "physics", "integrator", "bounds", "construct", "demo", "outcome",
+               "objective"])
+    name = r.str("name")
+    phys = r.sub("physics")
+    phys.unknown(["gravity", "dhat", "kappa", "friction"])
+    grav = phys.data.get("gravity", [0.0, 0.0, -9.8])
+    gravity = None if grav is False else phys.vec("gravity", grav)
+    dhat = phys.num("dhat", 1e-3, lo=0, hi=0.1, lo_open=True)
+    kappa = phys.data.get("kappa", "adaptive")
+    if kappa != "adaptive":
+        kappa = phys.num("kappa", lo=0, lo_open=True)
+    friction = phys.num("friction", 0.0, lo=0.0, hi=10.0)
+    integ = r.sub("integrator")
+    integ.unknown(["h", "bdf_order", "newton_tol"])
+    h = integ.num("h", lo=0, hi=1.0, lo_open=True)
+    bdf = integ.num("bdf_order", 2, lo=1, hi=2, integer=True)
+    tol = integ.num("newton_tol", 1e-5, lo=0, lo_open=True)
+    b = r.sub("bounds")
+    b.unknown(["E", "nu", "rho", "alpha_min", "optimise_alpha"])
+    bl = {}
+    for key, lo, hi in (("E", 0, math.inf), ("nu", -1, 0.5), ("rho", 0, math.inf)):
+        v = b.data.get(key)
+        if not (isinstance(v, list) and len(v) == 2):
+            b.err(key, f"{v!r} is not [min, max]")
+        sub = _Reader(path, {"min": v[0], "max": v[1]}, f"bounds.{key}.")
+        bl[key] = (sub.num("min", lo=lo, hi=hi, lo_open=True), sub.num("max", lo=lo, hi=hi, lo_open=True))
+        if bl[key][0] > bl[key][1]:
+            b.err(key, f"min {bl[key][0]:g} > max {bl[key][1]:g}")
+    try:
+        bounds = MaterialBounds(E_min=bl["E"][0], E_max=bl["E"][1], nu_min=bl["nu"][0], nu_max=bl["nu"][1],
+                                rho_min=bl["rho"][0], rho_max=bl["rho"][1],
+                                alpha_min=b.num("alpha_min", 1e-3, lo=0, hi=1, lo_open=True),
+                                optimise_alpha=b.bool("optimise_alpha", True))
+    except ValueError as e:
+        raise SceneError(f"{path}: bounds: {e}") from None
+    templates = {}
+    bodies = r.sub("bodies")
+    for tname, tdata in bodies.data.items():
+        t = bodies.sub(tname)
+        t.unknown(["mesh", "reference", "attacked", "small_mesh"])
+        mesh = t.data.get("mesh")
+        if not isinstance(mesh, dict) or "generator" not in mesh:
+            t.err("mesh", "expected a table with a 'generator' key (sphere, box, star, bunny, bat, baseball, file)")
+        ref = t.sub("reference")
+        ref.unknown(["E", "nu", "rho"])
+        refm = ReferenceMaterial(ref.num("E", lo=0, lo_open=True), ref.num("nu", lo=-1, hi=0.5, lo_open=True),
+                                 ref.num("rho", lo=0, lo_open=True))
+        if refm.nu >= 0.5:
+            ref.err("nu", f"{refm.nu} outside (-1, 0.5)")
+        small = t.data.get("small_mesh")
+        if small is not None and not isinstance(small, dict):
+            t.err("small_mesh", "expected a table of mesh parameter overrides")
+        templates[tname] = BodyTemplate(tname, dict(mesh), refm, t.bool("attacked", False), small)
+    if not templates:
+        bodies.err("", "at least one body template is required")
+    if sum(t.attacked for t in templates.values()) != 1:
+        bodies.err("", "exactly one body template must have attacked = true")
+    stages = {}
+    for sname in ("construct", "demo"):
+        s = r.sub(sname)
+        s.unknown(["duration", "h", "friction", "bodies", "obstacles"])
+        inst = []
+        for br in s.list("bodies"):
+            br.unknown(["name", "body", "position", "rotation_deg", "velocity", "angular_velocity", "preroll_clearance",
+                        "swing"])
+            tmpl = br.str("body")
+            if tmpl not in templates:
+                br.err("body", f"{tmpl!r} is not a body template (allowed: {', '.join(templates)})")
+            sw = None
+            if "swing" in br.data:
+                w = br.sub("swing")
+                w.unknown(["handle_vertices", "axis", "omega", "pivot"])
+                axis = w.vec("axis")
+                if np.linalg.norm(axis) == 0:
+                    w.err("axis", "must be non-zero")
+                sw = Swing(w.num("handle_vertices", 14, lo=1, hi=1000, integer=True), axis / np.linalg.norm(axis),
+                           w.num("omega", lo=-1e3, hi=1e3), w.vec("pivot", [0.0, 0.0, 0.0]))
+            pc = br.data.get("preroll_clearance")
+            inst.append(BodyInstance(
+                name=br.str("name", tmpl), template=tmpl, position=br.vec("position"),
+                rotation_deg=br.vec("rotation_deg", [0.0, 0.0, 0.0]), velocity=br.vec("velocity", [0.0, 0.0, 0.0]),
+                angular_velocity=br.vec("angular_velocity", [0.0, 0.0, 0.0]),
+                preroll_clearance=None if pc is None else br.num("preroll_clearance", lo=0, hi=10, lo_open=True),
+                swing=sw))
+        names = [b.name for b in inst]
+        if len(set(names)) != len(names):
+            s.err("bodies", f"instance names must be unique, got {names}")
+        obs = []
+        for i, orr in enumerate(s.list("obstacles", required=False)):
+            typ = orr.str("type", choices=OBSTACLE_TYPES)
+            obs.append(ObstacleDef(orr.str("name", f"{typ}{i}"), typ, _obstacle_params(orr, typ)))
+        stages[sname] = Stage(duration=s.num("duration", lo=0, hi=100, lo_open=True),
+                              h=s.num("h", h, lo=0, hi=1.0, lo_open=True),
+                              friction=s.num("friction", friction, lo=0, hi=10), bodies=inst, obstacles=obs)
+    out = r.sub("outcome")
+    rule = out.str("rule", choices=OUTCOME_RULES)
+    outcome = dict(out.data)
+    _check_outcome(out, rule)
+    obj = r.sub("objective")
+    kind = obj.str("kind", choices=OBJECTIVES)
+    objective = dict(obj.data)
+    if kind == "target_x":
+        obj.str("body")
+        obj.num("target", 0.0)
+    return Scene(name=name, path=path, description=str(data.get("description", "")), templates=templates,
+                 gravity=gravity, dhat=dhat, kappa=kappa, bdf_order=bdf, newton_tol=tol, bounds=bounds,
+                 construct=stages["construct"], demo=stages["demo"], outcome=outcome, objective=objective)
+
+
+def _obstacle_params(o: _Reader, typ: str) -> dict:
+    if typ == "plane":
+        o.unknown(["type", "name", "normal", "point"])
+        n = o.vec("normal")
+        if np.linalg.norm(n) == 0:
+            o.err("normal", "must be non-zero")
+        return dict(normal=n / np.linalg.norm(n), point=o.vec("point"))
+    if typ == "box":
+        o.unknown(["type", "name", "center", "size", "rotation_deg"])
+        size = o.vec("size")
+        if (size <= 0).any():
+            o.err("size", f"{size.tolist()} must be positive [m]")
+        return dict(center=o.vec("center"), size=size, rotation_deg=o.vec("rotation_deg", [0.0, 0.0, 0.0]))
+    if typ == "torus":
+        o.unknown(["type", "name", "center", "axis", "major_radius", "minor_radius", "segments"])
+        R = o.num("major_radius", lo=0, lo_open=True)
+        r = o.num("minor_radius", lo=0, lo_open=True)
+        if r >= R:
+            o.err("minor_radius", f"{r} must be below major_radius {R}")
+        return dict(center=o.vec("center"), axis=o.vec("axis", [0.0, 0.0, 1.0]), major_radius=R, minor_radius=r,
+                    segments=o.num("segments", 48, lo=8, hi=512, integer=True))
+    if typ == "bin":
+        o.unknown(["type", "name", "center", "inner_size", "wall"])
+        inner = o.vec("inner_size")
+        if (inner <= 0).any():
+            o.err("inner_size", "must be positive [m]")
+        return dict(center=o.vec("center"), inner_size=inner, wall=o.num("wall", 0.05, lo=0, lo_open=True))
+    o.unknown(["type", "name", "path", "scale", "translation"])
+    p = o.str("path")
+    return dict(path=p, scale=o.num("scale", 1.0, lo=0, lo_open=True), translation=o.vec("translation", [0.0, 0.0, 0.0]))
+
+
+def _check_outcome(o: _Reader, rule: str):
+    if rule == "through_hoop":
+        o.unknown(["rule", "center", "inner_radius"])
+        o.vec("center")
+        o.num("inner_radius", lo=0, lo_open=True)
+    elif rule == "in_bin":
+        o.unknown(["rule", "center", "inner_size"])
+        o.vec("center")
+        o.vec("inner_size")
+    elif rule == "stack_standing":
+        o.unknown(["rule", "body", "max_tilt_deg", "min_height"])
+        o.str("body")
+        o.num("max_tilt_deg", lo=0, hi=180, lo_open=True)
+        o.num("min_height", lo=-math.inf)
+    else:
+        o.unknown(["rule", "body", "after"])
+        o.str("body")
+        o.num("after", lo=0)
+
+
+def read_toml(path: str | Path) -> dict:
+    import tomllib
+
+    try:
+        with open(path, "rb") as f:
+            return tomllib.load(f)
+    except tomllib.TOMLDecodeError as e:
+        raise SceneError(f"{path}: not valid TOML: {e}") from None
