@@ -1,0 +1,137 @@
+"""Scene files: validation, the five paper scenes, active physics terms, pre-roll, outcomes."""
+from __future__ import annotations
+
+import json
+import tomllib
+
+import numpy as np
+import pytest
+
+from rbadv.scenes import PAPER_SCENES, SceneError, load_scene, parse_scene, scene_path
+from rbadv.scenes.build import build_stage
+from rbadv.scenes.outcome import evaluate_outcome, rigid_motion
+from rbadv.trajectory import RigidTrajectory
+
+EXPECTED_TERMS = {
+    ("ball", "construct"): {"inertia", "neo_hookean", "gravity", "contact", "contact:planes"},
+    ("ball", "demo"): {"inertia", "neo_hookean", "gravity", "contact", "contact:planes", "contact:meshes"},
+    ("star", "construct"): {"inertia", "neo_hookean", "contact", "contact:planes"},
+    ("bunny", "demo"): {"inertia", "neo_hookean", "gravity", "contact", "contact:planes", "contact:meshes"},
+    ("cubes", "construct"): {"inertia", "neo_hookean", "gravity", "contact", "contact:planes"},
+    ("cubes", "demo"): {"inertia", "neo_hookean", "gravity", "contact", "contact:planes", "contact:body-body",
+                        "friction"},
+    ("bat", "construct"): {"inertia", "neo_hookean", "contact", "contact:body-body", "dirichlet"},
+}
+
+
+@pytest.mark.parametrize("name", PAPER_SCENES)
+def test_paper_scenes_load(name):
+    """Each of the five paper scenes parses and validates."""
+    s = load_scene(name)
+    assert s.name == name and s.construct.duration > 0 and s.demo.duration > 0
+
+
+@pytest.mark.parametrize("key", sorted(EXPECTED_TERMS))
+def test_only_needed_terms_are_built(key):
+    """The model assembles only what the scene's stage names (no friction at mu = 0, no
+    gravity when off, body-body contact only with several bodies, Dirichlet only with handles)."""
+    name, stage = key
+    sm = build_stage(load_scene(name), stage, size="small")
+    assert set(sm.model.active_terms) == EXPECTED_TERMS[key]
+
+
+def _data(name):
+    with open(scene_path(name), "rb") as f:
+        return tomllib.load(f)
+
+
+@pytest.mark.parametrize("mutate,key,words", [
+    (lambda d: d["integrator"].__setitem__("h", -0.1), "integrator.h", "outside"),
+    (lambda d: d["physics"].__setitem__("dhat", 0.5), "physics.dhat", "outside"),
+    (lambda d: d["bounds"].__setitem__("nu", [0.2, 0.7]), "bounds.nu", "outside"),
+    (lambda d: d["bounds"].__setitem__("E", [1e10, 1e9]), "bounds.E", "min"),
+    (lambda d: d["bodies"]["ball"]["reference"].__setitem__("E", 0), "reference.E", "outside"),
+    (lambda d: d["construct"]["bodies"][0].__setitem__("velocity", [1, 2]), "velocity", "3 finite"),
+    (lambda d: d["construct"]["bodies"][0].__setitem__("body", "nope"), "body", "not a body template"),
+    (lambda d: d["demo"]["obstacles"][1].__setitem__("minor_radius", 1.0), "minor_radius", "below"),
+    (lambda d: d["outcome"].__setitem__("rule", "magic"), "outcome.rule", "not one of"),
+    (lambda d: d.__setitem__("colour", "red"), "colour", "unknown key"),
+])
+def test_bad_scene_names_file_key_and_range(mutate, key, words):
+    """Errors name the file, the key and what is allowed; nothing is silently fixed."""
+    d = _data("ball")
+    mutate(d)
+    with pytest.raises(SceneError) as ei:
+        parse_scene(d, "envs/ball.toml")
+    msg = str(ei.value)
+    assert "envs/ball.toml" in msg and key in msg and words in msg, msg
+
+
+def test_preroll_is_reproducible_and_keeps_the_release_state():
+    """The ball's construct stage starts from the ballistic pre-roll of the release state,
+    within the stated clearance of the backboard plane, identically every time."""
+    s = load_scene("ball")
+    a = build_stage(s, "construct", size="small")
+    b = build_stage(s, "construct", size="small")
+    assert a.preroll_time == b.preroll_time > 0.5
+    assert np.array_equal(a.model.rest, b.model.rest)
+    y_max = a.model.rest[:, 1].max()
+    assert -0.02 - 4e-3 <= y_max < -0.02  # stops the 1 ms pre-roll step before 2 cm (speed ~3.5 m/s)
+    g = np.array([0, 0, -9.8])
+    v = np.array([-3.516, 3.516, 6.099]) + g * a.preroll_time
+    vel = a.model.initial_velocity.mean(0)
+    assert np.allclose(vel, v, atol=1e-9)
+
+
+def test_star_construct_runs_and_bounces_off_both_planes():
+    """A short FEM run of the star's construct stage keeps distances positive and the star
+    ends moving away from both planes."""
+    from rbadv.commands.simulate import run_stage
+
+    rep = run_stage("star", "construct", size="small", logs=False, progress=False,
+                    out=__import__("pathlib").Path(__import__("tempfile").mkdtemp()))
+    assert rep["error"] is None and rep["min_distance_m"] > 0
+    c = np.asarray(rep["com_path"]["star"])
+    assert c[-1, 2] > c[:, 2].min() + 0.1  # bounced up off z = 0
+
+
+def _rt(com):
+    com = np.asarray(com, float)
+    n = len(com)
+    q = np.tile([1.0, 0, 0, 0], (n, 1))
+    return RigidTrajectory(np.arange(n) * 0.01, com, q, np.zeros((n, 3)), np.zeros((n, 3)))
+
+
+def test_outcome_rules():
+    """Hoop: crossing the rim plane downward inside the rim; bin: ending inside; direction."""
+    hoop = dict(rule="through_hoop", center=[0, -0.381, 3.048], inner_radius=0.2286)
+    through = _rt([[0.0, -0.38, 3.3], [0.0, -0.38, 3.0], [0.0, -0.38, 2.5]])
+    beside = _rt([[0.5, -0.38, 3.3], [0.5, -0.38, 3.0], [0.5, -0.38, 2.5]])
+    upward = _rt([[0.0, -0.38, 2.9], [0.0, -0.38, 3.1]])
+    assert evaluate_outcome(hoop, {"ball": through})["success"]
+    assert not evaluate_outcome(hoop, {"ball": beside})["success"]
+    assert not evaluate_outcome(hoop, {"ball": upward})["success"]
+    b = dict(rule="in_bin", center=[0, -13.75, 0.1], inner_size=[3, 3, 1.2])
+    assert evaluate_outcome(b, {"x": _rt([[0, 0, 1], [0, -13.0, 0.5]])})["success"]
+    assert not evaluate_outcome(b, {"x": _rt([[0, 0, 1], [0, -16.0, 0.5]])})["success"]
+    d = evaluate_outcome(dict(rule="direction", body="x", after=0.0), {"x": _rt([[0, 0, 0], [1, 1, 0]])})
+    assert np.allclose(d["direction"], [2**-0.5, 2**-0.5, 0])
+
+
+def test_rigid_motion_of_a_rotating_body():
+    """Reading a rigid motion off an FEM trajectory recovers a prescribed rotation and spin."""
+    from rbadv.trajectory import Trajectory
+    from simhelpers import grid_box
+
+    m = grid_box(size=(0.2, 0.1, 0.05), cells=(2, 1, 1))
+    X = m.vertices - m.vertices.mean(0)
+    t = np.array([0.0, 0.1])
+    w = 2.0
+    R = np.array([[np.cos(w * 0.1), -np.sin(w * 0.1), 0], [np.sin(w * 0.1), np.cos(w * 0.1), 0], [0, 0, 1]])
+    pos = np.stack([X, X @ R.T])
+    vel = np.stack([np.cross([0, 0, w], p) for p in pos])
+    tr = Trajectory(t, pos, vel, m.tets, m.faces, ["b"], [(0, len(X))], np.ones(len(X)))
+    rt = rigid_motion(tr, 0)
+    assert np.allclose(rt.ang_vel[1], [0, 0, w], atol=1e-9)
+    ang = 2 * np.degrees(np.arccos(rt.quat[1, 0]))
+    assert abs(ang - np.degrees(w * 0.1)) < 1e-9
