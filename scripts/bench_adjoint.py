@@ -2,6 +2,7 @@
 
     python scripts/bench_adjoint.py [--tets 9000] [--steps 25] [--json PATH] [--no-fd] [--checkpoint]
                                     [--compare-checkpoint] [--newton-tol TOL] [--fd-newton-tol TOL]
+                                    [--torch-threads N]
 
 Scene (as scripts/bench_sim.py): sphere r = 0.121 m, E = 6.5e10 Pa, nu = 0.3, rho = 2500 kg/m^3,
 lowest point 2 cm above the plane z = 0, moving down at 5 m/s, h = 0.01 s, BDF-2, adaptive
@@ -106,7 +107,12 @@ def main(argv=None) -> int:
                     help="[m/s] for the FD check (the default tolerance leaves ~0.5 N residual forces after"
                          " impact: FD noise would swamp the check); the adjoint is rerun at this tolerance")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--torch-threads", type=int, default=None,
+                    help="torch intra-op threads (default: torch's choice); on a shared, loaded machine 1 thread ran"
+                         " the torch parts of forward and backward several times faster than 2")
     args = ap.parse_args(argv)
+    if args.torch_threads is not None:
+        torch.set_num_threads(args.torch_threads)
 
     # warm-up: torch imports sympy on the first autograd.grad with grad_outputs (~0.5 s, once per process)
     x = torch.ones(3, dtype=torch.float64, requires_grad=True)
@@ -157,7 +163,7 @@ def main(argv=None) -> int:
         forward_residual_N=[s["residual_N"] for s in bwd][::-1],
         backward_step_s=[s["wall_s"] for s in bwd][::-1],
         backward_refactor_s=float(sum(s["refactor_s"] for s in bwd)),
-        kappa_held_constant=True, machine=platform.machine(), python=platform.python_version(),
+        kappa_held_constant=True, torch_threads=torch.get_num_threads(), machine=platform.machine(), python=platform.python_version(),
     )
     print(f"forward {forward_s:.2f} s, backward {backward_s:.3f} s, ratio {out['backward_over_forward']:.4f}, "
           f"peak RSS {out['peak_rss_mb']:.0f} MB (+{rss1 - rss0:.0f} MB over the forward), |grad| {grad_norm:.4g}",
@@ -202,6 +208,8 @@ def main(argv=None) -> int:
             p = Path(tmp) / "ckpt.json"
             cmd = [sys.executable, __file__, "--tets", str(args.tets), "--steps", str(args.steps), "--checkpoint",
                    "--no-fd", "--json", str(p), "--newton-tol", repr(args.newton_tol), "--seed", str(args.seed)]
+            if args.torch_threads is not None:
+                cmd += ["--torch-threads", str(args.torch_threads)]
             subprocess.run(cmd, check=True)
             ck = json.loads(p.read_text())
         keys = ("forward_s", "backward_s", "backward_over_forward", "peak_rss_mb", "rss_growth_over_forward_mb",

@@ -244,15 +244,20 @@ def test_adaptive_kappa_held_constant_costs_little():
 
 
 def test_checkpoint_mode_gives_the_same_gradient():
-    """Checkpointing (refactorise the exact Hessian in backward) reproduces the default
-    mode's gradients to 1e-9 relative, with contact and friction."""
+    """Checkpointing (keep states only; in backward factorise the exact Hessian, or reuse a
+    later step's factor as CG preconditioner while CG converges within 15 iterations)
+    reproduces the default mode's gradients to 1e-9 relative, with contact and friction."""
     for name in ("friction", "mesh"):
         a = _check(name)
         b = _Check(name, checkpoint=True)
         ga = torch.cat([g.reshape(-1) for g in a.grads])
         gb = torch.cat([g.reshape(-1) for g in b.grads])
         assert float((ga - gb).norm() / ga.norm()) < 1e-9
-        assert all(s["cg_iterations"] <= 2 for s in b.record["backward"])  # exact factor: CG converges at once
+        st = b.record["backward"]
+        assert st[0]["preconditioner"] == "refactorised"  # the last step: nothing to reuse yet
+        for s in st:  # an exact factor makes CG converge at once; a reused one within its budget
+            assert s["preconditioner"] in ("refactorised", "reused")
+            assert s["cg_iterations"] <= (2 if s["preconditioner"] == "refactorised" else 15)
 
 
 def test_bdf1_rollout():

@@ -38,9 +38,11 @@ What is held constant (not differentiated):
 The adjoint linearises at the forward's converged state: its accuracy is that of the
 forward's convergence (the residual force left is in the backward statistics).
 
-Memory: by default each step keeps its factor P (CHOLMOD: copied after the step).
-``checkpoint=True`` keeps only the states and the small per-step contact sets, and in
-backward assembles the exact Hessian and factorises it again (one factorisation per step).
+Memory: by default each step keeps its factor P (CHOLMOD: copied after the step; ~20 MB
+per step for the 9k-tet ball). ``checkpoint=True`` keeps only the states and the small
+per-step contact sets; backward then assembles and factorises the exact Hessian of a
+step, and keeps using that factor as the CG preconditioner for the earlier steps while CG
+converges within CHECKPOINT_REUSE_ITERATIONS, refactorising when it does not.
 """
 from __future__ import annotations
 
@@ -66,6 +68,8 @@ FRICTION_LAG_MODES = ("differentiate", "frozen")
 CG_RTOL = 1e-10
 """CG stops when sqrt(r^T P^-1 r / g^T P^-1 g) is below this"""
 CG_MAX_ITERATIONS = 200
+CHECKPOINT_REUSE_ITERATIONS = 15
+"""checkpoint mode: CG iterations allowed with a later step's factor before refactorising"""
 
 
 # ------------------------------------------------------------------------------ residual
@@ -317,9 +321,12 @@ class _Runner:
         self.sim, self.state, self.checkpoint, self.friction_lag = sim, state, checkpoint, friction_lag
         self.forward_stats: list[dict] = []
         self.backward_stats: list[dict] = []
+        self.reuse = None
+        """checkpoint mode: solve with the last exact factor (a preconditioner for earlier steps)"""
         self._bwd_solver = None
 
     def bwd_solver(self):
+        """The checkpoint-mode solver (symbolic analysis kept; its factor is ``reuse``'s)."""
         if self._bwd_solver is None:
             self._bwd_solver = make_solver(self.sim.opts.linear_solver)
         return self._bwd_solver
@@ -385,16 +392,29 @@ class StepFunction(torch.autograd.Function):
                 Hp = Hp + pieces.Hc @ p
             return Hp, [torch.zeros_like(t) if g is None else g for t, g in zip(targets[1:], gs[1:])]
 
-        # preconditioner: the forward's factor, or a fresh factorisation of the exact H
-        precond = tape.precond
-        tf = time.perf_counter()
-        if precond is None:
-            precond = _refactorise(runner, pieces, inputs)
-        stats["refactor_s"] = time.perf_counter() - tf
-        try:
-            lam, extra, iters, first = _pcg(b, precond, matvec)
-        except np.linalg.LinAlgError as exc:
-            lam, extra, iters, first = _gmres(b, precond, matvec, exc)
+        # preconditioner: the forward's factor (default); in checkpoint mode the exact H
+        # factorised at a later step while CG still converges fast with it, else a fresh one
+        lam = None
+        stats["refactor_s"] = 0.0
+        if tape.precond is None and runner.reuse is not None:
+            try:
+                lam, extra, iters, first = _pcg(b, runner.reuse, matvec, max_iter=CHECKPOINT_REUSE_ITERATIONS)
+                stats["preconditioner"] = "reused"
+            except np.linalg.LinAlgError:
+                stats["cg_iterations_discarded"] = CHECKPOINT_REUSE_ITERATIONS
+        if lam is None:
+            precond = tape.precond
+            stats["preconditioner"] = "forward"
+            if precond is None:
+                tf = time.perf_counter()
+                precond, exact = _refactorise(runner, pieces, inputs)
+                runner.reuse = precond if exact else None
+                stats["preconditioner"] = "refactorised" if exact else "refactorised-projected"
+                stats["refactor_s"] = time.perf_counter() - tf
+            try:
+                lam, extra, iters, first = _pcg(b, precond, matvec)
+            except np.linalg.LinAlgError as exc:
+                lam, extra, iters, first = _gmres(b, precond, matvec, exc)
         if not np.isfinite(lam).all():
             raise SimulationError(f"adjoint step {tape.step}: the adjoint solution is not finite")
         stats.update(cg_iterations=iters, projected_rel_residual=first)
@@ -433,18 +453,19 @@ _INPUTS = ("q_n", "v_n", "q_prev", "v_prev", "E", "nu", "rho", "alpha")
 
 def _refactorise(runner: _Runner, pieces: _StepBackward, inputs):
     """Checkpoint mode: factorise the exact H at q_{n+1} (or, should it not be SPD, the
-    forward's projected matrix) and return its solve."""
+    forward's projected matrix); returns (its solve, whether it is the exact H)."""
     sim, mdl, tape = runner.sim, runner.sim.model, pieces.tape
     solver = runner.bwd_solver()
     try:
         solver.factorize(pieces.exact_matrix(), mdl.pattern.version)
+        return solver.solve, True
     except Exception:
         v_n, v_prev = _np(inputs[1]), _np(inputs[3])
         ctxd = dict(q_tilde=tape.bdf.predictor(tape.q_n, v_n, tape.q_prev, v_prev), q_n=tape.q_n,
                     q_prev=tape.q_prev, bdf=tape.bdf, pot=tape.pot, fric=tape.fric, obstacle=tape.obstacle)
         _, data = Simulator._grad_hess(sim, tape.q_new, ctxd, tape.col, tape.V, {k: 0.0 for k in _PHASES})
         solver.factorize(mdl.pattern.matrix(data), mdl.pattern.version)
-    return solver.solve
+        return solver.solve, False
 
 
 _PHASES = ("assembly", "factorization", "solve", "contact", "ccd", "line_search", "other")
