@@ -90,6 +90,12 @@ class SimOptions:
     """convergence: max |dq| / h below this [m/s]"""
     max_newton_iterations: int = 60
     linear_solver: str = "auto"
+    contact_window: bool = False
+    """speed option: while every body is farther than ``contact_window_safety`` from
+    everything it could touch along its rigid path over the step, advance it as the rigid
+    motion it carries (no Newton solve); off by default"""
+    contact_window_safety: float = 0.02
+    """[m] clearance the rigid path must keep for a contact-window step"""
 
     def validate(self) -> None:
         def bad(key, val, rng):
@@ -113,6 +119,8 @@ class SimOptions:
             bad("max_newton_iterations", self.max_newton_iterations, "integers >= 1")
         if self.linear_solver not in LINEAR_SOLVERS:
             bad("linear_solver", self.linear_solver, str(LINEAR_SOLVERS))
+        if not (np.isfinite(self.contact_window_safety) and self.contact_window_safety > self.dhat):
+            bad("contact_window_safety", self.contact_window_safety, f"(dhat = {self.dhat:g}, inf) m")
         if self.gravity is not None:
             g = np.asarray(self.gravity, float)
             if g.shape != (3,) or not np.isfinite(g).all():

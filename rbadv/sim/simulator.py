@@ -113,6 +113,10 @@ class Simulator:
     # ---------------------------------------------------------------- one step
     def step(self, st: State) -> tuple[State, dict]:
         mdl, o = self.model, self.opts
+        if o.contact_window and not mdl.handles:
+            rigid = self._rigid_step(st)
+            if rigid is not None:
+                return rigid
         order = 1 if (st.q_prev is None or o.bdf_order == 1) else 2
         bdf = BDFStep(order, o.h)
         wgt = bdf.weight
@@ -258,6 +262,73 @@ class Simulator:
             raise SimulationError(f"step {st.step}: NaN or Inf in the state", diagnostics=diag)
         new = State(t1, q, v_new, st.q.copy(), st.v.copy(), kappa, obstacle, st.step + 1)
         return new, diag
+
+    def _rigid_step(self, st: State):
+        """Contact window: advance every body by the rigid motion it carries (centre of
+        mass under gravity, torque-free rotation with its current inertia), keeping its
+        deformation, if the swept path keeps ``contact_window_safety`` from everything
+        (ipctk broad phase over the sweep, inflated by that distance). None otherwise."""
+        mdl, o = self.model, self.opts
+        t0 = time.perf_counter()
+        h = o.h
+        m = self.lumped.numpy()
+        g = np.zeros(3) if self.g is None else self.g.numpy()
+        q1 = st.q.copy()
+        v1 = st.v.copy()
+        bdf = BDFStep(1 if (st.q_prev is None or o.bdf_order == 1) else 2, h)
+        from scipy.spatial.transform import Rotation
+
+        for s, e in mdl.body_vertex_ranges:
+            w = m[s:e]
+            x = st.q[s:e]
+            c = w @ x / w.sum()
+            # the centre of mass follows the integrator's own free-flight recursion (as the
+            # FEM's would: internal forces cancel); BDF-2's velocity settles to (3 v_n - v_{n-1}) / 2
+            if bdf.order == 2:
+                cp = w @ st.q_prev[s:e] / w.sum()
+                vp = w @ st.v_prev[s:e] / w.sum()
+                v_eff = 1.5 * st.v[s:e] - 0.5 * st.v_prev[s:e]
+            else:
+                cp = vp = None
+                v_eff = st.v[s:e]
+            vc = w @ st.v[s:e] / w.sum()
+            c1 = bdf.predictor(c, vc, cp, vp) + bdf.weight * g
+            vc1 = bdf.velocity(c1, c, cp)
+            r = x - c
+            ve = w @ v_eff / w.sum()
+            L = (w[:, None] * np.cross(r, v_eff - ve)).sum(0)
+            I = (w * (r * r).sum(1)).sum() * np.eye(3) - (w[:, None] * r).T @ r
+            omega = np.linalg.solve(I, L)
+            # torque-free rotation (L fixed) with the midpoint angular velocity
+            R_half = Rotation.from_rotvec(omega * h / 2).as_matrix()
+            R = Rotation.from_rotvec(np.linalg.solve(R_half @ I @ R_half.T, L) * h).as_matrix()
+            r1 = r @ R.T
+            q1[s:e] = c1 + r1
+            v1[s:e] = vc1 + np.cross(np.linalg.solve(R @ I @ R.T, L), r1)
+        c = mdl.contact
+        if c is not None:
+            safety = o.contact_window_safety
+            for p in mdl.planes:  # ipctk's swept candidates do not report plane pairs: check them here
+                n = np.asarray(p.normal, float) / np.linalg.norm(p.normal)
+                pt = np.asarray(p.point, float)
+                if min(((st.q - pt) @ n).min(), ((q1 - pt) @ n).min()) <= safety:
+                    return None
+            V0 = c.collision_vertices(st.q, st.obstacle)
+            V1 = c.collision_vertices(q1, st.obstacle)
+            cands = self.model.contact.ipctk.Candidates()
+            cands.build(c.mesh, V0, V1, o.contact_window_safety, broad_phase=c.broad_phase or c.ipctk.LBVH())
+            if not cands.empty():
+                return None
+        wall = time.perf_counter() - t0
+        timer = {k: 0.0 for k in PHASES}
+        timer["other"] = wall
+        diag = dict(newton_iterations=0, residual=0.0, min_distance_m=float("inf"), min_det_F=float("nan"),
+                    energy_J=self.mechanical_energy(q1, v1), kappa=st.kappa or 0.0, bdf_order=0, converged=True,
+                    alphas=[], wall_s=wall, time_split=timer, rigid_window=True)
+        with torch.no_grad():
+            F = neo_hookean.deformation_gradient(torch.from_numpy(q1), mdl.tets_t, mdl.dm_inv)
+            diag["min_det_F"] = float(neo_hookean.det3(F).min())
+        return State(st.t + h, q1, v1, st.q.copy(), st.v.copy(), st.kappa, st.obstacle, st.step + 1), diag
 
     def _initial_guess(self, q_n: np.ndarray, q_tilde: np.ndarray, t1: float) -> np.ndarray:
         """Newton's start: each body moved by a rigid motion, keeping its current
