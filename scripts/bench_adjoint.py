@@ -2,7 +2,7 @@
 
     python scripts/bench_adjoint.py [--tets 9000] [--steps 25] [--json PATH] [--no-fd] [--checkpoint]
                                     [--compare-checkpoint] [--newton-tol TOL] [--fd-newton-tol TOL]
-                                    [--torch-threads N]
+                                    [--torch-threads N] [--repeats N]
 
 Scene (as scripts/bench_sim.py): sphere r = 0.121 m, E = 6.5e10 Pa, nu = 0.3, rho = 2500 kg/m^3,
 lowest point 2 cm above the plane z = 0, moving down at 5 m/s, h = 0.01 s, BDF-2, adaptive
@@ -107,6 +107,7 @@ def main(argv=None) -> int:
                     help="[m/s] for the FD check (the default tolerance leaves ~0.5 N residual forces after"
                          " impact: FD noise would swamp the check); the adjoint is rerun at this tolerance")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--repeats", type=int, default=1, help="back-to-back forward+backward runs (medians)")
     ap.add_argument("--torch-threads", type=int, default=None,
                     help="torch intra-op threads (default: torch's choice); on a shared, loaded machine 1 thread ran"
                          " the torch parts of forward and backward several times faster than 2")
@@ -135,25 +136,32 @@ def main(argv=None) -> int:
     print(f"sphere: {mesh.num_vertices} vertices, {T} tets; {args.steps} steps; checkpoint={args.checkpoint}",
           flush=True)
 
-    leaves = [getattr(base, k).clone().requires_grad_(True) for k in ("E", "nu", "rho", "alpha")]
-    mat = Material(*leaves)
-    rec = {}
-    load0 = os.getloadavg()[0]
-    rss0 = current_rss_mb()
-    t0 = time.perf_counter()
-    qs, vs = differentiable_rollout(model, mat, args.steps, checkpoint=args.checkpoint, record=rec)
-    loss = final_pose_loss(qs[-1], rest, lumped(model, mat.rho, mat.alpha), a, B)
-    t1 = time.perf_counter()
-    rss1 = current_rss_mb()
-    loss.backward()
-    t2 = time.perf_counter()
-    forward_s, backward_s = t1 - t0, t2 - t1
+    runs = []
+    for _ in range(args.repeats):  # back-to-back runs; medians reported (the machines are noisy)
+        leaves = [getattr(base, k).clone().requires_grad_(True) for k in ("E", "nu", "rho", "alpha")]
+        mat = Material(*leaves)
+        rec = {}
+        load0 = os.getloadavg()[0]
+        rss0 = current_rss_mb()
+        t0 = time.perf_counter()
+        qs, vs = differentiable_rollout(model, mat, args.steps, checkpoint=args.checkpoint, record=rec)
+        loss = final_pose_loss(qs[-1], rest, lumped(model, mat.rho, mat.alpha), a, B)
+        t1 = time.perf_counter()
+        rss1 = current_rss_mb()
+        loss.backward()
+        t2 = time.perf_counter()
+        runs.append((t1 - t0, t2 - t1))
+        del qs, vs
+    forward_s = float(np.median([f for f, _ in runs]))
+    backward_s = float(np.median([b for _, b in runs]))
+    ratio = float(np.median([b / f for f, b in runs]))
     grads = [x.grad.detach().clone() for x in leaves]
     grad_norm = float(torch.sqrt(sum((g**2).sum() for g in grads)))
     bwd = rec["backward"]
     out = dict(
         tets=T, vertices=mesh.num_vertices, steps=args.steps, checkpoint=args.checkpoint, newton_tol=args.newton_tol,
-        forward_s=forward_s, backward_s=backward_s, backward_over_forward=backward_s / forward_s,
+        forward_s=forward_s, backward_s=backward_s, backward_over_forward=ratio,
+        runs_forward_backward_s=runs,
         peak_rss_mb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0, loss=float(loss.detach()),
         grad_norm=grad_norm, rss_growth_over_forward_mb=rss1 - rss0, load_average_1min=[load0, os.getloadavg()[0]],
         grad_norms={k: float(g.norm()) for k, g in zip(("E", "nu", "rho", "alpha"), grads)},
@@ -165,7 +173,7 @@ def main(argv=None) -> int:
         backward_refactor_s=float(sum(s["refactor_s"] for s in bwd)),
         kappa_held_constant=True, torch_threads=torch.get_num_threads(), machine=platform.machine(), python=platform.python_version(),
     )
-    print(f"forward {forward_s:.2f} s, backward {backward_s:.3f} s, ratio {out['backward_over_forward']:.4f}, "
+    print(f"forward {forward_s:.2f} s, backward {backward_s:.3f} s, ratio {ratio:.4f} (medians of {len(runs)}), "
           f"peak RSS {out['peak_rss_mb']:.0f} MB (+{rss1 - rss0:.0f} MB over the forward), |grad| {grad_norm:.4g}",
           flush=True)
     print(f"CG iterations per step {out['cg_iterations']}", flush=True)
@@ -207,7 +215,8 @@ def main(argv=None) -> int:
         with tempfile.TemporaryDirectory() as tmp:
             p = Path(tmp) / "ckpt.json"
             cmd = [sys.executable, __file__, "--tets", str(args.tets), "--steps", str(args.steps), "--checkpoint",
-                   "--no-fd", "--json", str(p), "--newton-tol", repr(args.newton_tol), "--seed", str(args.seed)]
+                   "--no-fd", "--json", str(p), "--newton-tol", repr(args.newton_tol), "--seed", str(args.seed),
+                   "--repeats", str(args.repeats)]
             if args.torch_threads is not None:
                 cmd += ["--torch-threads", str(args.torch_threads)]
             subprocess.run(cmd, check=True)
