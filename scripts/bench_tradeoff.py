@@ -1,0 +1,260 @@
+"""Speed-accuracy study (issue 9): sweep one knob at a time around the defaults.
+
+Cases: the drop test (sphere on a plane), and the construct stage of the ball and the
+star (reduced-size meshes by default; ``--size full`` for the paper's). Knobs: time step
+h, BDF order, mesh resolution (three sizes), Newton tolerance, dhat, barrier-stiffness
+policy, linear-solver backend, contact windows. For each point: wall time, Newton
+iterations, and the error against a converged reference (smallest h, finest mesh,
+tightest tolerance) in final centre of mass, orientation, post-impact velocity and the
+value of the undirected attack objective for a fixed random moment-projected field.
+A peer simulator runs the same drop test side by side: an explicit (symplectic Euler)
+FEM with penalty contact on the same mesh and material law, swept over its step.
+Writes logs/tradeoff/tradeoff.json and PNG plots (error vs wall time per knob, Pareto front).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+DEFAULTS = dict(h=0.01, bdf_order=2, newton_tol=1e-5, dhat=1e-3, kappa="adaptive", linear_solver="auto",
+                contact_window=False, size=1.0)
+SWEEPS = dict(
+    h=[0.02, 0.01, 0.005],
+    bdf_order=[1, 2],
+    size=[0.5, 1.0, 2.0],
+    newton_tol=[1e-3, 1e-4, 1e-5],
+    dhat=[3e-3, 1e-3, 3e-4],
+    kappa=["adaptive", 1e4, 1e7],
+    linear_solver=["cholmod", "cholespy", "scipy"],
+    contact_window=[False, True],
+)
+
+
+def _case_model(case: str, knobs: dict, base_tets: int):
+    """(StageModel-like object with .model/.material(which, field)/.steps, duration)."""
+    from rbadv.sim.model import SimOptions
+
+    opts = dict(h=knobs["h"], bdf_order=knobs["bdf_order"], newton_tol=knobs["newton_tol"], dhat=knobs["dhat"],
+                kappa=knobs["kappa"], linear_solver=knobs["linear_solver"], contact_window=knobs["contact_window"],
+                max_newton_iterations=200)
+    tets = int(base_tets * knobs["size"])
+    if case == "drop":
+        from rbadv.sim.drop import drop_simulator
+
+        sim = drop_simulator(target_tets=tets, options=SimOptions(**opts))
+        return sim, int(round(0.25 / knobs["h"]))
+    from rbadv.scenes import load_scene
+    from rbadv.scenes.build import build_stage
+    from rbadv.scenes.build import template_mesh  # noqa: F401
+
+    scene = load_scene(case)
+    tmpl = scene.attacked_template
+    scene.templates[tmpl].small_mesh = dict(target_tets=tets)
+    sm = build_stage(scene, "construct", size="small", options=opts)
+    sm._knob_h = knobs["h"]
+    return sm, int(round(scene.construct.duration / knobs["h"]))
+
+
+def _run(case: str, knobs: dict, base_tets: int, seed: int = 0) -> dict:
+    from rbadv.errors import SimulationError
+    from rbadv.scenes.outcome import rigid_motion
+
+    obj, steps = _case_model(case, knobs, base_tets)
+    out = dict(knobs=knobs, case=case)
+    sims = {}
+    if case == "drop":
+        sims["reference"] = obj
+    else:
+        from rbadv.material_field import MaterialField
+        from rbadv.moments import moments, project_material_field
+
+        sims["reference"] = obj.simulator("reference")
+        body = obj.bodies[0]
+        T = body.mesh.num_tets
+        ref = obj.scene.templates[body.instance.template].reference
+        bounds = obj.scene.bounds
+        rnd = MaterialField.random(T, bounds, seed=seed)
+        m_ref = moments(body.mesh.vertices, body.mesh.tets, ref.rho * body.mesh.volumes)
+        field, _ = project_material_field(rnd, body.mesh.vertices, body.mesh.tets, bounds, m_ref)
+        sims["adversarial"] = obj.simulator("adversarial", field)
+    res = {}
+    t0 = time.perf_counter()
+    try:
+        for k, sim in sims.items():
+            tr = sim.rollout(steps)
+            rm = rigid_motion(tr, 0)
+            res[k] = dict(com=rm.com[-1], quat=rm.quat[-1], vel=rm.lin_vel[-1], com_path=rm.com,
+                          iters=int(tr.diagnostics["newton_iterations"].sum()), n=len(rm.com))
+    except SimulationError as e:
+        out.update(failed=str(e))
+        return out
+    out["wall_s"] = time.perf_counter() - t0
+    out["newton_iterations"] = sum(r["iters"] for r in res.values())
+    r = res["reference"]
+    out["final_com"] = r["com"].tolist()
+    out["final_quat"] = r["quat"].tolist()
+    out["final_vel"] = r["vel"].tolist()
+    if "adversarial" in res:
+        a = res["adversarial"]
+        out["objective"] = float(np.sum((a["com_path"] - r["com_path"]) ** 2) * knobs["h"])
+    return out
+
+
+def _errors(p: dict, ref: dict) -> dict:
+    if "failed" in p or "failed" in ref:
+        return {}
+    qa, qb = np.asarray(p["final_quat"]), np.asarray(ref["final_quat"])
+    e = dict(com_m=float(np.linalg.norm(np.subtract(p["final_com"], ref["final_com"]))),
+             orientation_deg=float(np.degrees(2 * np.arccos(min(1.0, abs(float(qa @ qb)))))),
+             velocity_mps=float(np.linalg.norm(np.subtract(p["final_vel"], ref["final_vel"]))))
+    if "objective" in p:
+        e["objective_rel"] = abs(p["objective"] - ref["objective"]) / max(abs(ref["objective"]), 1e-300)
+    return e
+
+
+def explicit_peer(base_tets: int, dt: float, *, k_penalty: float = 1e9, duration: float = 0.25) -> dict:
+    """Peer simulator: explicit symplectic-Euler FEM (same mesh, stable Neo-Hookean forces,
+    consistent-mass lumped) with a penalty plane, on the drop test. Returns timings and
+    the final centre-of-mass state."""
+    import torch
+
+    from rbadv.materials import stable_neo_hookean_params
+    from rbadv.sim.drop import sphere_mesh
+    from rbadv.sim.energies import neo_hookean as nh
+
+    m = sphere_mesh(0.121, base_tets)
+    x = m.vertices - [0, 0, m.vertices[:, 2].min() - 0.02]
+    rest = torch.tensor(x)
+    tets = torch.tensor(m.tets)
+    dmi, vol = nh.rest_shape_inverse(rest, tets)
+    T = len(m.tets)
+    mu, lam = stable_neo_hookean_params(torch.full((T,), 6.5e10), torch.full((T,), 0.3))
+    one = torch.ones(T)
+    mass = np.zeros(len(x))
+    np.add.at(mass, m.tets.reshape(-1), np.repeat(2500 * vol.numpy() / 4, 4))
+    v = np.zeros_like(x)
+    v[:, 2] = -5.0
+    q = x.copy()
+    g = np.array([0, 0, -9.8])
+    steps = int(round(duration / dt))
+    t0 = time.perf_counter()
+    for _ in range(steps):
+        f = -nh.gradient(torch.from_numpy(q), tets, dmi, vol, mu, lam, one, len(q)).numpy()
+        pen = np.minimum(q[:, 2], 0.0)
+        f[:, 2] -= k_penalty * pen
+        v += dt * (f / mass[:, None] + g)
+        q += dt * v
+        if not np.isfinite(q).all():
+            return dict(dt=dt, steps=steps, failed="diverged (NaN)", wall_s=time.perf_counter() - t0)
+    wall = time.perf_counter() - t0
+    com = mass @ q / mass.sum()
+    vel = mass @ v / mass.sum()
+    return dict(dt=dt, steps=steps, wall_s=wall, final_com=com.tolist(), final_vel=vel.tolist(),
+                min_z=float(q[:, 2].min()))
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--cases", default="drop,star,ball")
+    ap.add_argument("--knobs", default=",".join(SWEEPS))
+    ap.add_argument("--tets", type=int, default=800, help="base tet count (the size knob scales it)")
+    ap.add_argument("--out", type=Path, default=Path("logs/tradeoff"))
+    ap.add_argument("--peer", action="store_true", help="also run the explicit peer on the drop test")
+    args = ap.parse_args(argv)
+    from tqdm import tqdm
+
+    from rbadv.sim.linear import available_backends
+
+    args.out.mkdir(parents=True, exist_ok=True)
+    avail = available_backends()
+    result = dict(defaults=DEFAULTS, sweeps={}, references={}, base_tets=args.tets, backends=avail)
+    knobs = [k for k in args.knobs.split(",") if k]
+    for case in args.cases.split(","):
+        ref_knobs = dict(DEFAULTS, h=min(SWEEPS["h"]) / 2, newton_tol=1e-7, size=max(SWEEPS["size"]))
+        print(f"[{case}] reference {ref_knobs}", file=sys.stderr)
+        ref = _run(case, ref_knobs, args.tets)
+        result["references"][case] = ref
+        pts = []
+        todo = [(k, v) for k in knobs for v in SWEEPS[k] if not (k == "linear_solver" and v not in avail)]
+        for k, v in tqdm(todo, desc=case, file=sys.stderr):
+            p = _run(case, dict(DEFAULTS, **{k: v}), args.tets)
+            p["knob"] = k
+            p["value"] = v
+            p["errors"] = _errors(p, ref)
+            pts.append(p)
+        result["sweeps"][case] = pts
+    if args.peer:
+        ref = result["references"].get("drop") or _run("drop", dict(DEFAULTS, h=0.0025, newton_tol=1e-7, size=2.0),
+                                                        args.tets)
+        peer = []
+        for dt in (2e-6, 1e-6, 5e-7):
+            p = explicit_peer(args.tets, dt)
+            if "final_com" in p:
+                p["errors"] = dict(com_m=float(np.linalg.norm(np.subtract(p["final_com"], ref["final_com"]))),
+                                   velocity_mps=float(np.linalg.norm(np.subtract(p["final_vel"], ref["final_vel"]))))
+            peer.append(p)
+            print(f"[peer explicit] dt={dt:g}: {p.get('wall_s', 0):.1f} s, {p.get('errors')}", file=sys.stderr)
+        result["peer_explicit_drop"] = peer
+    clean = json.loads(json.dumps(result, default=lambda o: o.tolist() if hasattr(o, "tolist") else str(o)))
+    for case in clean["sweeps"]:
+        for p in clean["sweeps"][case]:
+            p.pop("com_path", None)
+    (args.out / "tradeoff.json").write_text(json.dumps(clean, indent=1))
+    _plots(clean, args.out)
+    for case, pts in clean["sweeps"].items():
+        print(f"\n{case}: knob value wall_s newton com_err_m orient_err_deg vel_err objective_rel")
+        for p in pts:
+            e = p.get("errors", {})
+            print(f"  {p['knob']:>15} {str(p['value']):>9} {p.get('wall_s', float('nan')):8.2f} "
+                  f"{p.get('newton_iterations', '-'):>6} {e.get('com_m', float('nan')):.2e} "
+                  f"{e.get('orientation_deg', float('nan')):.2e} {e.get('velocity_mps', float('nan')):.2e} "
+                  f"{e.get('objective_rel', float('nan')):.2e} {p.get('failed', '')[:60]}")
+    print(f"wrote {args.out / 'tradeoff.json'}", file=sys.stderr)
+    return 0
+
+
+def _plots(res: dict, out: Path):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    for case, pts in res["sweeps"].items():
+        fig, ax = plt.subplots(1, 2, figsize=(12, 4.5))
+        good = [p for p in pts if p.get("errors")]
+        for knob in sorted({p["knob"] for p in good}):
+            ps = [p for p in good if p["knob"] == knob]
+            ax[0].loglog([p["wall_s"] for p in ps], [max(p["errors"]["com_m"], 1e-12) for p in ps], "o-", label=knob)
+            for p in ps:
+                ax[0].annotate(str(p["value"]), (p["wall_s"], max(p["errors"]["com_m"], 1e-12)), fontsize=6)
+        ax[0].set_xlabel("wall time [s]")
+        ax[0].set_ylabel("final centre-of-mass error [m]")
+        ax[0].legend(fontsize=7)
+        ax[0].set_title(f"{case}: error vs time per knob")
+        w = np.array([p["wall_s"] for p in good])
+        e = np.array([max(p["errors"]["com_m"], 1e-12) for p in good])
+        order = np.argsort(w)
+        front, best = [], np.inf
+        for i in order:
+            if e[i] < best:
+                best = e[i]
+                front.append(i)
+        ax[1].loglog(w, e, "o", alpha=0.4)
+        ax[1].loglog(w[front], e[front], "r-o", label="Pareto front")
+        for i in front:
+            ax[1].annotate(f"{good[i]['knob']}={good[i]['value']}", (w[i], e[i]), fontsize=6)
+        ax[1].set_xlabel("wall time [s]")
+        ax[1].set_ylabel("final centre-of-mass error [m]")
+        ax[1].legend()
+        fig.tight_layout()
+        fig.savefig(out / f"tradeoff_{case}.png", dpi=90)
+        plt.close(fig)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
