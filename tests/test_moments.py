@@ -425,19 +425,9 @@ def test_moments_report_random_field(ball):
 
 
 def test_moments_cli_json(capsys, tmp_path):
-    """`rbadv moments SCENE --random 0 --json` prints only JSON with ten numbers per side; until
-    rbadv.scenes exists the command says scenes are not available."""
+    """`rbadv moments SCENE --random 0 --json` prints only JSON with ten numbers per side."""
     from rbadv.cli import main
 
-    try:
-        import rbadv.scenes  # noqa: F401
-    except ImportError:
-        with pytest.raises(NotImplementedError, match="scenes are not available yet"):
-            cmd._load_scene_body("ball")
-        assert main(["moments", "ball", "--random", "0", "--json"]) == 2
-        captured = capsys.readouterr()
-        assert captured.out == "" and "scenes are not available yet" in captured.err
-        return
     assert main(["moments", "cubes", "--random", "0", "--json"]) == 0
     rep = json.loads(capsys.readouterr().out)
     assert len(rep["reference"]) == len(rep["adversarial"]) == 10 and rep["max_relative_error"] <= 1e-12

@@ -38,32 +38,20 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     src.add_argument("--random", metavar="SEED", type=int,
                      help="draw a random field inside the scene's bounds and project it onto the reference's moments")
     parser.add_argument("--json", action="store_true", help="print only JSON on stdout")
+    parser.add_argument("--size", choices=("full", "small"), default="full", help="mesh size (small: reduced)")
 
 
-def _load_scene_body(scene_name: str) -> tuple[TetMesh, MaterialField, MaterialBounds]:
-    """(mesh, reference material, attack bounds) of a scene's first body.
+def _load_scene_body(scene_name: str, size: str = "full") -> tuple[TetMesh, MaterialField, MaterialBounds]:
+    """(mesh, reference material, attack bounds) of a scene's attacked body template
+    (its mesh in its own frame; the moments are those of the paper's Table 1 layout)."""
+    from rbadv.scenes import load_scene
+    from rbadv.scenes.build import template_mesh
 
-    Contract expected of ``rbadv.scenes.load_scene(name)``: an object with ``bodies[0].mesh``
-    (TetMesh), ``bodies[0].reference_material`` (MaterialField) and ``material_bounds``
-    (MaterialBounds).
-    """
-    try:
-        from rbadv.scenes import load_scene
-    except ImportError as exc:
-        raise NotImplementedError(
-            f"rbadv moments {scene_name}: scenes are not available yet (rbadv.scenes.load_scene cannot be"
-            f" imported: {exc}); use rbadv.commands.moments.moments_report(mesh, reference, adversarial)"
-            " with a mesh of your own"
-        ) from exc
     scene = load_scene(scene_name)
-    try:
-        body = scene.bodies[0]
-        return body.mesh, body.reference_material, scene.material_bounds
-    except (AttributeError, IndexError, TypeError) as exc:
-        raise NotImplementedError(
-            f"rbadv moments {scene_name}: the loaded scene lacks bodies[0].mesh, bodies[0].reference_material"
-            f" or material_bounds ({exc})"
-        ) from exc
+    name = scene.attacked_template
+    mesh = template_mesh(scene, name, size)
+    ref = scene.templates[name].reference
+    return mesh, MaterialField.uniform(mesh.num_tets, ref.E, ref.nu, ref.rho), scene.bounds
 
 
 def table_moments(m) -> np.ndarray:
@@ -126,7 +114,7 @@ def run(args, load_body=None) -> int:
     """The command. ``load_body(scene) -> (TetMesh, MaterialField, MaterialBounds)`` defaults to
     ``_load_scene_body`` (another loader serves bodies that are not scenes, e.g. in tests)."""
     try:
-        return _run(args, load_body or _load_scene_body)
+        return _run(args, load_body or (lambda n: _load_scene_body(n, getattr(args, "size", "full"))))
     except (NotImplementedError, ValueError, FileNotFoundError) as exc:
         print(f"rbadv moments: error: {exc}", file=sys.stderr)
         return 2
