@@ -14,7 +14,7 @@ of the loss along one random direction of all four fields (relative steps 1e-4; 
 second order, as alpha = 1 is its upper bound) against the adjoint's directional derivative,
 both at ``--fd-newton-tol`` (1e-9 m/s: at the default tolerance the impact steps keep ~0.5 N
 residual forces and FD is noise). Memory: peak RSS, and the resident-set growth over the
-forward (what the tape holds: states, per-step factors). ``--compare-checkpoint`` reruns
+first forward (what the tape holds: states, per-step factors). ``--compare-checkpoint`` reruns
 forward + backward in checkpoint mode in a child process and adds its figures under
 "checkpoint_mode". The machines are shared and noisy: the load average is recorded.
 """
@@ -147,7 +147,8 @@ def main(argv=None) -> int:
         qs, vs = differentiable_rollout(model, mat, args.steps, checkpoint=args.checkpoint, record=rec)
         loss = final_pose_loss(qs[-1], rest, lumped(model, mat.rho, mat.alpha), a, B)
         t1 = time.perf_counter()
-        rss1 = current_rss_mb()
+        if not runs:  # the tape's memory: resident-set growth over the first forward
+            tape_mb = current_rss_mb() - rss0
         loss.backward()
         t2 = time.perf_counter()
         runs.append((t1 - t0, t2 - t1))
@@ -163,7 +164,7 @@ def main(argv=None) -> int:
         forward_s=forward_s, backward_s=backward_s, backward_over_forward=ratio,
         runs_forward_backward_s=runs,
         peak_rss_mb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0, loss=float(loss.detach()),
-        grad_norm=grad_norm, rss_growth_over_forward_mb=rss1 - rss0, load_average_1min=[load0, os.getloadavg()[0]],
+        grad_norm=grad_norm, rss_growth_over_forward_mb=tape_mb, load_average_1min=[load0, os.getloadavg()[0]],
         grad_norms={k: float(g.norm()) for k, g in zip(("E", "nu", "rho", "alpha"), grads)},
         newton_iterations=[s["newton_iterations"] for s in rec["forward"]],
         cg_iterations=[s["cg_iterations"] for s in bwd][::-1],
@@ -174,7 +175,7 @@ def main(argv=None) -> int:
         kappa_held_constant=True, torch_threads=torch.get_num_threads(), machine=platform.machine(), python=platform.python_version(),
     )
     print(f"forward {forward_s:.2f} s, backward {backward_s:.3f} s, ratio {ratio:.4f} (medians of {len(runs)}), "
-          f"peak RSS {out['peak_rss_mb']:.0f} MB (+{rss1 - rss0:.0f} MB over the forward), |grad| {grad_norm:.4g}",
+          f"peak RSS {out['peak_rss_mb']:.0f} MB (+{tape_mb:.0f} MB over the first forward), |grad| {grad_norm:.4g}",
           flush=True)
     print(f"CG iterations per step {out['cg_iterations']}", flush=True)
 

@@ -533,7 +533,11 @@ def differentiable_rollout(sim_or_model, material: Material | None = None, steps
     requires_grad=True to differentiate with respect to them. checkpoint: keep only
     states (and per-step contact sets), refactorise each step in backward.
     friction_lag: "differentiate" (default) or "frozen" (module docstring). record: a
-    dict that receives "forward" and "backward" per-step statistics lists.
+    dict that receives "forward" (wall_s, newton_iterations) and "backward" per-step
+    statistics lists, the latter in backward order: cg_iterations, projected_rel_residual
+    (sqrt(r^T P^-1 r / g^T P^-1 g) after one CG step: 0 where the preconditioner is the
+    exact H), residual_N (largest residual force left by the forward [N]), contact_pairs,
+    preconditioner ("forward", "reused", "refactorised"), refactor_s, wall_s.
     """
     if friction_lag not in FRICTION_LAG_MODES:
         raise ValueError(f"friction_lag: {friction_lag!r} is not one of {FRICTION_LAG_MODES}")
