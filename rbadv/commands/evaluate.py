@@ -1,0 +1,86 @@
+"""``rbadv evaluate SCENE --material PATH|reference|random:SEED [--size full|small] [--json] [--out DIR]``.
+
+Runs the scene's demo stage in MuJoCo and PyBullet (reference and adversarial moments) and in
+the FEM (stiff baseline, reference, adversarial), applies the scene's outcome rule, compares
+directions after the impact, and writes ``evaluation.json``, ``evaluation.png``,
+``trajectories.npz``, ``evaluation.rrd`` and ``evaluation.mcap`` into ``--out`` (default
+``logs/evaluate-SCENE-SIZE-TIMESTAMP``). Prints a table (on stderr with ``--json``, whose
+stdout carries the report's JSON and nothing else). See ``rbadv.evaluation``.
+"""
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("scene", help="scene name (envs/<scene>.toml: ball, star, bunny, cubes, bat) or path")
+    parser.add_argument("--material", default="reference", metavar="PATH|reference|random:SEED",
+                        help="adversarial input: a MaterialField .npz on the attacked template's mesh at --size,"
+                             " 'reference', or 'random:SEED' (a random field projected onto the reference's moments)")
+    parser.add_argument("--size", choices=("full", "small"), default="full", help="mesh size (default full)")
+    parser.add_argument("--json", action="store_true", help="print only the report's JSON on stdout")
+    parser.add_argument("--out", metavar="DIR", help="output folder (default logs/evaluate-SCENE-SIZE-TIMESTAMP)")
+    parser.add_argument("--skip-fem", action="store_true", help="rigid engines only (FEM runs reported as skipped)")
+    parser.add_argument("--duration", type=float, metavar="S",
+                        help="simulate only the first S seconds of the demo, in every run (default: all of it)")
+    parser.add_argument("--refresh-calibration", action="store_true", help="redo the cached restitution calibration")
+    parser.add_argument("--no-calibration", action="store_true",
+                        help="use the engines' default contact parameters (no FEM calibration run)")
+    parser.add_argument("--calibration-cache", metavar="DIR",
+                        help="folder of cached calibrations (default .cache/calibration in the repository)")
+    parser.add_argument("--no-logs", action="store_true", help="do not write the .rrd and .mcap logs")
+    parser.add_argument("--progress", action="store_true", help="FEM progress bars (stderr)")
+
+
+@contextlib.contextmanager
+def _stdout_to_stderr():
+    """Send file descriptor 1 to stderr (C libraries such as PyBullet print to it directly)."""
+    sys.stdout.flush()
+    saved = os.dup(1)
+    try:
+        os.dup2(2, 1)
+        yield
+    finally:
+        sys.stdout.flush()
+        os.dup2(saved, 1)
+        os.close(saved)
+
+
+def run(args) -> int:
+    from rbadv.errors import SimulationError
+
+    if args.duration is not None and not args.duration > 0:
+        print(f"rbadv evaluate: error: --duration: must be > 0 s, got {args.duration}", file=sys.stderr)
+        return 2
+    redirect = _stdout_to_stderr() if args.json else contextlib.nullcontext()
+    try:
+        with redirect:
+            from rbadv.evaluation import evaluate, format_table, write_outputs
+            from rbadv.logging import to_jsonable
+
+            from rbadv.evaluation import CACHE_DIR
+
+            ev = evaluate(args.scene, args.material, size=args.size, skip_fem=args.skip_fem,
+                          duration=args.duration, calibrate=not args.no_calibration,
+                          calibration_cache=args.calibration_cache or CACHE_DIR,
+                          refresh_calibration=args.refresh_calibration, progress=args.progress)
+            out = args.out or str(Path("logs") / f"evaluate-{ev.report['scene']}-{args.size}-"
+                                                  f"{time.strftime('%Y%m%d-%H%M%S')}")
+            write_outputs(ev, out, logs=not args.no_logs)
+            table = format_table(ev.report)
+            print(table, file=sys.stderr if args.json else sys.stdout)
+            print(f"wrote {out}/evaluation.json", file=sys.stderr)
+            text = json.dumps(to_jsonable(ev.report, "report"))
+    except (ValueError, SimulationError, FileNotFoundError) as exc:
+        print(f"rbadv evaluate: error: {exc}", file=sys.stderr)
+        return 2
+    if args.json:
+        sys.stdout.write(text + "\n")
+        sys.stdout.flush()
+    return 0

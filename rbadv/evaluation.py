@@ -1,0 +1,779 @@
+"""The evaluation: MuJoCo and PyBullet against the FEM on a scene's ``demo`` stage.
+
+Seven runs, all started from the same ``build_stage(scene, "demo", size)`` state and sampled
+every stage step h from 0 (:data:`RUN_NAMES`):
+
+- ``mujoco_reference``, ``mujoco_adversarial``, ``pybullet_reference``,
+  ``pybullet_adversarial``: the rigid engines (``rbadv.rigid.from_scene``), bodies given the
+  ten moments of the reference material or of the adversarial field;
+- ``fem_stiff`` (E = 1e13 Pa baseline), ``fem_reference``, ``fem_adversarial``: the FEM, read
+  as rigid motions by ``rbadv.scenes.outcome.rigid_motion``.
+
+Restitution: neither engine takes one the way the FEM produces it, so per scene, size and
+engine the contact parameter is calibrated (:func:`calibrate_scene`, cached under
+``.cache/calibration/``) so that the uniform reference object's first rebound in the
+``construct`` stage has the normal restitution the stiff FEM baseline shows there. It is
+never tuned on an adversarial object.
+
+The report (:func:`evaluate`; JSON-ready) holds each run's outcome (the scene's rule), the
+largest deviation of the rigid reference from the rigid adversarial run per engine (surface
+points, [m]), the angle between the directions of motion after the impact for named pairs
+(:data:`ANGLE_PAIRS`), and the calibration. :func:`write_outputs` writes it with a figure, the
+trajectories (``trajectories.npz``) and ``.rrd`` / ``.mcap`` logs.
+
+Material inputs (:func:`resolve_material`): ``reference``; ``random:SEED`` (a field drawn in
+the scene's bounds and projected exactly onto the reference's ten moments, the adversarial
+stand-in until attacks exist); or a ``.npz`` path (``MaterialField.save``) on the attacked
+template's mesh at the chosen size.
+"""
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from rbadv.errors import SimulationError
+from rbadv.material_field import MaterialField, load_material
+from rbadv.trajectory import RigidTrajectory, Trajectory
+
+RUN_NAMES = (
+    "mujoco_reference",
+    "mujoco_adversarial",
+    "pybullet_reference",
+    "pybullet_adversarial",
+    "fem_stiff",
+    "fem_reference",
+    "fem_adversarial",
+)
+"""the seven runs of an evaluation"""
+
+ENGINES = ("mujoco", "pybullet")
+
+ANGLE_PAIRS = (
+    ("fem_stiff", "mujoco_reference"),
+    ("fem_stiff", "pybullet_reference"),
+    ("mujoco_reference", "pybullet_reference"),
+    ("fem_reference", "fem_stiff"),
+    ("fem_adversarial", "fem_reference"),
+    ("fem_adversarial", "fem_stiff"),
+    ("mujoco_adversarial", "mujoco_reference"),
+    ("pybullet_adversarial", "pybullet_reference"),
+)
+"""pairs (a, b) whose directions of motion after the impact are compared; key ``a_vs_b``"""
+
+ROUND_OFF = 1e-15
+"""relative mass change of the round-off sensitivity run (``rigid_round_off_sensitivity_m``)"""
+
+CACHE_DIR = Path(__file__).resolve().parents[1] / ".cache" / "calibration"
+"""default calibration cache folder (git-ignored)"""
+
+CALIBRATION_VERSION = 2
+"""bump when the calibration procedure changes: cached results of other versions are redone"""
+
+SIZES = ("full", "small")
+
+
+def _log(msg: str) -> None:
+    print(msg, file=sys.stderr, flush=True)
+
+
+# ------------------------------------------------------------------------------------------ material
+@dataclass
+class MaterialInput:
+    """The adversarial input of an evaluation."""
+
+    field: MaterialField
+    """per-tet material on the attacked template's mesh (shape (T,) arrays)"""
+    spec: str
+    """what was asked: "reference", "random:SEED" or a path"""
+    description: str
+    moments_reference: np.ndarray
+    """ten moments of the uniform reference on the template mesh, (10,)"""
+    moments_field: np.ndarray
+    """ten moments of ``field`` on the template mesh, (10,)"""
+    max_relative_moment_error: float
+    """max |m_field - m_ref| / scale (scales m0, m0 L, m0 L²)"""
+    path: str | None = None
+
+
+def reference_field(scene, size: str) -> MaterialField:
+    """The attacked template's uniform reference material on its mesh at ``size``."""
+    from rbadv.scenes.build import template_mesh
+
+    tname = scene.attacked_template
+    mesh = template_mesh(scene, tname, size)
+    r = scene.templates[tname].reference
+    return MaterialField.uniform(mesh.num_tets, r.E, r.nu, r.rho, 1.0)
+
+
+def resolve_material(scene, spec: str, size: str = "small") -> MaterialInput:
+    """Turn ``--material`` (``reference``, ``random:SEED`` or a ``.npz`` path) into a field on the
+    attacked template's mesh; ValueError for a bad spec, seed, tet count or bound."""
+    from rbadv.moments import (
+        body_size,
+        moment_matrix,
+        moment_scales,
+        project_material_field,
+        relative_moment_errors,
+    )
+    from rbadv.scenes.build import template_mesh
+
+    if size not in SIZES:
+        raise ValueError(f"size: {size!r} is not one of {SIZES}")
+    if not isinstance(spec, str) or not spec:
+        raise ValueError("material: expected 'reference', 'random:SEED' or a path to a .npz field")
+    tname = scene.attacked_template
+    mesh = template_mesh(scene, tname, size)
+    A = moment_matrix(mesh.vertices, mesh.tets)
+    V = mesh.volumes
+    ref = reference_field(scene, size)
+    m_ref = A @ ref.per_tet_mass(V)
+    path = None
+    if spec == "reference":
+        fld, desc = ref, f"reference (uniform {tname})"
+    elif spec.startswith("random:"):
+        seed_s = spec.split(":", 1)[1]
+        try:
+            seed = int(seed_s)
+        except ValueError:
+            raise ValueError(f"material: random seed {seed_s!r} is not an integer (allowed: random:SEED, SEED >= 0)") from None
+        if seed < 0:
+            raise ValueError(f"material: random seed {seed} (allowed: integers >= 0)")
+        raw = MaterialField.random(mesh.num_tets, scene.bounds, seed)
+        fld, _ = project_material_field(raw, mesh.vertices, mesh.tets, scene.bounds, m_ref, A=A, volumes=V)
+        desc = f"random field (seed {seed}) in the scene's bounds, projected onto the reference's ten moments"
+    else:
+        p = Path(spec)
+        if not p.exists():
+            raise ValueError(f"material: {spec!r} is neither 'reference', 'random:SEED' nor an existing file")
+        fld, _ = load_material(p)
+        if fld.num_tets != mesh.num_tets:
+            raise ValueError(f"material: {spec} has {fld.num_tets} tets, the {tname} mesh at size {size!r} has"
+                             f" {mesh.num_tets} (was it made for another size?)")
+        fld.validate(scene.bounds, name=str(spec))
+        desc, path = f"material file {spec}", str(p)
+    m_f = A @ fld.per_tet_mass(V)
+    err = float(relative_moment_errors(m_f, m_ref, moment_scales(m_ref[0], body_size(mesh.vertices))).max())
+    return MaterialInput(fld, spec, desc, m_ref, m_f, err, path)
+
+
+# ------------------------------------------------------------------------------------------ calibration
+def calibration_body(scene, stage: str = "construct") -> str:
+    """The body whose first rebound is calibrated: the first unswung body of the attacked
+    template in ``stage``, else its first unswung body (the bat scene: the ball)."""
+    insts = [b for b in scene.stage(stage).bodies if b.swing is None]
+    if not insts:
+        raise ValueError(f"{scene.path}: stage {stage} has no free body to calibrate on")
+    for b in insts:
+        if scene.templates[b.template].attacked:
+            return b.name
+    return insts[0].name
+
+
+def calibration_normal(scene, stage: str = "construct"):
+    """The impact normal used by the calibration: the normal of the stage's only obstacle when
+    that is a plane, else None (the direction of the contact impulse, which is the normal for
+    frictionless contact)."""
+    obs = scene.stage(stage).obstacles
+    if len(obs) == 1 and obs[0].type == "plane":
+        return np.asarray(obs[0].params["normal"], float)
+    return None
+
+
+def _plane_hit_time(points: np.ndarray, v: np.ndarray, g: np.ndarray, normal, point) -> float:
+    """First time [s] a set of points (n, 3) moving rigidly with velocity v (3,) under gravity
+    g (3,) (no rotation) reaches the plane, inf if never."""
+    n = np.asarray(normal, float)
+    d0 = float(((points - np.asarray(point, float)) @ n).min())
+    a, b, c = 0.5 * float(g @ n), float(v @ n), d0
+    if abs(a) < 1e-300:
+        return c / -b if b < 0 else np.inf
+    disc = b * b - 4 * a * c
+    if disc < 0:
+        return np.inf
+    roots = sorted(((-b - np.sqrt(disc)) / (2 * a), (-b + np.sqrt(disc)) / (2 * a)))
+    pos = [r for r in roots if r >= 0]
+    return pos[0] if pos else np.inf
+
+
+def calibration_scene(scene, size: str = "small"):
+    """``scene`` with its construct stage reduced to a clean first rebound: when the stage has
+    several obstacles, all planes, only the plane the calibration body reaches first
+    (ballistically, from the stage start) is kept — the star's floor and wall contacts
+    overlap in time in the FEM, which would make one blurred 'impact' of both. Returns
+    (scene, kept obstacle names)."""
+    from rbadv.scenes.build import build_stage
+
+    st = scene.construct
+    names = [o.name for o in st.obstacles]
+    if len(st.obstacles) <= 1 or any(o.type != "plane" for o in st.obstacles):
+        return scene, names
+    body = calibration_body(scene)
+    sm = build_stage(scene, "construct", size=size)
+    b = next(x for x in sm.bodies if x.instance.name == body)
+    pts = b.mesh.vertices[b.mesh.surface_vertices]
+    v = b.velocity.mean(0)
+    g = np.zeros(3) if scene.gravity is None else np.asarray(scene.gravity, float)
+    times = [_plane_hit_time(pts, v, g, o.params["normal"], o.params["point"]) for o in st.obstacles]
+    k = int(np.argmin(times))
+    reduced = dataclasses.replace(scene, construct=dataclasses.replace(st, obstacles=[st.obstacles[k]]))
+    return reduced, [names[k]]
+
+
+def default_calibration(scene) -> dict:
+    """The calibration record of the engines' default contact parameters (no calibration)."""
+    from rbadv.rigid.spec import MujocoContactParams, PybulletContactParams
+
+    out = dict(scene=scene.name, status="uncalibrated", target=None, cached=False)
+    for engine, params in (("mujoco", MujocoContactParams()), ("pybullet", PybulletContactParams())):
+        knob = "damping" if engine == "mujoco" else "restitution"
+        out[engine] = dict(knob=knob, value=float(getattr(params, knob)), params=dataclasses.asdict(params),
+                           e_normal=None, tangential_ratio=None, status="uncalibrated", reach=None)
+    return out
+
+
+def _cache_key(scene, size: str) -> str:
+    h = hashlib.sha256()
+    h.update(Path(scene.path).read_bytes())
+    h.update(f"|{size}|v{CALIBRATION_VERSION}".encode())
+    return h.hexdigest()
+
+
+def _impact_dict(m) -> dict:
+    return dict(e_normal=float(m.e_normal),
+                tangential_ratio=None if m.tangential_ratio is None else float(m.tangential_ratio),
+                normal=m.normal.tolist(), t_in_s=m.t_in, t_out_s=m.t_out, t_impact_s=m.t_impact,
+                v_in=m.v_in.tolist(), v_out=m.v_out.tolist())
+
+
+def params_from_dict(engine: str, d: dict):
+    """Engine contact parameters from their dict (``dataclasses.asdict``)."""
+    from rbadv.rigid.spec import MujocoContactParams, PybulletContactParams
+
+    cls = {"mujoco": MujocoContactParams, "pybullet": PybulletContactParams}.get(engine)
+    if cls is None:
+        raise ValueError(f"engine: 'mujoco' or 'pybullet', got {engine!r}")
+    return cls(**d)
+
+
+def _concat(a: Trajectory, b: Trajectory) -> Trajectory:
+    """``a`` followed by ``b`` (a rollout continued from ``a``'s last state; b's sample 0 is a's last)."""
+    return dataclasses.replace(
+        a, times=np.concatenate([a.times, b.times[1:]]), positions=np.concatenate([a.positions, b.positions[1:]]),
+        velocities=np.concatenate([a.velocities, b.velocities[1:]]),
+        diagnostics={k: np.concatenate([v, b.diagnostics[k]]) for k, v in a.diagnostics.items() if k in b.diagnostics})
+
+
+def fem_first_rebound(sim, max_steps: int, body: str, gravity, *, normal=None, chunk: int = 4,
+                      settle: int = 3):
+    """Run ``sim`` (a Simulator) in chunks until ``body``'s first impact is over — ``settle``
+    samples of free motion after it, so BDF-2's history has died down to (1/3)^settle of the
+    jump — or ``max_steps``; returns (trajectory, ImpactMeasure of ``first_impact``)."""
+    from rbadv.rigid.restitution import first_impact
+    from rbadv.scenes.outcome import rigid_motion
+
+    traj, done, st = None, 0, None
+    while done < max_steps:
+        n = min(chunk, max_steps - done)
+        part = sim.rollout(n, state=st)
+        st = sim.final_state
+        traj = part if traj is None else _concat(traj, part)
+        done += n
+        try:
+            m = first_impact(rigid_motion(traj, body), gravity, normal=normal)
+        except ValueError:
+            continue
+        if m.t_out + (settle - 0.5) * (traj.times[1] - traj.times[0]) <= traj.times[-1] and m.t_out < traj.times[-1]:
+            return traj, first_impact(rigid_motion(traj, body), gravity, normal=normal)
+    if traj is None:
+        raise ValueError("max_steps: must be >= 1")
+    return traj, first_impact(rigid_motion(traj, body), gravity, normal=normal)
+
+
+def _knob_ends(engine: str) -> tuple:
+    """The two ends of the calibration knob's range (as ``rbadv.rigid.calibrate_restitution``
+    searches it): MuJoCo damping ratio 0 and 2 at the default stiffness, PyBullet restitution
+    1 and 0."""
+    from rbadv.rigid.spec import MujocoContactParams, PybulletContactParams
+
+    if engine == "mujoco":
+        base = MujocoContactParams()
+        return dataclasses.replace(base, damping=0.0), dataclasses.replace(base, damping=2.0 * 2.0 * float(np.sqrt(base.stiffness)))
+    base = PybulletContactParams()
+    return dataclasses.replace(base, restitution=1.0), dataclasses.replace(base, restitution=0.0)
+
+
+def calibrate_scene(scene, size: str = "small", *, cache_dir: str | Path | None = CACHE_DIR,
+                    refresh: bool = False, progress: bool = False) -> dict:
+    """Per engine, the contact parameters whose first rebound of the uniform reference object
+    in the ``construct`` stage matches the stiff FEM baseline's normal restitution there.
+
+    The stage is :func:`calibration_scene`'s (first-hit plane only when it has several), the
+    body :func:`calibration_body`'s, the normal :func:`calibration_normal`'s; the FEM runs
+    only until the rebound is over (:func:`fem_first_rebound`). Knobs: MuJoCo's contact
+    damping (stiffness fixed), PyBullet's restitution (``rbadv.rigid.calibrate_restitution``).
+
+    Returns a JSON-ready dict: ``target`` (the FEM measure: e_normal, tangential_ratio,
+    normal, ...; ``body``, ``fem_wall_s``), per engine ``{knob, value, params, e_normal,
+    tangential_ratio, status}`` (status "ok", or "out_of_reach" with the engine's ``reach``
+    [e_min, e_max] when the target lies outside it and the nearest end is used), and
+    ``cached``. Results are cached in ``cache_dir/<scene>_<size>.json`` (None: no cache)
+    keyed by the scene file's bytes, the size and :data:`CALIBRATION_VERSION`.
+    """
+    from rbadv.rigid.from_scene import rigid_scene_from_stage
+    from rbadv.rigid.restitution import calibrate_restitution, measure_restitution
+    from rbadv.scenes.build import build_stage
+
+    if size not in SIZES:
+        raise ValueError(f"size: {size!r} is not one of {SIZES}")
+    key = _cache_key(scene, size)
+    cache = None if cache_dir is None else Path(cache_dir) / f"{scene.name}_{size}.json"
+    if cache is not None and cache.exists() and not refresh:
+        try:
+            data = json.loads(cache.read_text())
+            if data.get("key") == key:
+                data["cached"] = True
+                return data
+        except (OSError, ValueError):
+            pass
+    body = calibration_body(scene)
+    cscene, kept = calibration_scene(scene, size)
+    normal = calibration_normal(cscene)
+    g = np.zeros(3) if scene.gravity is None else np.asarray(scene.gravity, float)
+    sm = build_stage(cscene, "construct", size=size)
+    t0 = time.perf_counter()
+    traj, fem = fem_first_rebound(sm.simulator("stiff"), sm.steps, body, g, normal=normal)
+    fem_wall = time.perf_counter() - t0
+    rs = rigid_scene_from_stage(sm, "reference")
+    out = dict(key=key, version=CALIBRATION_VERSION, scene=scene.name, size=size, stage="construct",
+               obstacles=kept,
+               target=dict(source="fem_stiff", body=body, fem_steps=traj.num_samples - 1, stage_steps=sm.steps,
+                           fem_wall_s=fem_wall,
+                           normal_given=None if normal is None else normal.tolist(), **_impact_dict(fem)))
+    for engine in ENGINES:
+        t1 = time.perf_counter()
+        status = "ok"
+        ends = _knob_ends(engine)
+        e_ends = [measure_restitution(engine, lambda: rs, p, body=body, normal=normal)[0] for p in ends]
+        reach = [min(e_ends), max(e_ends)]
+        if reach[0] <= fem.e_normal <= reach[1]:
+            params, _ = calibrate_restitution(engine, fem.e_normal, lambda: rs, body=body, normal=normal,
+                                              return_measure=True)
+        else:  # out of the engine's reach: the nearest end, flagged in the report
+            params = ends[int(np.argmin([abs(e - fem.e_normal) for e in e_ends]))]
+            status = "out_of_reach"
+        e, tan = measure_restitution(engine, lambda: rs, params, body=body, normal=normal)
+        knob = "damping" if engine == "mujoco" else "restitution"
+        out[engine] = dict(knob=knob, value=float(getattr(params, knob)), params=dataclasses.asdict(params),
+                           e_normal=float(e), tangential_ratio=None if tan is None else float(tan),
+                           status=status, reach=reach, wall_s=time.perf_counter() - t1)
+    if cache is not None:
+        cache.parent.mkdir(parents=True, exist_ok=True)
+        tmp = cache.with_suffix(".partial")
+        tmp.write_text(json.dumps(out, indent=1))
+        tmp.replace(cache)
+    out["cached"] = False
+    return out
+
+
+# ------------------------------------------------------------------------------------------ measures
+def surface_points(traj: RigidTrajectory, local: np.ndarray, com_local: np.ndarray) -> np.ndarray:
+    """World positions (S, n, 3) [m] of mesh-frame points ``local`` (n, 3) along ``traj``
+    whose centre of mass sits at ``com_local`` (3,) in the mesh frame (rotation since sample 0)."""
+    from rbadv.rigid.kinematics import quat_to_matrix
+
+    R = quat_to_matrix(traj.quat)
+    return traj.com[:, None, :] + np.einsum("sij,nj->sni", R, np.asarray(local) - com_local)
+
+
+def max_deviation(a: dict, b: dict, bodies) -> tuple[float, float]:
+    """(largest surface-point distance [m], largest com distance [m]) between runs ``a`` and
+    ``b`` ({name: RigidTrajectory}) over every sample and every body in ``bodies``
+    (RigidBody list of run a's scene, giving surfaces and mesh-frame coms)."""
+    pts, com = 0.0, 0.0
+    for body in bodies:
+        ta, tb = a[body.name], b[body.name]
+        if ta.com.shape != tb.com.shape:
+            raise ValueError(f"{body.name}: runs have {ta.com.shape[0]} and {tb.com.shape[0]} samples")
+        pa = surface_points(ta, body.vertices, body.com)
+        pb = surface_points(tb, body.vertices, body.com)
+        pts = max(pts, float(np.linalg.norm(pa - pb, axis=-1).max()))
+        com = max(com, float(np.linalg.norm(ta.com - tb.com, axis=-1).max()))
+    return pts, com
+
+
+def angle_rule(scene) -> tuple[str, float | None]:
+    """(body, after [s]) of the scene's direction rule: the outcome's ``direction`` body and
+    ``after``; for other rules the outcome's body (else the first free attacked body) with
+    ``after`` None: from the end of its first impact."""
+    out = scene.outcome
+    if out["rule"] == "direction":
+        return out["body"], float(out.get("after", 0.0))
+    if "body" in out:
+        return out["body"], None
+    return calibration_body(scene, "demo"), None
+
+
+def direction_after(rt: RigidTrajectory, after: float) -> np.ndarray:
+    from rbadv.scenes.outcome import motion_direction
+
+    return motion_direction(rt, after)
+
+
+def first_impact_end(rt: RigidTrajectory, gravity) -> float | None:
+    """Time [s] after the stage start at which ``rt``'s first impact has ended, or None."""
+    from rbadv.rigid.restitution import first_impact
+
+    try:
+        return float(first_impact(rt, gravity).t_out - rt.times[0])
+    except ValueError:
+        return None
+
+
+# ------------------------------------------------------------------------------------------ runs
+@dataclass
+class Evaluation:
+    """What :func:`evaluate` produced."""
+
+    report: dict
+    """JSON-ready report (see :func:`evaluate`)"""
+    motions: dict[str, dict[str, RigidTrajectory]]
+    """run -> body -> rigid motion, all on the common sample times ``report["times"]``"""
+    fem: dict[str, Trajectory] = field(default_factory=dict)
+    """FEM run -> its full trajectory"""
+    surfaces: dict[str, tuple[np.ndarray, np.ndarray]] = field(default_factory=dict)
+    """free body -> (surface vertices in the body frame: origin at its com at sample 0, (n, 3);
+    faces (m, 3)) for the logs"""
+
+
+def _run_rigid(engine: str, rs, params) -> tuple[dict, float]:
+    from rbadv.rigid.restitution import simulate
+
+    t0 = time.perf_counter()
+    out = simulate(engine, rs, params)
+    return out, time.perf_counter() - t0
+
+
+def _run_fem(scene, size: str, which: str, fld, steps: int, progress: bool):
+    from rbadv.scenes.build import build_stage
+    from rbadv.scenes.outcome import rigid_motion
+
+    sm = build_stage(scene, "demo", size=size)
+    sim = sm.simulator(which, fld if which == "adversarial" else None)
+    t0 = time.perf_counter()
+    traj = sim.rollout(steps, progress=progress)
+    wall = time.perf_counter() - t0
+    motions = {n: rigid_motion(traj, n, source=f"fem_{which}") for n in traj.body_names}
+    return traj, motions, wall
+
+
+def evaluate(
+    scene_name,
+    material: str = "reference",
+    *,
+    size: str = "small",
+    skip_fem: bool = False,
+    duration: float | None = None,
+    calibrate: bool = True,
+    calibration_cache: str | Path | None = CACHE_DIR,
+    refresh_calibration: bool = False,
+    progress: bool = False,
+    verbose: bool = True,
+) -> Evaluation:
+    """Run the seven runs of ``scene_name`` (a scene name, path or loaded Scene) and compare.
+
+    material: "reference", "random:SEED" or a .npz path (:func:`resolve_material`); size:
+    "full" or "small" meshes; skip_fem: rigid runs only (FEM runs reported as skipped);
+    duration [s]: simulate only this much of the demo (every run; default the whole stage);
+    calibrate: False uses the engines' default contact parameters (quick checks; the report
+    says "uncalibrated"); calibration_cache: folder of cached calibrations (None: none).
+    Progress lines go to stderr when ``verbose``.
+
+    Report keys: scene, size, stage, material, h_s, duration_s, num_samples, times, engine
+    (substeps, engine_step_s, friction, gravity), calibration (:func:`calibrate_scene`),
+    moments, runs (name -> {status "ok"|"failed"|"skipped", outcome (the rule's dict or
+    None), wall_s, final_com, error}), rigid_reference_vs_adversarial_max_m (engine ->
+    largest surface-point distance), rigid_reference_vs_adversarial_com_max_m,
+    rigid_round_off_sensitivity_m (engine -> the same distance between the reference run and
+    a copy with every mass × (1 + 1e-15): how much the engine itself amplifies a round-off
+    change of its input, e.g. in chaotic multi-contact runs), angle_rule,
+    directions (run -> unit vector), angles_deg (``a_vs_b`` -> degrees, scene rule),
+    impact_end_s and angles_after_impact_deg (from the end of the first impact in fem_stiff,
+    else mujoco_reference), max_com_distance_m (pair -> m), outcomes_agree.
+    """
+    from rbadv.rigid.from_scene import rigid_scene_from_stage
+    from rbadv.scenes import load_scene
+    from rbadv.scenes.build import build_stage
+    from rbadv.scenes.outcome import evaluate_outcome
+
+    say = _log if verbose else (lambda msg: None)
+    scene = load_scene(scene_name) if isinstance(scene_name, (str, Path)) else scene_name
+    if size not in SIZES:
+        raise ValueError(f"size: {size!r} is not one of {SIZES}")
+    mat = resolve_material(scene, material, size)
+    say(f"[{scene.name}] material: {mat.description} (moment error {mat.max_relative_moment_error:.2e})")
+    t0 = time.perf_counter()
+    if calibrate:
+        calib = calibrate_scene(scene, size, cache_dir=calibration_cache, refresh=refresh_calibration,
+                                progress=progress)
+    else:
+        calib = default_calibration(scene)
+    say(f"[{scene.name}] calibration ({'cached' if calib['cached'] else f'{time.perf_counter() - t0:.1f} s'}): "
+        + _calibration_line(calib))
+    sm = build_stage(scene, "demo", size=size)
+    stage = scene.demo
+    rs = {"reference": rigid_scene_from_stage(sm, "reference", duration=duration),
+          "adversarial": rigid_scene_from_stage(sm, "adversarial", mat.field, duration=duration)}
+    times = rs["reference"].sample_times
+    steps = len(times) - 1
+    g = rs["reference"].gravity
+    motions: dict[str, dict[str, RigidTrajectory]] = {}
+    runs: dict[str, dict] = {}
+    for engine in ENGINES:
+        params = params_from_dict(engine, calib[engine]["params"])
+        for which in ("reference", "adversarial"):
+            name = f"{engine}_{which}"
+            out, wall = _run_rigid(engine, rs[which], params)
+            for rt in out.values():
+                rt.source = name
+            motions[name] = out
+            runs[name] = dict(status="ok", wall_s=wall)
+            say(f"[{scene.name}] {name}: {wall:.2f} s")
+    fem: dict[str, Trajectory] = {}
+    for which in ("stiff", "reference", "adversarial"):
+        name = f"fem_{which}"
+        if skip_fem:
+            runs[name] = dict(status="skipped", outcome=None)
+            continue
+        say(f"[{scene.name}] {name}: {steps} steps of h = {stage.h} s ...")
+        t1 = time.perf_counter()
+        try:
+            traj, mo, wall = _run_fem(scene, size, which, mat.field, steps, progress)
+        except SimulationError as exc:
+            part = getattr(exc, "trajectory", None)
+            done = 0 if part is None else part.num_samples - 1
+            wall = time.perf_counter() - t1
+            runs[name] = dict(status="failed", outcome=None, error=str(exc), steps_completed=done, wall_s=wall,
+                              s_per_step=wall / max(done, 1))
+            say(f"[{scene.name}] {name}: FAILED after {done} steps ({wall:.1f} s): {exc}")
+            continue
+        fem[name] = traj
+        motions[name] = mo
+        runs[name] = dict(status="ok", wall_s=wall, s_per_step=wall / steps,
+                          newton_iterations_mean=float(np.mean(traj.diagnostics["newton_iterations"])))
+        say(f"[{scene.name}] {name}: {wall:.1f} s ({wall / steps:.3f} s/step)")
+    # outcomes
+    for name, mo in motions.items():
+        runs[name]["outcome"] = evaluate_outcome(scene.outcome, mo)
+        runs[name]["final_com"] = {b: rt.com[-1].tolist() for b, rt in mo.items()}
+    # rigid reference vs adversarial, and the engines' own sensitivity to a round-off change
+    dev, dev_com, sens = {}, {}, {}
+    bumped = dataclasses.replace(rs["reference"], bodies=[dataclasses.replace(b, mass=b.mass * (1.0 + ROUND_OFF))
+                                                          for b in rs["reference"].bodies])
+    for engine in ENGINES:
+        dev[engine], dev_com[engine] = max_deviation(motions[f"{engine}_reference"], motions[f"{engine}_adversarial"],
+                                                     rs["reference"].bodies)
+        out, _ = _run_rigid(engine, bumped, params_from_dict(engine, calib[engine]["params"]))
+        sens[engine] = max_deviation(motions[f"{engine}_reference"], out, rs["reference"].bodies)[0]
+    # directions and angles
+    body, after = angle_rule(scene)
+    base = "fem_stiff" if "fem_stiff" in motions else "mujoco_reference"
+    t_imp = first_impact_end(motions[base][body], g)
+    rule_after = after if after is not None else (t_imp or 0.0)
+    directions, dirs_imp = {}, {}
+    for name, mo in motions.items():
+        if body in mo:
+            directions[name] = direction_after(mo[body], rule_after)
+            dirs_imp[name] = direction_after(mo[body], t_imp or 0.0)
+    from rbadv.scenes.outcome import angle_between_deg
+
+    angles, angles_imp, dist = {}, {}, {}
+    for a, b in ANGLE_PAIRS:
+        if a in directions and b in directions:
+            k = f"{a}_vs_{b}"
+            angles[k] = angle_between_deg(directions[a], directions[b])
+            angles_imp[k] = angle_between_deg(dirs_imp[a], dirs_imp[b])
+            dist[k] = max(float(np.linalg.norm(motions[a][n].com - motions[b][n].com, axis=-1).max())
+                          for n in motions[a] if n in motions[b])
+    labels = {n: r["outcome"]["label"] for n, r in runs.items() if r.get("outcome")}
+    trio = [n for n in ("fem_stiff", "mujoco_reference", "pybullet_reference") if n in labels]
+    rigid_bodies = rs["reference"].bodies
+    surfaces = {b.name: (b.vertices - b.com, b.faces) for b in rigid_bodies}
+    report = dict(
+        scene=scene.name,
+        scene_path=str(scene.path),
+        size=size,
+        stage="demo",
+        material=dict(spec=mat.spec, description=mat.description, path=mat.path,
+                      max_relative_moment_error=mat.max_relative_moment_error,
+                      moments_reference=mat.moments_reference.tolist(), moments_field=mat.moments_field.tolist()),
+        h_s=float(stage.h),
+        duration_s=float(times[-1]),
+        stage_duration_s=float(stage.duration),
+        num_samples=int(len(times)),
+        times=times.tolist(),
+        engine=dict(substeps=rs["reference"].substeps, engine_step_s=rs["reference"].step,
+                    friction=rs["reference"].friction, gravity=g.tolist(),
+                    bodies={b.name: dict(mass_kg=b.mass, com_m=(b.position + b.com).tolist(),
+                                         inertia_kg_m2=b.inertia.tolist(), lin_vel=b.lin_vel.tolist(),
+                                         ang_vel=b.ang_vel.tolist()) for b in rigid_bodies},
+                    kinematic=[o.name for o in rs["reference"].kinematic_bodies()]),
+        calibration=calib,
+        runs={n: runs[n] for n in RUN_NAMES},
+        rigid_reference_vs_adversarial_max_m=dev,
+        rigid_reference_vs_adversarial_com_max_m=dev_com,
+        rigid_round_off_sensitivity_m=sens,
+        angle_rule=dict(body=body, after_s=rule_after, from_scene_rule=after is not None),
+        directions={n: d.tolist() for n, d in directions.items()},
+        angles_deg=angles,
+        impact_end_s=t_imp,
+        angles_after_impact_deg=angles_imp,
+        max_com_distance_m=dist,
+        outcomes_agree=dict(runs=trio, agree=len({labels[n] for n in trio}) <= 1),
+    )
+    return Evaluation(report, motions, fem, surfaces)
+
+
+# ------------------------------------------------------------------------------------------ outputs
+def _calibration_line(cal: dict) -> str:
+    if cal.get("target") is None:
+        return "none (engine defaults: " + ", ".join(f"{e} {cal[e]['knob']} = {cal[e]['value']:.6g}"
+                                                     for e in ENGINES) + ")"
+    t = cal["target"]
+    head = f"FEM stiff e = {t['e_normal']:.4f} ({t['body']} on {', '.join(cal.get('obstacles', []))}, construct)"
+    return head + "; " + "; ".join(
+        f"{e}: {cal[e]['knob']} = {cal[e]['value']:.6g} -> e = {cal[e]['e_normal']:.4f}"
+        + ("" if cal[e]["status"] == "ok" else f" ({cal[e]['status']}, reach {cal[e]['reach']})") for e in ENGINES)
+
+
+def format_table(report: dict) -> str:
+    """A plain-text table of the runs, the rigid ref-vs-adv deviations and the angles."""
+    lines = [f"{report['scene']} ({report['size']}, demo {report['duration_s']:g} s, h = {report['h_s']:g} s, "
+             f"{report['engine']['substeps']} engine substeps) — {report['material']['description']}"]
+    lines.append("calibration: " + _calibration_line(report["calibration"]))
+    body = report["angle_rule"]["body"]
+    lines.append(f"{'run':22s}{'status':9s}{'outcome':20s}{'wall s':>9s}   final com of {body} [m]")
+    for n, r in report["runs"].items():
+        oc = r.get("outcome")
+        label = "-" if not oc else oc["label"]
+        fc = r.get("final_com", {}).get(body)
+        fcs = "" if fc is None else "(" + ", ".join(f"{v:.4f}" for v in fc) + ")"
+        w = r.get("wall_s")
+        lines.append(f"{n:22s}{r['status']:9s}{label:20s}{'' if w is None else f'{w:9.2f}':>9s}   {fcs}")
+    lines.append("rigid reference vs adversarial, max over samples [m]: " + ", ".join(
+        f"{e} {report['rigid_reference_vs_adversarial_max_m'][e]:.3e}" for e in ENGINES)
+        + "  (reference vs mass x (1 + 1e-15): " + ", ".join(
+        f"{e} {report['rigid_round_off_sensitivity_m'][e]:.3e}" for e in ENGINES) + ")")
+    ar = report["angle_rule"]
+    lines.append(f"angles between directions of {ar['body']} from t = {ar['after_s']:g} s [deg]"
+                 f" (after first impact, t = {report['impact_end_s']}):")
+    for k, v in report["angles_deg"].items():
+        lines.append(f"  {k:44s}{v:9.3f}   {report['angles_after_impact_deg'][k]:9.3f}")
+    oa = report["outcomes_agree"]
+    lines.append(f"outcomes of {', '.join(oa['runs'])} agree: {oa['agree']}")
+    return "\n".join(lines)
+
+
+COLOURS = dict(rigid="tab:blue", stiff="black", adversarial="tab:red", reference="tab:green")
+
+
+def plot(evaluation: Evaluation, path: str | Path) -> Path:
+    """PNG of the centre-of-mass paths overlaid (rigid engines blue, stiff FEM baseline black,
+    FEM adversarial red, FEM reference green; rigid adversarial dotted) in a top and a side
+    view, and each run's distance from the stiff baseline (else MuJoCo's reference) over time."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rep = evaluation.report
+    mo = evaluation.motions
+    style = {
+        "mujoco_reference": dict(color=COLOURS["rigid"], ls="-", lw=1.6),
+        "pybullet_reference": dict(color=COLOURS["rigid"], ls="--", lw=1.4),
+        "mujoco_adversarial": dict(color="tab:cyan", ls=":", lw=1.2),
+        "pybullet_adversarial": dict(color="tab:cyan", ls="-.", lw=1.0),
+        "fem_stiff": dict(color=COLOURS["stiff"], ls="-", lw=1.6),
+        "fem_reference": dict(color=COLOURS["reference"], ls=":", lw=1.4),
+        "fem_adversarial": dict(color=COLOURS["adversarial"], ls="-", lw=1.6),
+    }
+    bodies = sorted({b for m in mo.values() for b in m if b in rep["engine"]["bodies"]})
+    allc = np.concatenate([mo[r][b].com for r in mo for b in bodies if b in mo[r]])
+    span = np.ptp(allc, axis=0)
+    hx = 0 if span[0] >= span[1] else 1
+    fig, ax = plt.subplots(1, 3, figsize=(16, 5))
+    for r, m in mo.items():
+        for i, b in enumerate(bodies):
+            if b not in m:
+                continue
+            c = m[b].com
+            kw = dict(style.get(r, {}))
+            label = r if i == 0 else None
+            ax[0].plot(c[:, 0], c[:, 1], label=label, **kw)
+            ax[1].plot(c[:, hx], c[:, 2], label=label, **kw)
+    ax[0].set(xlabel="x [m]", ylabel="y [m]", title="top view (centre of mass)")
+    ax[1].set(xlabel=f"{'xy'[hx]} [m]", ylabel="z [m]", title="side view")
+    for a in ax[:2]:
+        a.set_aspect("equal", adjustable="datalim")
+        a.grid(alpha=0.3)
+    base = "fem_stiff" if "fem_stiff" in mo else "mujoco_reference"
+    body = rep["angle_rule"]["body"]
+    t = np.asarray(rep["times"])
+    for r, m in mo.items():
+        if r == base or body not in m or body not in mo[base]:
+            continue
+        d = np.linalg.norm(m[body].com - mo[base][body].com, axis=1)
+        ax[2].semilogy(t, np.maximum(d, 1e-16), label=r, **style.get(r, {}))
+    ax[2].set(xlabel="t [s]", ylabel=f"|com − com({base})| [m]", title=f"{body}: distance from {base}")
+    ax[2].grid(alpha=0.3)
+    ax[0].legend(fontsize=7, loc="best")
+    ax[2].legend(fontsize=7, loc="best")
+    fig.suptitle(f"{rep['scene']} demo ({rep['size']}): {rep['material']['description']}", fontsize=9)
+    fig.tight_layout()
+    path = Path(path)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def write_outputs(evaluation: Evaluation, out_dir: str | Path, *, logs: bool = True, figure: bool = True) -> dict:
+    """Write ``evaluation.json``, ``trajectories.npz``, ``evaluation.png`` and (``logs``)
+    ``evaluation.rrd`` / ``evaluation.mcap`` into ``out_dir``; returns {kind: path} (also
+    stored in the report under ``files``)."""
+    from rbadv.logging import run_metadata, to_jsonable
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    rep = evaluation.report
+    files = {"json": str(out / "evaluation.json"), "trajectories": str(out / "trajectories.npz")}
+    arrays = {"times": np.asarray(rep["times"])}
+    for r, m in evaluation.motions.items():
+        for b, rt in m.items():
+            for k in ("com", "quat", "lin_vel", "ang_vel"):
+                arrays[f"{r}/{b}/{k}"] = getattr(rt, k)
+    with open(files["trajectories"], "wb") as fh:
+        np.savez(fh, **arrays)
+    if figure:
+        files["figure"] = str(plot(evaluation, out / "evaluation.png"))
+    if logs:
+        from rbadv.logging.mcap_log import write_mcap
+        from rbadv.logging.rrd import write_rrd
+
+        rigid = {f"{r}/{b}": rt for r, m in evaluation.motions.items() if not r.startswith("fem_")
+                 for b, rt in m.items()}
+        meshes = {k: evaluation.surfaces[rt.name] for k, rt in rigid.items() if rt.name in evaluation.surfaces}
+        md = run_metadata(scene=rep["scene"], material_file=rep["material"]["path"], size=rep["size"],
+                          material=rep["material"]["spec"], command="evaluate")
+        files["rrd"] = str(write_rrd(out / "evaluation.rrd", evaluation.fem or None, rigid, rigid_meshes=meshes,
+                                     metadata=md))
+        files["mcap"] = str(write_mcap(out / "evaluation.mcap", evaluation.fem or None, rigid, rigid_meshes=meshes,
+                                       metadata=md))
+    rep["files"] = files
+    Path(files["json"]).write_text(json.dumps(to_jsonable(rep, "report"), indent=1))
+    return files
