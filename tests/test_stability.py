@@ -9,14 +9,16 @@ velocity), corner-, edge- and face-first contacts of a rotated box with an analy
 plane, a triangle-mesh ground and a ridge (edge-edge contact), and two bodies colliding.
 Meshes are small (6-24 tets), rollouts a few steps.
 
-Every case must satisfy (``_check_rollout``):
+Every case must satisfy (``run_checked``, ``check_momentum``, ``check_energy``):
 - Newton converged on every returned step (residual < newton_tol), or the rollout raised
   ``SimulationError`` carrying a non-empty ``diagnostics`` dict and the trajectory so far
   (which must obey the rest of this list too); any other exception fails the test;
 - positions, velocities and the energy/determinant diagnostics are finite;
 - no intersection, checked on every accepted Newton iterate (``Simulator.iterate_hook``),
   on every Newton start and on every accepted state: every vertex strictly on the normal
-  side of each plane, ``ipctk.has_intersections`` false, active-pair distances > 0;
+  side of each plane and above the mesh grounds, ``ipctk.has_intersections`` false,
+  active-pair distances > 0, and the straight move between consecutive iterates free of
+  collisions by an exact-time CCD (so a tunnelling step is caught too);
 - no inverted element where the material is stiff: det F > 0 in every tet with effective
   modulus E alpha^3 >= ``E_STIFF_PA`` on every accepted state;
 - linear momentum: without contact with obstacles (free flight, or bodies hitting each
@@ -24,22 +26,38 @@ Every case must satisfy (``_check_rollout``):
   momentum a Newton tolerance's velocity error can carry, m_total newton_tol);
 - energy: the mechanical energy (kinetic + strain + gravity about z = 0) never exceeds its
   initial value by more than ``ENERGY_RTOL`` |E_0| + ``ENERGY_ATOL_PER_TOL`` m_total
-  newton_tol v_max (free flight: BDF-1/2 dissipate; impacts: restitution <= 1).
+  newton_tol v_max (free flight: BDF-1/2 dissipate); in contact scenes (restitution <= 1)
+  by ``ENERGY_CONTACT_RTOL`` |E_0| more, plus the strain a converged step's last Newton
+  move can hold in the stiffest tet (``newton_energy_slack``).
+
+Gradients (``rbadv.sim.adjoint.differentiable_rollout``, skipped if absent): in free flight
+the adjoint gradient w.r.t. log E, nu, rho, alpha and v0 matches central differences
+within ``GRAD_FD_RTOL`` + the FD noise; over the full ranges gradients are finite.
+
+Failures found by this suite and reduced to a minimal case are kept at the end of the
+module as ``xfail(strict=True)`` tests (they flip to failures when the simulator is fixed).
 
 Profiles (tests/stability_profiles.py): the default runs a few derandomised examples per
 property (this module's share of the suite: about a minute on 2 cores);
 ``RBADV_HYPOTHESIS_PROFILE=thorough`` runs ``THOROUGH_FACTOR`` times as many, with random
 seeds. ``--hypothesis-show-statistics`` shows per property how many examples converged
-and how many ended in ``SimulationError`` (hypothesis ``event``).
+and how many ended in ``SimulationError`` (hypothesis ``event``); with
+``RBADV_STABILITY_LOG=<path>`` every rollout is appended to <path> as a JSON line (scene,
+material, options, outcome) from which it can be rebuilt.
 """
 from __future__ import annotations
 
+import json
 import math
+import os
 
 import numpy as np
 import pytest
 import torch
-from hypothesis import event, given, note
+from hypothesis import event as _event
+from hypothesis import given
+from hypothesis import note as _note
+from hypothesis.control import currently_in_test_context
 from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
@@ -70,11 +88,29 @@ MOMENTUM_RTOL = 1e-9
 ENERGY_RTOL = 1e-6
 """mechanical energy may exceed E_0 by this fraction of |E_0| (round-off) ..."""
 ENERGY_ATOL_PER_TOL = 4.0
-"""... plus this times m_total * newton_tol * v_max [J] (Newton's velocity error)"""
+"""... plus this times m_total * newton_tol * v_max [J] (Newton's velocity error) (+ the
+strain Newton's last step could hold: ``newton_energy_slack``)"""
+ENERGY_CONTACT_RTOL = 5e-3
+"""... plus this fraction of |E_0| in contact scenes, where the energy can grow: BDF-1
+dissipates only for convex potentials (the barrier of a point-edge or edge-edge distance is
+not convex), and the adaptive barrier stiffness can jump while a pair is active (seen: x23
+in one step) and release the stored energy. Measured: at most 5.4e-4 |E_0| over 216
+contact examples; 2.5e-3 with a fixed kappa = 1e7 in a 3 m/s edge-on-ridge impact."""
 
 Z = np.array([0.0, 0.0, 1.0])
 BOXES = ((1, 1, 1), (2, 1, 1), (2, 2, 1))
 """cells of the box meshes drawn (6, 12, 24 tets)"""
+
+
+def event(text: str) -> None:
+    """hypothesis.event inside a hypothesis test, nothing outside one (the reduced cases)."""
+    if currently_in_test_context():
+        _event(text)
+
+
+def note(text: str) -> None:
+    if currently_in_test_context():
+        _note(text)
 
 
 # ------------------------------------------------------------------------------ strategies
@@ -286,6 +322,51 @@ def _check_states(sim: Simulator, tr, watch: Watch) -> None:
                 f"state {k}: a stiff tet (E alpha^3 >= {E_STIFF_PA:g} Pa) inverted: det F = {float(Js.min()):.3g}")
 
 
+LOG_VARIABLE = "RBADV_STABILITY_LOG"
+"""if set, a path: every rollout appends one JSON line (scene, material, outcome) to it,
+enough to rebuild the case (``_log_case``)"""
+
+
+def _log_case(sim: Simulator, steps: int, tr, err) -> None:
+    path = os.environ.get(LOG_VARIABLE)
+    if not path:
+        return
+    m, o = sim.model, sim.opts
+    rec = dict(
+        test=os.environ.get("PYTEST_CURRENT_TEST", "").split(" ")[0], steps=steps,
+        options=dict(h=o.h, bdf_order=o.bdf_order, gravity=o.gravity, friction=o.friction, dhat=o.dhat,
+                     newton_tol=o.newton_tol, max_newton_iterations=o.max_newton_iterations),
+        bodies=[dict(name=n, vertices=m.rest[a:b].tolist(),
+                     tets=(m.tets[m.tet_body == i] - a).tolist()) for i, (n, (a, b)) in
+                enumerate(zip(m.body_names, m.body_vertex_ranges))],
+        initial_velocity=m.initial_velocity.tolist(),
+        planes=[dict(normal=np.asarray(p.normal, float).tolist(), point=np.asarray(p.point, float).tolist())
+                for p in m.planes],
+        meshes=[dict(name=g.name, vertices=np.asarray(g.vertices, float).tolist(), faces=np.asarray(g.faces).tolist())
+                for g in m.mesh_obstacles],
+        material={k: getattr(sim.material, k).detach().numpy().tolist() for k in ("E", "nu", "rho", "alpha")},
+        outcome="converged" if err is None else "SimulationError", message=None if err is None else str(err),
+        newton_iterations=tr.diagnostics["newton_iterations"].tolist(), samples=tr.num_samples,
+    )
+    with open(path, "a") as f:
+        f.write(json.dumps(rec) + "\n")
+
+
+def rebuild_case(rec: dict, **option_overrides) -> Simulator:
+    """The Simulator of one ``RBADV_STABILITY_LOG`` line (options may be overridden)."""
+    from rbadv.mesh import TetMesh
+
+    bodies = [BodySpec(b["name"], TetMesh(np.array(b["vertices"]), np.array(b["tets"]))) for b in rec["bodies"]]
+    opts = dict(rec["options"])
+    opts["gravity"] = None if opts["gravity"] is None else tuple(opts["gravity"])
+    opts.update(option_overrides)
+    model = build_model(bodies, planes=[Plane(np.array(p["normal"]), np.array(p["point"])) for p in rec["planes"]],
+                        meshes=[MeshObstacle(np.array(g["vertices"]), np.array(g["faces"]), name=g["name"])
+                                for g in rec["meshes"]], options=SimOptions(**opts))
+    model.initial_velocity[:] = np.array(rec["initial_velocity"])
+    return Simulator(model, to_material({k: np.array(v) for k, v in rec["material"].items()}))
+
+
 def run_checked(sim: Simulator, steps: int, sides=()):
     """Roll out with every check; returns (trajectory, SimulationError or None)."""
     watch = Watch(sim, sides)
@@ -299,20 +380,43 @@ def run_checked(sim: Simulator, steps: int, sides=()):
         tr, err = e.trajectory, e
         event("SimulationError: " + str(e).split(":", 1)[-1].split("(")[0].strip()[:60])
         note(f"SimulationError: {e}; diagnostics {e.diagnostics}")
+    _log_case(sim, steps, tr, err)
     _check_states(sim, tr, watch)
     if watch.touched:
         event("contact reached")
     return tr, err
 
 
-def check_energy(sim: Simulator, tr, e0: float, v_max: float) -> None:
-    """Mechanical energy never above E_0 + ENERGY_RTOL |E_0| + ENERGY_ATOL_PER_TOL m newton_tol v_max."""
+def newton_energy_slack(sim: Simulator, v_max: float, stiff: bool) -> float:
+    """Energy [J] Newton's stopping rule leaves unresolved: its last step (every DOF below
+    newton_tol h [m]) times the momentum (ENERGY_ATOL_PER_TOL m_total v_max newton_tol),
+    and, if ``stiff``, stored as strain in the stiffest tet: 3N x 1/2 k_max (newton_tol h)^2
+    with k_max = max_t E alpha^3 V^(1/3) [N/m] (contact scenes: see
+    test_converged_step_energy_with_a_stiff_tet)."""
+    o = sim.opts
+    m_tot = float(sim.lumped.sum())
+    slack = ENERGY_ATOL_PER_TOL * m_tot * o.newton_tol * max(v_max, 1.0)
+    if stiff:
+        k_max = float((sim.material.E.detach() * sim.a3 * sim.model.volumes ** (1.0 / 3.0)).max())
+        slack += 1.5 * sim.model.num_vertices * k_max * (o.newton_tol * o.h) ** 2
+    return slack
+
+
+def check_energy(sim: Simulator, tr, e0: float, v_max: float, contact_rtol: float | None = None) -> None:
+    """Mechanical energy never above E_0 + ENERGY_RTOL |E_0| + the Newton slack; in contact
+    scenes (contact_rtol given) + contact_rtol |E_0| and the stiff-strain slack too."""
     e = tr.diagnostics["energy_J"]
     if e.size == 0:
         return
-    m_tot = float(tr.vertex_masses.sum())
-    bound = e0 + ENERGY_RTOL * abs(e0) + ENERGY_ATOL_PER_TOL * m_tot * sim.opts.newton_tol * max(v_max, 1.0)
+    contact = contact_rtol is not None
+    slack = newton_energy_slack(sim, v_max, stiff=contact)
+    bound = e0 + (ENERGY_RTOL + (contact_rtol or 0.0)) * abs(e0) + slack
     note(f"energy E0 = {e0:.6g} J, max = {e.max():.6g} J, bound {bound:.6g} J")
+    path = os.environ.get(LOG_VARIABLE)
+    if path:
+        with open(path, "a") as f:
+            f.write(json.dumps(dict(test=os.environ.get("PYTEST_CURRENT_TEST", "").split(" ")[0], energy=True, e0=e0,
+                                    e_max=float(e.max()), slack=slack)) + "\n")
     assert e.max() <= bound, f"mechanical energy grew: {e0:.9g} -> {e.max():.9g} J (bound {bound:.9g} J)"
 
 
@@ -426,7 +530,7 @@ def test_impact_on_ground(data):
     sim = Simulator(model, to_material(mat))
     e0 = sim.mechanical_energy(model.rest, model.initial_velocity)
     tr, err = run_checked(sim, steps, sides)
-    check_energy(sim, tr, e0, speed_max(tr))
+    check_energy(sim, tr, e0, speed_max(tr), ENERGY_CONTACT_RTOL)
 
 
 @stability_settings(max_examples=6)
@@ -467,7 +571,7 @@ def test_two_bodies_collide(data):
     e0 = sim.mechanical_energy(model.rest, model.initial_velocity)
     tr, err = run_checked(sim, steps)
     check_momentum(sim, tr)
-    check_energy(sim, tr, e0, speed_max(tr))
+    check_energy(sim, tr, e0, speed_max(tr), ENERGY_CONTACT_RTOL)
 
 
 # ------------------------------------------------------------------------------ gradients
@@ -585,3 +689,66 @@ def test_gradients_finite_at_the_extremes(data):
     event("gradients computed")
     for name, x in zip(("E", "nu", "rho", "alpha", "q0", "v0"), xs + [q0, v0]):
         assert x.grad is not None and bool(torch.isfinite(x.grad).all()), f"gradient w.r.t. {name} not finite"
+
+
+# ------------------------------------------------------------------------------ reduced failures
+@pytest.mark.xfail(strict=True, raises=SimulationError, reason=(
+    "simulator bug: the lagged friction term is added to the energy, gradient and Hessian only while the current "
+    "Newton iterate has active normal pairs (Simulator._energy/_grad_hess gate it on `not col.empty()`), so the "
+    "incremental potential jumps by the friction energy when a vertex crosses d = dhat inside a step and the line "
+    "search finds no decrease"))
+def test_friction_lift_off_line_search():
+    """Reduced from test_impact_on_ground: a stiff cube sliding (1 m/s) with mu = 1 onto a
+    plane bounces; at step 2 a Newton iterate leaves the barrier zone and the line search
+    fails. Must converge (it does once friction no longer depends on the iterate's set)."""
+    m = grid_box(size=(0.1, 0.1, 0.1), cells=(1, 1, 1), origin=(0, 0, 1.01e-3))
+    model = build_model([BodySpec("b", m, velocity=np.array([1.0, 0, -0.5]))], planes=[Plane(Z, np.zeros(3))],
+                        options=SimOptions(h=0.005, friction=1.0))
+    sim = Simulator(model, Material.uniform(m.num_tets, 1e9, 0.3, 1000.0))
+    tr, err = run_checked(sim, 4)
+    if err is not None:
+        raise err
+
+
+def _corner_cubes_with_one_stiff_tet(newton_tol: float) -> Simulator:
+    """Two 12.5 cm soft cubes (E 1 MPa, rho 100, nu 0), corner to corner, 1.01 dhat apart,
+    closing at 0.1 m/s without gravity; one tet of the second cube has E = 1e13 Pa."""
+    cube = grid_box(size=(0.125,) * 3, cells=(1, 1, 1), origin=(-0.0625,) * 3)
+    base = Rotation.align_vectors([[0, 0, -1]], [[-1, -1, -1]])[0]
+    A = cube.vertices @ base.as_matrix().T
+    B = cube.vertices @ (Rotation.from_euler("z", 1.0) * base).as_matrix().T
+    B = B + np.array([A[:, 0].max() - B[:, 0].min() + 0.3, 0.0, 0.0])
+    B[:, 0] -= approach_shift(B, cube.faces, A, cube.faces, np.array([-1.0, 0, 0]), 1.01e-3)
+    T = type(cube)
+    model = build_model([BodySpec("a", T(A, cube.tets.copy()), velocity=np.array([0.05, 0, 0])),
+                         BodySpec("b", T(B, cube.tets.copy()), velocity=np.array([-0.05, 0, 0]))],
+                        options=SimOptions(h=0.01, bdf_order=1, gravity=None, newton_tol=newton_tol))
+    E = np.full(12, 1e6)
+    E[11] = 1e13
+    return Simulator(model, to_material(dict(E=E, nu=np.zeros(12), rho=np.full(12, 100.0), alpha=np.ones(12))))
+
+
+@pytest.mark.xfail(strict=True, reason=(
+    "simulator limitation: Newton stops when max |dq| / h < newton_tol (a velocity), which does not bound the "
+    "energy of the remaining error: newton_tol h = 1e-7 m left in an E = 1e13 Pa tet stores ~1e-4 J, 15 % of this "
+    "scene's energy, and the step is reported converged (with newton_tol = 1e-8 the energy falls as it should)"))
+def test_converged_step_energy_with_a_stiff_tet():
+    """Reduced from test_two_bodies_collide: a converged step must not raise the mechanical
+    energy beyond round-off and the kinetic Newton term (no stiff-strain slack)."""
+    sim = _corner_cubes_with_one_stiff_tet(1e-5)
+    e0 = sim.mechanical_energy(sim.model.rest, sim.model.initial_velocity)
+    tr, err = run_checked(sim, 2)
+    assert err is None
+    e = tr.diagnostics["energy_J"]
+    slack = ENERGY_ATOL_PER_TOL * float(sim.lumped.sum()) * sim.opts.newton_tol * 1.0
+    assert e.max() <= e0 * (1 + ENERGY_RTOL) + slack, f"energy {e0:.6g} -> {e.max():.6g} J"
+
+
+def test_stiff_tet_energy_falls_with_a_tight_newton_tolerance():
+    """The same scene with newton_tol = 1e-8 m/s: the energy does not grow (so the xfail
+    above is Newton's stopping rule, not the contact model)."""
+    sim = _corner_cubes_with_one_stiff_tet(1e-8)
+    e0 = sim.mechanical_energy(sim.model.rest, sim.model.initial_velocity)
+    tr, err = run_checked(sim, 2)
+    assert err is None
+    assert tr.diagnostics["energy_J"].max() <= e0 * (1 + ENERGY_RTOL)
