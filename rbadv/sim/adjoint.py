@@ -75,7 +75,7 @@ CHECKPOINT_REUSE_ITERATIONS = 15
 # ------------------------------------------------------------------------------ residual
 def smooth_residual(model: Model, bdf: BDFStep, gravity: torch.Tensor | None, q1, q_n, v_n, q_prev, v_prev,
                     E, nu, rho, alpha) -> torch.Tensor:
-    """Inertia + weighted (strain + gravity) part of grad_q E, shape (N, 3) [N s^2/... = kg m].
+    """Inertia + weighted (strain + gravity) part of grad_q E, shape (N, 3) [kg m] (= N s^2).
 
     Torch throughout, differentiable in every argument: q1 (N, 3) [m] the new positions,
     q_n, v_n (N, 3) [m], [m/s] the current state, q_prev, v_prev the previous one (None
