@@ -67,13 +67,16 @@ ANGLE_PAIRS = (
 )
 """pairs (a, b) whose directions of motion after the impact are compared; key ``a_vs_b``"""
 
+RIGID_CALIBRATION_SPAN = 3.0
+"""the rigid calibration runs last this many construct-stage durations"""
+
 ROUND_OFF = 1e-15
 """relative mass change of the round-off sensitivity run (``rigid_round_off_sensitivity_m``)"""
 
 CACHE_DIR = Path(__file__).resolve().parents[1] / ".cache" / "calibration"
 """default calibration cache folder (git-ignored)"""
 
-CALIBRATION_VERSION = 2
+CALIBRATION_VERSION = 4
 """bump when the calibration procedure changes: cached results of other versions are redone"""
 
 SIZES = ("full", "small")
@@ -211,7 +214,7 @@ def calibration_scene(scene, size: str = "small"):
     from rbadv.scenes.build import build_stage
 
     st = scene.construct
-    names = [o.name for o in st.obstacles]
+    names = [o.name for o in st.obstacles] + [f"{b.name} (swung)" for b in st.bodies if b.swing is not None]
     if len(st.obstacles) <= 1 or any(o.type != "plane" for o in st.obstacles):
         return scene, names
     body = calibration_body(scene)
@@ -230,7 +233,7 @@ def default_calibration(scene) -> dict:
     """The calibration record of the engines' default contact parameters (no calibration)."""
     from rbadv.rigid.spec import MujocoContactParams, PybulletContactParams
 
-    out = dict(scene=scene.name, status="uncalibrated", target=None, cached=False)
+    out = dict(scene=scene.name, status="uncalibrated", target=None, cached=False, obstacles=[])
     for engine, params in (("mujoco", MujocoContactParams()), ("pybullet", PybulletContactParams())):
         knob = "damping" if engine == "mujoco" else "restitution"
         out[engine] = dict(knob=knob, value=float(getattr(params, knob)), params=dataclasses.asdict(params),
@@ -296,17 +299,76 @@ def fem_first_rebound(sim, max_steps: int, body: str, gravity, *, normal=None, c
     return traj, first_impact(rigid_motion(traj, body), gravity, normal=normal)
 
 
-def _knob_ends(engine: str) -> tuple:
-    """The two ends of the calibration knob's range (as ``rbadv.rigid.calibrate_restitution``
-    searches it): MuJoCo damping ratio 0 and 2 at the default stiffness, PyBullet restitution
-    1 and 0."""
+def knob_params(engine: str, x: float):
+    """Contact parameters at knob position x in [0, 1] (e falls as x grows), the range that
+    ``rbadv.rigid.calibrate_restitution`` searches: MuJoCo damping = 2x · 2√stiffness (damping
+    ratio 0 to 2, default stiffness), PyBullet restitution = 1 − x."""
     from rbadv.rigid.spec import MujocoContactParams, PybulletContactParams
 
+    if not 0.0 <= x <= 1.0:
+        raise ValueError(f"x: knob position must lie in [0, 1], got {x}")
     if engine == "mujoco":
         base = MujocoContactParams()
-        return dataclasses.replace(base, damping=0.0), dataclasses.replace(base, damping=2.0 * 2.0 * float(np.sqrt(base.stiffness)))
-    base = PybulletContactParams()
-    return dataclasses.replace(base, restitution=1.0), dataclasses.replace(base, restitution=0.0)
+        return dataclasses.replace(base, damping=2.0 * x * 2.0 * float(np.sqrt(base.stiffness)))
+    if engine == "pybullet":
+        return dataclasses.replace(PybulletContactParams(), restitution=1.0 - x)
+    raise ValueError(f"engine: 'mujoco' or 'pybullet', got {engine!r}")
+
+
+def calibrate_knob(engine: str, target: float, rs, *, body: str, normal=None, tol: float = 1e-4,
+                   max_iter: int = 40):
+    """Bisection (secant-accelerated) on :func:`knob_params` so that ``body``'s first rebound in
+    the rigid scene ``rs`` has normal restitution ``target``. A run whose first impact cannot
+    be measured (the body still in contact and moving at the end: a strongly damped landing)
+    counts as below any target. Returns (params, e, tangential_ratio, status, reach,
+    evaluations); status "ok" or "out_of_reach" (the nearest end is returned and ``reach`` is
+    [e at the dissipative end or None, e at the elastic end])."""
+    from rbadv.rigid.restitution import measure_restitution
+
+    n = [0]
+
+    def e_of(x):
+        n[0] += 1
+        try:
+            return measure_restitution(engine, lambda: rs, knob_params(engine, x), body=body, normal=normal)
+        except ValueError as exc:
+            if "has not ended" in str(exc):
+                return None
+            raise
+
+    lo, hi = 0.0, 1.0
+    m_lo = e_of(lo)
+    if m_lo is None:
+        raise ValueError(f"calibration of {engine}: no measurable rebound even at the elastic end")
+    m_hi = e_of(hi)
+    reach = [None if m_hi is None else m_hi[0], m_lo[0]]
+    if target >= m_lo[0] - tol:
+        st = "ok" if abs(m_lo[0] - target) <= tol else "out_of_reach"
+        return knob_params(engine, lo), m_lo[0], m_lo[1], st, reach, n[0]
+    if m_hi is not None and target <= m_hi[0] + tol:
+        st = "ok" if abs(m_hi[0] - target) <= tol else "out_of_reach"
+        return knob_params(engine, hi), m_hi[0], m_hi[1], st, reach, n[0]
+    best = (lo, m_lo)
+    e_lo, e_hi = m_lo[0], (None if m_hi is None else m_hi[0])
+    for _ in range(max_iter):
+        if e_hi is not None and e_lo != e_hi:
+            x = lo + (hi - lo) * (e_lo - target) / (e_lo - e_hi)
+            if not lo + 0.02 * (hi - lo) < x < hi - 0.02 * (hi - lo):
+                x = 0.5 * (lo + hi)
+        else:
+            x = 0.5 * (lo + hi)
+        m = e_of(x)
+        if m is not None and abs(m[0] - target) < abs(best[1][0] - target):
+            best = (x, m)
+        if m is not None and abs(m[0] - target) <= tol:
+            break
+        if m is not None and m[0] > target:
+            lo, e_lo = x, m[0]
+        else:
+            hi, e_hi = x, None if m is None else m[0]
+    x, m = best
+    st = "ok" if abs(m[0] - target) <= 10 * tol else "not_converged"
+    return knob_params(engine, x), m[0], m[1], st, reach, n[0]
 
 
 def calibrate_scene(scene, size: str = "small", *, cache_dir: str | Path | None = CACHE_DIR,
@@ -317,17 +379,17 @@ def calibrate_scene(scene, size: str = "small", *, cache_dir: str | Path | None 
     The stage is :func:`calibration_scene`'s (first-hit plane only when it has several), the
     body :func:`calibration_body`'s, the normal :func:`calibration_normal`'s; the FEM runs
     only until the rebound is over (:func:`fem_first_rebound`). Knobs: MuJoCo's contact
-    damping (stiffness fixed), PyBullet's restitution (``rbadv.rigid.calibrate_restitution``).
+    damping (stiffness fixed), PyBullet's restitution (:func:`calibrate_knob`).
 
     Returns a JSON-ready dict: ``target`` (the FEM measure: e_normal, tangential_ratio,
-    normal, ...; ``body``, ``fem_wall_s``), per engine ``{knob, value, params, e_normal,
+    normal, ...; ``body``, ``fem_wall_s``, ``source`` "fem_stiff", or "fem_reference" when the
+    stiff run failed — its error is in ``errors``), per engine ``{knob, value, params, e_normal,
     tangential_ratio, status}`` (status "ok", or "out_of_reach" with the engine's ``reach``
     [e_min, e_max] when the target lies outside it and the nearest end is used), and
     ``cached``. Results are cached in ``cache_dir/<scene>_<size>.json`` (None: no cache)
     keyed by the scene file's bytes, the size and :data:`CALIBRATION_VERSION`.
     """
     from rbadv.rigid.from_scene import rigid_scene_from_stage
-    from rbadv.rigid.restitution import calibrate_restitution, measure_restitution
     from rbadv.scenes.build import build_stage
 
     if size not in SIZES:
@@ -347,39 +409,55 @@ def calibrate_scene(scene, size: str = "small", *, cache_dir: str | Path | None 
     normal = calibration_normal(cscene)
     g = np.zeros(3) if scene.gravity is None else np.asarray(scene.gravity, float)
     sm = build_stage(cscene, "construct", size=size)
-    t0 = time.perf_counter()
-    traj, fem = fem_first_rebound(sm.simulator("stiff"), sm.steps, body, g, normal=normal)
+    errors, fem = {}, None
+    for which in ("stiff", "reference"):
+        # the stiff baseline is the target; if its run fails, the uniform reference's FEM
+        # rebound stands in (flagged as the target's source) — never an adversarial object
+        t0 = time.perf_counter()
+        try:
+            traj, fem = fem_first_rebound(build_stage(cscene, "construct", size=size).simulator(which), sm.steps,
+                                          body, g, normal=normal)
+            source = f"fem_{which}"
+            break
+        except (SimulationError, ValueError) as exc:
+            errors[f"fem_{which}"] = str(exc)
+    if fem is None:
+        # no target to calibrate on: the engines keep their defaults, and the report says why
+        out = default_calibration(scene)
+        out.update(status="fem_failed", error=f"FEM on the construct stage: {errors}", obstacles=kept,
+                   key=key, version=CALIBRATION_VERSION, size=size)
+        for engine in ENGINES:
+            out[engine]["status"] = "fem_failed"
+        _write_cache(cache, out)
+        return out
     fem_wall = time.perf_counter() - t0
-    rs = rigid_scene_from_stage(sm, "reference")
+    # the rigid runs go on longer than the stage so that a slow (damped) rebound ends in them
+    rs = rigid_scene_from_stage(sm, "reference", duration=RIGID_CALIBRATION_SPAN * cscene.construct.duration)
     out = dict(key=key, version=CALIBRATION_VERSION, scene=scene.name, size=size, stage="construct",
-               obstacles=kept,
-               target=dict(source="fem_stiff", body=body, fem_steps=traj.num_samples - 1, stage_steps=sm.steps,
+               status="ok", obstacles=kept, rigid_duration_s=float(rs.duration),
+               errors=errors,
+               target=dict(source=source, body=body, fem_steps=traj.num_samples - 1, stage_steps=sm.steps,
                            fem_wall_s=fem_wall,
                            normal_given=None if normal is None else normal.tolist(), **_impact_dict(fem)))
     for engine in ENGINES:
         t1 = time.perf_counter()
-        status = "ok"
-        ends = _knob_ends(engine)
-        e_ends = [measure_restitution(engine, lambda: rs, p, body=body, normal=normal)[0] for p in ends]
-        reach = [min(e_ends), max(e_ends)]
-        if reach[0] <= fem.e_normal <= reach[1]:
-            params, _ = calibrate_restitution(engine, fem.e_normal, lambda: rs, body=body, normal=normal,
-                                              return_measure=True)
-        else:  # out of the engine's reach: the nearest end, flagged in the report
-            params = ends[int(np.argmin([abs(e - fem.e_normal) for e in e_ends]))]
-            status = "out_of_reach"
-        e, tan = measure_restitution(engine, lambda: rs, params, body=body, normal=normal)
+        params, e, tan, status, reach, iters = calibrate_knob(engine, fem.e_normal, rs, body=body, normal=normal)
         knob = "damping" if engine == "mujoco" else "restitution"
         out[engine] = dict(knob=knob, value=float(getattr(params, knob)), params=dataclasses.asdict(params),
                            e_normal=float(e), tangential_ratio=None if tan is None else float(tan),
-                           status=status, reach=reach, wall_s=time.perf_counter() - t1)
-    if cache is not None:
-        cache.parent.mkdir(parents=True, exist_ok=True)
-        tmp = cache.with_suffix(".partial")
-        tmp.write_text(json.dumps(out, indent=1))
-        tmp.replace(cache)
-    out["cached"] = False
+                           status=status, reach=reach, evaluations=iters, wall_s=time.perf_counter() - t1)
+    _write_cache(cache, out)
     return out
+
+
+def _write_cache(cache: Path | None, out: dict) -> None:
+    out["cached"] = False
+    if cache is None:
+        return
+    cache.parent.mkdir(parents=True, exist_ok=True)
+    tmp = cache.with_suffix(".partial")
+    tmp.write_text(json.dumps(out, indent=1))
+    tmp.replace(cache)
 
 
 # ------------------------------------------------------------------------------------------ measures
@@ -447,6 +525,8 @@ class Evaluation:
     """run -> body -> rigid motion, all on the common sample times ``report["times"]``"""
     fem: dict[str, Trajectory] = field(default_factory=dict)
     """FEM run -> its full trajectory"""
+    partial: dict[str, dict[str, RigidTrajectory]] = field(default_factory=dict)
+    """failed FEM run -> body -> rigid motion up to the failure (figure and npz only)"""
     surfaces: dict[str, tuple[np.ndarray, np.ndarray]] = field(default_factory=dict)
     """free body -> (surface vertices in the body frame: origin at its com at sample 0, (n, 3);
     faces (m, 3)) for the logs"""
@@ -526,8 +606,10 @@ def evaluate(
         calib = default_calibration(scene)
     say(f"[{scene.name}] calibration ({'cached' if calib['cached'] else f'{time.perf_counter() - t0:.1f} s'}): "
         + _calibration_line(calib))
-    sm = build_stage(scene, "demo", size=size)
     stage = scene.demo
+    if duration is not None and not 0 < float(duration) <= stage.duration * (1 + 1e-12):
+        raise ValueError(f"duration: must lie in (0, {stage.duration}] s (the demo stage's), got {duration}")
+    sm = build_stage(scene, "demo", size=size)
     rs = {"reference": rigid_scene_from_stage(sm, "reference", duration=duration),
           "adversarial": rigid_scene_from_stage(sm, "adversarial", mat.field, duration=duration)}
     times = rs["reference"].sample_times
@@ -546,6 +628,7 @@ def evaluate(
             runs[name] = dict(status="ok", wall_s=wall)
             say(f"[{scene.name}] {name}: {wall:.2f} s")
     fem: dict[str, Trajectory] = {}
+    partial: dict[str, dict[str, RigidTrajectory]] = {}
     for which in ("stiff", "reference", "adversarial"):
         name = f"fem_{which}"
         if skip_fem:
@@ -561,6 +644,10 @@ def evaluate(
             wall = time.perf_counter() - t1
             runs[name] = dict(status="failed", outcome=None, error=str(exc), steps_completed=done, wall_s=wall,
                               s_per_step=wall / max(done, 1))
+            if part is not None and part.num_samples >= 2:
+                from rbadv.scenes.outcome import rigid_motion
+
+                partial[name] = {n: rigid_motion(part, n, source=name) for n in part.body_names}
             say(f"[{scene.name}] {name}: FAILED after {done} steps ({wall:.1f} s): {exc}")
             continue
         fem[name] = traj
@@ -637,16 +724,18 @@ def evaluate(
         max_com_distance_m=dist,
         outcomes_agree=dict(runs=trio, agree=len({labels[n] for n in trio}) <= 1),
     )
-    return Evaluation(report, motions, fem, surfaces)
+    return Evaluation(report, motions, fem, partial, surfaces)
 
 
 # ------------------------------------------------------------------------------------------ outputs
 def _calibration_line(cal: dict) -> str:
     if cal.get("target") is None:
-        return "none (engine defaults: " + ", ".join(f"{e} {cal[e]['knob']} = {cal[e]['value']:.6g}"
-                                                     for e in ENGINES) + ")"
+        why = cal.get("error", "not asked for")
+        return f"none, {why} (engine defaults: " + ", ".join(f"{e} {cal[e]['knob']} = {cal[e]['value']:.6g}"
+                                                              for e in ENGINES) + ")"
     t = cal["target"]
-    head = f"FEM stiff e = {t['e_normal']:.4f} ({t['body']} on {', '.join(cal.get('obstacles', []))}, construct)"
+    src = "FEM stiff" if t["source"] == "fem_stiff" else f"{t['source']} (stiff FEM failed: {cal['errors']})"
+    head = f"{src} e = {t['e_normal']:.4f} ({t['body']} on {', '.join(cal.get('obstacles', []))}, construct)"
     return head + "; " + "; ".join(
         f"{e}: {cal[e]['knob']} = {cal[e]['value']:.6g} -> e = {cal[e]['e_normal']:.4f}"
         + ("" if cal[e]["status"] == "ok" else f" ({cal[e]['status']}, reach {cal[e]['reach']})") for e in ENGINES)
@@ -717,6 +806,17 @@ def plot(evaluation: Evaluation, path: str | Path) -> Path:
             label = r if i == 0 else None
             ax[0].plot(c[:, 0], c[:, 1], label=label, **kw)
             ax[1].plot(c[:, hx], c[:, 2], label=label, **kw)
+    for r, m in evaluation.partial.items():
+        for i, b in enumerate(bodies):
+            if b not in m:
+                continue
+            c = m[b].com
+            kw = dict(style.get(r, {}), alpha=0.6)
+            label = f"{r} (failed at t = {m[b].times[-1]:.3g} s)" if i == 0 else None
+            ax[0].plot(c[:, 0], c[:, 1], label=label, **kw)
+            ax[1].plot(c[:, hx], c[:, 2], label=label, **kw)
+            ax[0].plot(c[-1:, 0], c[-1:, 1], "x", color=kw["color"])
+            ax[1].plot(c[-1:, hx], c[-1:, 2], "x", color=kw["color"])
     ax[0].set(xlabel="x [m]", ylabel="y [m]", title="top view (centre of mass)")
     ax[1].set(xlabel=f"{'xy'[hx]} [m]", ylabel="z [m]", title="side view")
     for a in ax[:2]:
@@ -757,6 +857,11 @@ def write_outputs(evaluation: Evaluation, out_dir: str | Path, *, logs: bool = T
         for b, rt in m.items():
             for k in ("com", "quat", "lin_vel", "ang_vel"):
                 arrays[f"{r}/{b}/{k}"] = getattr(rt, k)
+    for r, m in evaluation.partial.items():
+        for b, rt in m.items():
+            arrays[f"partial/{r}/{b}/times"] = rt.times
+            for k in ("com", "quat", "lin_vel", "ang_vel"):
+                arrays[f"partial/{r}/{b}/{k}"] = getattr(rt, k)
     with open(files["trajectories"], "wb") as fh:
         np.savez(fh, **arrays)
     if figure:

@@ -183,7 +183,8 @@ def rigid_scene_from_stage(
     attacked template's mesh), as described in the module docstring.
 
     substeps: engine steps per stage step h (default :func:`default_substeps`); duration [s]:
-    simulated time (default the stage's), rounded down to whole steps h; samples every h.
+    simulated time (default the stage's; longer is allowed: the obstacles are static and
+    the swing keeps turning), rounded down to whole steps h; samples every h.
     """
     scene = stage_model.scene
     stage = scene.stage(stage_model.stage_name)
@@ -192,8 +193,8 @@ def rigid_scene_from_stage(
     if duration is not None:
         d = float(duration)
         check_finite("duration", d)
-        if not 0 < d <= stage.duration * (1 + 1e-12):
-            raise ValueError(f"duration: must lie in (0, {stage.duration}] s (the stage's), got {d}")
+        if not d > 0:
+            raise ValueError(f"duration: must be > 0 s, got {d}")
         steps = int(np.floor(d / h + 1e-9))
         if steps < 1:
             raise ValueError(f"duration: {d} s is shorter than one step h = {h} s")
