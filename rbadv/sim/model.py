@@ -88,7 +88,9 @@ class SimOptions:
     """friction smoothing velocity [m/s]: static friction allows creep below this speed"""
     newton_tol: float = 1e-5
     """convergence: max |dq| / h below this [m/s]"""
-    max_newton_iterations: int = 60
+    max_newton_iterations: int = 300
+    """Newton budget per step; contact steps where the active pair switches between
+    primitives (a ball rolling over mesh facets) were seen to need 100-270 iterations"""
     linear_solver: str = "auto"
     contact_window: bool = False
     """speed option: while every body is farther than ``contact_window_safety`` from
