@@ -66,6 +66,7 @@ class Simulator:
         self.g = None if self.opts.gravity is None else torch.tensor(self.opts.gravity, dtype=torch.float64)
         self.iterate_hook = None
         self._project = True
+        self._kappa_max = float("inf")
         """optional callable(q (N, 3), collision vertices or None) run on every accepted Newton iterate"""
 
     def _set_material(self, m: Material):
@@ -139,9 +140,12 @@ class Simulator:
             col = c.collisions(cands, V)
             if o.kappa == "adaptive":
                 g_e = self._smooth_gradient(q, q_tilde, st.q, wgt)
-                k0, kmax = c.initial_kappa(c.barrier(1.0), col, V, g_e, self.avg_mass, mdl.bbox_diagonal)
-                kappa = max(k0, kappa or 0.0) if not col.empty() else k0
-                self._kappa_max = kmax
+                # never re-balance while pairs are active: a jump in kappa with a pair inside
+                # dhat injects its barrier energy (seen: a bunny rebounding faster than it hit)
+                if col.empty() or kappa is None:
+                    k0, kmax = c.initial_kappa(c.barrier(1.0), col, V, g_e, self.avg_mass, mdl.bbox_diagonal)
+                    kappa = k0 if kappa is None or col.empty() else kappa
+                    self._kappa_max = max(kmax, kappa)
             else:
                 kappa = float(o.kappa)
                 self._kappa_max = kappa
