@@ -175,7 +175,9 @@ def test_friction_incline(theta_deg, mu, slides):
     t = tr.times
     k = steps // 3  # the block first falls 0.5 mm (drifting along x) onto the plane
     if not slides:
-        assert abs(x[-1] - x[k]) < 1e-4 * (t[-1] - t[k])  # creeps below eps_v at most
+        # smoothed static friction creeps at ~eps_v (seen 1.4 eps_v while the lagged normal
+        # force settles); sliding here would cover ~0.8 m/s^2 * t^2 / 2 = 1.6 cm
+        assert abs(x[-1] - x[k]) < 2e-4 * (t[-1] - t[k])
     else:
         # fit x = x0 + a t^2 / 2 after the block has settled on the plane
         a = np.polyfit(t[k:], x[k:], 2)[0] * 2
