@@ -5,3 +5,4 @@ engines (MuJoCo, PyBullet) to compare against, and a Gymnasium attacker environm
 Heavy optional pieces (rigid engines, loggers, gym) are imported lazily.
 """
 __version__ = "0.1.0"
+from . import gym as _gym  # registers rbadv/* environments

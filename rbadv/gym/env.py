@@ -1,0 +1,520 @@
+"""The attacker environment: one step simulates a scene's ``construct`` stage with a material field.
+
+Action: the attacked body template's material field in its normalised form (``rbadv.material_field``),
+shape (T, F), in [-1, 1]: columns E (log scale), nu, rho and alpha, or E, nu, rho where the scene
+keeps alpha = 1 (star, bat). T is the number of tets of the attacked template's mesh; every
+instance of that template in the stage takes the field, other bodies keep their reference.
+
+Moments (``moment_mode``):
+- ``"project"`` (default): the field is made moment-exact before it is simulated
+  (``project_material_field``: the per-tet mass w = rho alpha V closest to the action's inside the
+  mass bounds with the reference's ten moments). Gradients are differentiated *through* the
+  projection: its Jacobian where the set of tets on a mass bound does not change is the orthogonal
+  projector onto the null space of the moment rows of the free tets, and zero for tets the
+  projection clipped to a bound (KKT of the box-constrained least squares); tets that lie on a
+  bound untouched by the projection count as free (the one-sided derivative into the box). The
+  split of w back into (rho, alpha) is differentiated as written (``split_mass``'s branches).
+- ``"penalty"``: the field is simulated as given; reward = objective - c * moment_penalty.
+- ``"none"``: simulated as given, no moment term.
+
+Reward (the attack's objective, ``scene.objective.kind``):
+- ``divergence`` (undirected) [m^2]: with the reference's lumped vertex masses m_a (M their sum)
+  of the tracked body, D = (1/S) sum_{k=1..S} sum_a (m_a/M) |x_a^adv(k) - x_a^ref(k)|^2
+  + tau^2 sum_a (m_a/M) |v_a^adv(S) - v_a^ref(S)|^2. The first term equals the mean squared
+  distance of the centres of mass plus a mass-weighted orientation (and deformation) term (parallel
+  axis theorem); the second extrapolates the final velocity difference over ``horizon`` tau [s]
+  (default: the demo's duration beyond the construct stage's, the divergence the demo would show
+  if the bodies flew on ballistically).
+- ``target_x`` (directed) [m^2]: -(x_c(S) - target)^2, x_c the tracked body's final centre of mass x.
+The tracked body is the objective's ``body`` when the scene names one, else the attacked body.
+
+Observation (float32, ``OBS_NAMES``): the tracked body's final centre of mass, orientation (rotation
+vector of R_adv R_ref^T), linear and angular velocity relative to the reference run's, the ten
+signed relative moment residuals (m - m_ref) / scale of the simulated field, and the divergence.
+``reset`` returns the reference against itself (zeros). Episodes never terminate; truncation comes
+from ``max_episode_steps`` at registration.
+
+``info`` of ``step``: objective, divergence, target_cost (directed scenes), penalty, moments,
+moment_residuals, max_moment_residual, rotation_deg, direction_deg (angle between the final
+centre-of-mass velocity directions), diagnostics (steps, newton_iterations, min_det_F, ...; wall
+times are in ``env.last_timings``, as ``info`` must be deterministic) and, with
+``gradients=True``, ``gradient``: d reward / d action, float32 (T, F), from the adjoint.
+Simulation failures raise ``rbadv.errors.SimulationError`` (nothing non-finite is returned).
+"""
+from __future__ import annotations
+
+import math
+import os
+import time
+from dataclasses import dataclass, field
+
+import gymnasium as gym
+import numpy as np
+import torch
+
+from ..errors import SimulationError
+from ..material_field import MaterialField, from_normalised_torch
+from ..moments import (
+    MOMENT_MODES,
+    body_size,
+    mass_bounds,
+    moment_matrix,
+    moment_penalty,
+    moment_scales,
+    project_material_field,
+)
+from ..scenes import load_scene
+from ..scenes.build import build_stage, template_mesh
+from ..scenes.outcome import rigid_motion
+from ..sim.energies import inertia, neo_hookean
+from ..sim.simulator import Material
+from ..trajectory import Trajectory
+
+OBS_NAMES = (
+    ("com_x", "com_y", "com_z")
+    + ("rot_x", "rot_y", "rot_z")
+    + ("vel_x", "vel_y", "vel_z")
+    + ("angvel_x", "angvel_y", "angvel_z")
+    + tuple(f"residual_{n}" for n in ("m0", "m1_x", "m1_y", "m1_z", "m2_xx", "m2_yy", "m2_zz", "m2_xy", "m2_xz",
+                                        "m2_yz"))
+    + ("divergence",)
+)
+"""observation entries: relative final com [m], rotation vector [rad], velocity [m/s], angular
+velocity [rad/s] (adversarial minus reference), moment residuals [-], divergence [m^2]"""
+
+FIELDS = ("E", "nu", "rho", "alpha")
+
+
+_FORKED = False
+"""set in a child process made by fork (gymnasium's async vector env on Linux)"""
+
+
+def _after_fork_in_child() -> None:
+    """A forked child inherits the parent's GNU OpenMP thread team in a state it cannot use: its
+    first OpenMP parallel region waits forever (measured: a torch indexing op, and CHOLMOD's
+    supernodal factorisation, whose OpenMP loops name their own thread count). So the child runs
+    torch on one intra-op thread (no team) and ``AttackEnv`` picks a linear solver without OpenMP."""
+    global _FORKED
+    _FORKED = True
+    torch.set_num_threads(1)
+
+
+if hasattr(os, "register_at_fork"):
+    os.register_at_fork(after_in_child=_after_fork_in_child)
+OBS_LIMIT = float(np.finfo(np.float32).max)
+"""bound of the observation box (finite float32: an observation that overflows it raises)"""
+_REFERENCE_CACHE: dict = {}
+
+
+@dataclass
+class Evaluation:
+    """One material field simulated and scored (``AttackEnv.evaluate``)."""
+
+    reward: float
+    """what ``step`` returns: objective - penalty"""
+    objective: float
+    """divergence [m^2] (undirected) or -target_cost (directed)"""
+    divergence: float
+    """D of the module docstring [m^2] (computed for every scene)"""
+    target_cost: float | None
+    """(x_c - target)^2 [m^2] for directed scenes, else None"""
+    penalty: float
+    """moment penalty subtracted from the objective (``moment_mode="penalty"``), else 0"""
+    field: MaterialField
+    """the simulated field (moment-projected in ``project`` mode), on the template mesh"""
+    normalised: np.ndarray
+    """``field`` in normalised form, (T, F) float64"""
+    moments: np.ndarray
+    """(10,) moments of ``field`` [kg, kg m, kg m^2]"""
+    moment_residuals: np.ndarray
+    """(10,) signed (m - m_ref) / scale [-]"""
+    rigid: dict
+    """final tracked-body differences: com (3,) [m], rotvec (3,) [rad], vel (3,) [m/s], angvel (3,) [rad/s]"""
+    rotation_deg: float
+    """angle of the final relative orientation [deg]"""
+    direction_deg: float
+    """angle between the final centre-of-mass velocities of adversarial and reference runs [deg]"""
+    diagnostics: dict
+    """deterministic simulation diagnostics: steps, newton_iterations, max_step_newton_iterations,
+    min_det_F, min_distance_m (forward only) [m], cg_iterations (adjoint only)"""
+    timings: dict
+    """wall times [s]: forward_s, backward_s, wall_s (kept out of ``info``: not deterministic)"""
+    gradient: np.ndarray | None = None
+    """d reward / d action, (T, F) float64 (``gradients=True``)"""
+    trajectory: Trajectory | None = field(default=None, repr=False)
+    """the adversarial construct run (gradient-free evaluations only)"""
+
+    @property
+    def max_moment_residual(self) -> float:
+        return float(np.abs(self.moment_residuals).max())
+
+    def observation(self) -> np.ndarray:
+        r = self.rigid
+        obs = np.concatenate([r["com"], r["rotvec"], r["vel"], r["angvel"], self.moment_residuals,
+                              [self.divergence]])
+        out = obs.astype(np.float32)
+        if not np.isfinite(out).all():
+            raise SimulationError(f"observation: not finite in float32 ({obs.tolist()})")
+        return out
+
+
+class _ValueWithGradient(torch.autograd.Function):
+    """Returns ``value`` exactly, with the gradient of ``expr`` (whose value equals it up to rounding)."""
+
+    @staticmethod
+    def forward(ctx, expr, value):
+        return value.clone()
+
+    @staticmethod
+    def backward(ctx, g):
+        return g, None
+
+
+class _ProjectionJacobian(torch.autograd.Function):
+    """w0 -> w*, the moment projection's value, with its Jacobian-transpose product: on the free
+    tets g - Q Q^T g (Q an orthonormal basis of the free tets' moment rows), zero elsewhere."""
+
+    @staticmethod
+    def forward(ctx, w0, w_star, free, Q):
+        ctx.free, ctx.Q = free, Q
+        return w_star.clone()
+
+    @staticmethod
+    def backward(ctx, g):
+        free, Q = ctx.free, ctx.Q
+        out = torch.zeros_like(g)
+        gf = g.detach().numpy()[free]
+        out[torch.from_numpy(free)] = torch.from_numpy(gf - Q @ (Q.T @ gf))
+        return out, None, None, None
+
+
+def _finite_min(a) -> float:
+    """Smallest finite entry (inf when there is none, e.g. no contact pair within dhat)."""
+    a = np.asarray(a, dtype=np.float64)
+    a = a[np.isfinite(a)]
+    return float(a.min()) if a.size else math.inf
+
+
+def _null_basis(A: np.ndarray, free: np.ndarray) -> np.ndarray:
+    """Orthonormal basis (n_free, r) of the span of the free tets' moment rows."""
+    Af = A[:, free]
+    Af = Af / np.maximum(np.linalg.norm(Af, axis=1, keepdims=True), 1e-300)  # row scaling leaves the span
+    if Af.shape[1] == 0:
+        return np.zeros((0, 0))
+    _, s, Vt = np.linalg.svd(Af, full_matrices=False)
+    r = int((s > s[0] * 1e-12).sum()) if s.size and s[0] > 0 else 0
+    return Vt[:r].T.copy()
+
+
+class AttackEnv(gym.Env):
+    """Attacker environment on one scene (module docstring).
+
+    scene: a scene name (``envs/NAME.toml``) or path. size: "full" or "small" (the scene's
+    reduced meshes). gradients: put d reward / d action in ``info["gradient"]``. moment_mode:
+    "project" | "penalty" | "none". penalty_coefficient: c >= 0 of the penalty mode [m^2].
+    max_steps: simulate at most this many construct steps (None: the stage's duration; tests use
+    a few). horizon: tau [s] of the divergence's velocity term (None: demo minus construct
+    duration). newton_tol: override of the scene's Newton tolerance [m/s]. linear_solver: the
+    simulator's backend ("auto": CHOLMOD, except in a forked child process where CHOLMOD's OpenMP
+    hangs: cholespy, else scipy). checkpoint: the adjoint's low-memory mode (refactorise in backward).
+    """
+
+    metadata = {"render_modes": []}
+
+    def __init__(self, scene: str = "ball", *, size: str = "full", gradients: bool = False,
+                 moment_mode: str = "project", penalty_coefficient: float = 1.0, max_steps: int | None = None,
+                 horizon: float | None = None, newton_tol: float | None = None, linear_solver: str = "auto",
+                 checkpoint: bool = False, render_mode: str | None = None):
+        if render_mode is not None:
+            raise ValueError(f"render_mode: {render_mode!r} is not supported (allowed: None)")
+        if moment_mode not in MOMENT_MODES:
+            raise ValueError(f"moment_mode: {moment_mode!r} is not one of {MOMENT_MODES}")
+        if not (isinstance(penalty_coefficient, (int, float)) and math.isfinite(penalty_coefficient)
+                and penalty_coefficient >= 0):
+            raise ValueError(f"penalty_coefficient: expected a finite number >= 0, got {penalty_coefficient!r}")
+        if max_steps is not None and not (isinstance(max_steps, int) and max_steps >= 1):
+            raise ValueError(f"max_steps: expected an integer >= 1 or None, got {max_steps!r}")
+        if horizon is not None and not (isinstance(horizon, (int, float)) and math.isfinite(horizon) and horizon >= 0):
+            raise ValueError(f"horizon: expected a finite number >= 0 [s] or None, got {horizon!r}")
+        if newton_tol is not None and not (isinstance(newton_tol, (int, float)) and newton_tol > 0):
+            raise ValueError(f"newton_tol: expected a number > 0 [m/s] or None, got {newton_tol!r}")
+        self.scene = load_scene(scene)
+        self.scene_arg, self.size, self.gradients = scene, size, bool(gradients)
+        self.moment_mode, self.penalty_coefficient = moment_mode, float(penalty_coefficient)
+        self.checkpoint = bool(checkpoint)
+        if linear_solver == "auto" and _FORKED:  # CHOLMOD's OpenMP hangs in a forked child
+            from ..sim.linear import available_backends
+
+            linear_solver = next(b for b in available_backends() if b != "cholmod")
+        self.linear_solver = linear_solver
+        opts = dict(linear_solver=linear_solver)
+        if newton_tol is not None:
+            opts["newton_tol"] = float(newton_tol)
+        self._options = opts
+        self.stage = build_stage(self.scene, "construct", size=size, linear_solver=linear_solver, options=opts)
+        self.steps = self.stage.steps if max_steps is None else min(self.stage.steps, max_steps)
+        sc = self.scene
+        self.horizon = float(max(sc.demo.duration - sc.construct.duration, 0.0) if horizon is None else horizon)
+        self.bounds = sc.bounds
+        self.template = sc.attacked_template
+        self.mesh = template_mesh(sc, self.template, size)
+        self.num_tets = self.mesh.num_tets
+        self.volumes = self.mesh.volumes
+        self.A = moment_matrix(self.mesh.vertices, self.mesh.tets)
+        ref = sc.templates[self.template].reference
+        self.reference_field = MaterialField.uniform(self.num_tets, ref.E, ref.nu, ref.rho)
+        self.m_ref = self.A @ self.reference_field.per_tet_mass(self.volumes)
+        self.scales = moment_scales(self.m_ref[0], body_size(self.mesh.vertices))
+        self.mass_lo, self.mass_hi = mass_bounds(self.volumes, self.bounds)
+        bodies = self.stage.bodies
+        self.attacked_bodies = [i for i, b in enumerate(bodies) if b.instance.template == self.template]
+        names = [b.instance.name for b in bodies]
+        obj = sc.objective
+        self.objective_kind = obj["kind"]
+        tracked = obj.get("body")
+        if tracked is not None:
+            match = [i for i, b in enumerate(bodies) if b.instance.name == tracked or b.instance.template == tracked]
+            if not match:
+                raise ValueError(f"{sc.path}: objective.body: {tracked!r} is not a construct body (allowed: {names})")
+            self.tracked = match[0]
+        else:
+            self.tracked = self.attacked_bodies[0]
+        self.target = float(obj.get("target", 0.0))
+        F = self.bounds.num_fields
+        self.action_space = gym.spaces.Box(-1.0, 1.0, shape=(self.num_tets, F), dtype=np.float32)
+        self.observation_space = gym.spaces.Box(-OBS_LIMIT, OBS_LIMIT, shape=(len(OBS_NAMES),), dtype=np.float32)
+        self._ref = None
+        self.last_timings: dict = {}
+        """wall times [s] of the last evaluation: forward_s, backward_s, wall_s"""
+
+    # ------------------------------------------------------------------ reference
+    def reference(self) -> Trajectory:
+        """The reference material's construct run (computed once per process and configuration)."""
+        if self._ref is None:
+            key = (str(self.scene.path), self.size, self.steps, tuple(sorted(self._options.items())))
+            if key not in _REFERENCE_CACHE:
+                _REFERENCE_CACHE[key] = self.stage.simulator("reference").rollout(self.steps)
+            self._ref = _REFERENCE_CACHE[key]
+            s, e = self.stage.model.body_vertex_ranges[self.tracked]
+            m = self._ref.vertex_masses[s:e]
+            self._weights = torch.from_numpy(m / m.sum())
+            self._ref_q = torch.from_numpy(self._ref.positions[:, s:e])
+            self._ref_v = torch.from_numpy(self._ref.velocities[:, s:e])
+            self._ref_motion = rigid_motion(self._ref, self.tracked)
+        return self._ref
+
+    # ------------------------------------------------------------------ gym API
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        self.reference()
+        return np.zeros(len(OBS_NAMES), dtype=np.float32), {}
+
+    def step(self, action):
+        ev = self.evaluate(action, gradients=self.gradients)
+        info = dict(objective=ev.objective, divergence=ev.divergence,
+                    target_cost=np.nan if ev.target_cost is None else ev.target_cost, penalty=ev.penalty,
+                    moments=ev.moments, moment_residuals=ev.moment_residuals,
+                    max_moment_residual=ev.max_moment_residual, rotation_deg=ev.rotation_deg,
+                    direction_deg=ev.direction_deg, diagnostics=ev.diagnostics)
+        if ev.target_cost is None:
+            del info["target_cost"]
+        if ev.gradient is not None:
+            info["gradient"] = ev.gradient.astype(np.float32)
+        return ev.observation(), float(ev.reward), False, False, info
+
+    # ------------------------------------------------------------------ evaluation
+    def check_action(self, action) -> np.ndarray:
+        """The action as float64 (T, F); ValueError naming the problem for a bad one (never clamped)."""
+        a = np.asarray(action)
+        F = self.bounds.num_fields
+        if a.shape != (self.num_tets, F):
+            raise ValueError(f"action: expected shape ({self.num_tets}, {F}) (tets x fields"
+                             f" {', '.join(self.bounds.field_names)}), got {a.shape}")
+        if not np.issubdtype(a.dtype, np.floating):
+            raise ValueError(f"action: expected a float array, got dtype {a.dtype}")
+        a = a.astype(np.float64)
+        bad = ~(np.abs(a) <= 1.0)
+        if bad.any():
+            i, j = np.argwhere(bad)[0]
+            raise ValueError(f"action: {int(bad.sum())} entries outside the allowed range [-1, 1] or not finite"
+                             f" (first: tet {i}, field {self.bounds.field_names[j]}, value {a[i, j]!r})")
+        return a
+
+    def evaluate(self, action, *, gradients: bool = False) -> Evaluation:
+        """Simulate the construct stage with ``action`` (float32 or float64 (T, F) in [-1, 1]) and
+        score it; ``gradients`` adds d reward / d action (float64) from the adjoint."""
+        x = self.check_action(action)
+        self.reference()
+        field0 = MaterialField.from_normalised(x, self.bounds)
+        proj = None
+        if self.moment_mode == "project":
+            fld, proj = project_material_field(field0, self.mesh.vertices, self.mesh.tets, self.bounds, self.m_ref,
+                                               A=self.A, volumes=self.volumes)
+        else:
+            fld = field0
+        w = fld.per_tet_mass(self.volumes)
+        m = self.A @ w
+        residuals = (m - self.m_ref) / self.scales
+        t0 = time.perf_counter()
+        if gradients:
+            out = self._evaluate_with_gradient(x, field0, fld, proj)
+        else:
+            out = self._evaluate_forward(fld)
+        qs, vs, penalty, grad, diag, traj = out
+        timings = dict(forward_s=diag.pop("forward_s"), backward_s=diag.pop("backward_s"),
+                       wall_s=time.perf_counter() - t0)
+        self.last_timings = timings
+        div, target_cost = (float(v) for v in self._objective_terms(torch.from_numpy(qs), torch.from_numpy(vs))[:2])
+        target_cost = target_cost if self.objective_kind == "target_x" else None
+        objective = div if target_cost is None else -target_cost
+        rigid, rot_deg, dir_deg = self._rigid_differences(qs, vs, fld)
+        ev = Evaluation(reward=objective - penalty, objective=objective, divergence=div, target_cost=target_cost,
+                        penalty=penalty, field=fld, normalised=fld.to_normalised(self.bounds), moments=m,
+                        moment_residuals=residuals, rigid=rigid, rotation_deg=rot_deg, direction_deg=dir_deg,
+                        diagnostics=diag, timings=timings, gradient=grad, trajectory=traj)
+        for name, v in (("reward", ev.reward), ("divergence", div)):
+            if not math.isfinite(v):
+                raise SimulationError(f"evaluate: the {name} is not finite ({v})")
+        return ev
+
+    def _objective_terms(self, qs: torch.Tensor, vs: torch.Tensor):
+        """(divergence [m^2], target cost [m^2]) as torch scalars; qs, vs (S+1, N, 3) of all vertices."""
+        s, e = self.stage.model.body_vertex_ranges[self.tracked]
+        w = self._weights
+        dq = qs[1:, s:e] - self._ref_q[1:]
+        pos = torch.einsum("n,snk,snk->s", w, dq, dq).mean()
+        dv = vs[-1, s:e] - self._ref_v[-1]
+        div = pos + self.horizon**2 * torch.einsum("n,nk,nk->", w, dv, dv)
+        xc = torch.einsum("n,n->", w, qs[-1, s:e, 0])
+        return div, (xc - self.target) ** 2
+
+    def _material(self, parts: dict) -> Material:
+        """All bodies' per-tet tensors: the attacked template's bodies take ``parts`` (T,) tensors."""
+        cols = {k: [] for k in FIELDS}
+        for i, b in enumerate(self.stage.bodies):
+            T = b.mesh.num_tets
+            if i in self.attacked_bodies:
+                for k in FIELDS:
+                    cols[k].append(parts[k])
+            else:
+                r = self.scene.templates[b.instance.template].reference
+                for k, v in zip(FIELDS, (r.E, r.nu, r.rho, 1.0)):
+                    cols[k].append(torch.full((T,), float(v), dtype=torch.float64))
+        return Material(*(torch.cat(cols[k]) for k in FIELDS))
+
+    def _min_det_F(self, qs: np.ndarray) -> float:
+        mdl = self.stage.model
+        with torch.no_grad():
+            dets = [float(neo_hookean.det3(neo_hookean.deformation_gradient(torch.from_numpy(q), mdl.tets_t,
+                                                                             mdl.dm_inv)).min()) for q in qs[1:]]
+        return min(dets) if dets else 1.0
+
+    def _evaluate_forward(self, fld: MaterialField):
+        sim = self.stage.simulator("adversarial", fld)
+        tr = sim.rollout(self.steps)
+        d = tr.diagnostics
+        diag = dict(steps=int(self.steps), newton_iterations=int(d["newton_iterations"].sum()),
+                    max_step_newton_iterations=int(d["newton_iterations"].max()),
+                    forward_s=float(d["wall_s"].sum()), backward_s=0.0,
+                    min_distance_m=_finite_min(d["min_distance_m"]), min_det_F=float(d["min_det_F"].min()))
+        penalty = self._penalty_value(fld)
+        return tr.positions, tr.velocities, penalty, None, diag, tr
+
+    def _penalty_value(self, fld: MaterialField) -> float:
+        if self.moment_mode != "penalty":
+            return 0.0
+        w = torch.from_numpy(fld.per_tet_mass(self.volumes))
+        return float(moment_penalty(w, self.A, self.m_ref, self.scales, self.penalty_coefficient))
+
+    def _evaluate_with_gradient(self, x: np.ndarray, field0: MaterialField, fld: MaterialField, proj):
+        from ..sim.adjoint import differentiable_rollout
+
+        xt = torch.from_numpy(x.copy()).requires_grad_(True)
+        f0 = from_normalised_torch(xt, self.bounds)
+        V = torch.from_numpy(self.volumes)
+        parts = {k: _ValueWithGradient.apply(f0[k], torch.from_numpy(getattr(field0, k))) for k in FIELDS}
+        if self.moment_mode == "project":
+            parts = self._projected_parts(parts, field0, fld, proj, V)
+        penalty_t = torch.zeros((), dtype=torch.float64)
+        if self.moment_mode == "penalty":
+            penalty_t = moment_penalty(parts["rho"] * parts["alpha"] * V, self.A, self.m_ref, self.scales,
+                                       self.penalty_coefficient)
+        mat = self._material(parts)
+        rec: dict = {}
+        qs, vs = differentiable_rollout(self.stage.model, mat, self.steps, checkpoint=self.checkpoint, record=rec)
+        qs_t, vs_t = torch.stack(qs), torch.stack(vs)
+        div, tc = self._objective_terms(qs_t, vs_t)
+        objective = div if self.objective_kind == "divergence" else -tc
+        reward = objective - penalty_t
+        t0 = time.perf_counter()
+        reward.backward()
+        backward_s = time.perf_counter() - t0
+        g = xt.grad
+        if g is None:  # the reward does not depend on the field (e.g. no contact in the steps simulated)
+            g = torch.zeros_like(xt)
+        grad = g.numpy().copy()
+        if not np.isfinite(grad).all():
+            raise SimulationError("evaluate: the gradient is not finite")
+        qn, vn = qs_t.detach().numpy(), vs_t.detach().numpy()
+        fw = rec.get("forward", [])
+        bw = rec.get("backward", [])
+        diag = dict(steps=int(self.steps), newton_iterations=int(sum(d["newton_iterations"] for d in fw)),
+                    max_step_newton_iterations=int(max((d["newton_iterations"] for d in fw), default=0)),
+                    forward_s=float(sum(d["wall_s"] for d in fw)), backward_s=backward_s,
+                    cg_iterations=int(sum(max(d.get("cg_iterations", 0), 0) for d in bw)),
+                    min_det_F=self._min_det_F(qn))
+        return qn, vn, float(penalty_t.detach()), grad, diag, None
+
+    def _projected_parts(self, parts: dict, field0: MaterialField, fld: MaterialField, proj, V: torch.Tensor):
+        """(rho, alpha) after the moment projection, as differentiable functions of the action's."""
+        w0_np = field0.per_tet_mass(self.volumes)
+        w_np = proj.w
+        lo, hi = self.mass_lo, self.mass_hi
+        untouched = w_np == w0_np
+        free = ((w_np > lo) & (w_np < hi)) | untouched
+        Q = _null_basis(self.A, free)
+        w0 = parts["rho"] * parts["alpha"] * V
+        w = _ProjectionJacobian.apply(w0, torch.from_numpy(w_np), free, Q)
+        b = self.bounds
+        if not b.optimise_alpha:
+            rho, alpha = w / V, parts["alpha"]
+        else:
+            a0 = parts["alpha"]
+            r_np = w_np / (field0.alpha * self.volumes)
+            over = torch.from_numpy(r_np > b.rho_max)
+            under = torch.from_numpy(r_np < b.rho_min)
+            r = w / (a0 * V)
+            rho = torch.where(over, torch.full_like(r, b.rho_max), torch.where(under, torch.full_like(r, b.rho_min), r))
+            alpha = torch.where(over, w / (b.rho_max * V), torch.where(under, w / (b.rho_min * V), a0))
+        for name, t in (("rho", rho), ("alpha", alpha)):
+            ref = getattr(fld, name)
+            dev = float(np.max(np.abs(t.detach().numpy() - ref) / np.abs(ref)))
+            if not dev <= 1e-9:  # the torch split must be split_mass's (a bug guard, not a tolerance)
+                raise SimulationError(f"evaluate: differentiable {name} split differs from split_mass by {dev:.3g}")
+        out = dict(parts)
+        out["rho"] = _ValueWithGradient.apply(rho, torch.from_numpy(fld.rho))
+        out["alpha"] = _ValueWithGradient.apply(alpha, torch.from_numpy(fld.alpha))
+        return out
+
+    def _rigid_differences(self, qs: np.ndarray, vs: np.ndarray, fld: MaterialField):
+        from scipy.spatial.transform import Rotation
+
+        ref = self.reference()
+        mdl = self.stage.model
+        mat = self._material({k: torch.from_numpy(getattr(fld, k)) for k in FIELDS})
+        masses = inertia.lumped_masses(mdl.tets_t, mat.rho * mat.alpha * mdl.volumes, mdl.num_vertices).numpy()
+        last = slice(len(qs) - 1, len(qs))
+        first = np.concatenate([qs[:1], qs[last]])
+        tr = Trajectory(times=ref.times[[0, -1]], positions=first, velocities=np.concatenate([vs[:1], vs[last]]),
+                        tets=ref.tets, surface_faces=ref.surface_faces, body_names=ref.body_names,
+                        body_vertex_ranges=ref.body_vertex_ranges, vertex_masses=masses)
+        adv = rigid_motion(tr, self.tracked)
+        rm = self._ref_motion
+        R = Rotation.from_quat(adv.quat[-1, [1, 2, 3, 0]]) * Rotation.from_quat(rm.quat[-1, [1, 2, 3, 0]]).inv()
+        rotvec = R.as_rotvec()
+        rigid = dict(com=adv.com[-1] - rm.com[-1], rotvec=rotvec, vel=adv.lin_vel[-1] - rm.lin_vel[-1],
+                     angvel=adv.ang_vel[-1] - rm.ang_vel[-1])
+        a, b = adv.lin_vel[-1], rm.lin_vel[-1]
+        na, nb = np.linalg.norm(a), np.linalg.norm(b)
+        direction = float(np.degrees(np.arccos(np.clip(a @ b / (na * nb), -1.0, 1.0)))) if na > 0 and nb > 0 else 0.0
+        return rigid, float(np.degrees(np.linalg.norm(rotvec))), direction

@@ -1,0 +1,254 @@
+"""The attacker environment (rbadv.gym): registration, gymnasium's checker on every id, vector
+envs, the adjoint gradient of the reward against central finite differences, moments, bad input.
+
+Registered ids run at their small size with one construct step (``max_steps=1``, the same code
+path as the whole stage). The gradient tests use a tiny scene written here: an 80-tet ball with
+soft bounds (E in [1e6, 1e8] Pa, so the divergence is well above the Newton tolerance's noise)
+bouncing on a plane for 5 steps, Newton tolerance 1e-8 m/s. Measured: adjoint and central
+differences agree to ~5e-7 (project mode, both step sizes 1e-4 and 1e-5) and ~3e-8 (penalty).
+"""
+from __future__ import annotations
+
+import warnings
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import rbadv  # noqa: F401  (registers the environments)
+from rbadv.gym import ENV_IDS, MAX_EPISODE_STEPS
+from rbadv.material_field import MaterialField
+
+TINY_SCENE = """
+name = "tiny"
+description = "test scene: an 80-tet ball bouncing on a plane (soft bounds, tight Newton tolerance)"
+[physics]
+gravity = [0.0, 0.0, -9.8]
+dhat = 1e-3
+kappa = "adaptive"
+friction = 0.0
+[integrator]
+h = 0.01
+bdf_order = 2
+newton_tol = 1e-8
+[bounds]
+E = [1e6, 1e8]
+nu = [0.2, 0.4]
+rho = [800.0, 11300.0]
+alpha_min = 1e-3
+optimise_alpha = {alpha}
+[bodies.ball]
+mesh = {{ generator = "sphere", radius = 0.05, target_tets = 80 }}
+reference = {{ E = 1e7, nu = 0.3, rho = 2500.0 }}
+attacked = true
+[construct]
+duration = 0.05
+[[construct.bodies]]
+body = "ball"
+position = [0.0, 0.0, 0.058]
+velocity = [0.5, 0.0, -1.0]
+[[construct.obstacles]]
+name = "floor"
+type = "plane"
+normal = [0.0, 0.0, 1.0]
+point = [0.0, 0.0, 0.0]
+[demo]
+duration = 0.1
+[[demo.bodies]]
+body = "ball"
+position = [0.0, 0.0, 0.058]
+velocity = [0.5, 0.0, -1.0]
+[[demo.obstacles]]
+name = "floor"
+type = "plane"
+normal = [0.0, 0.0, 1.0]
+point = [0.0, 0.0, 0.0]
+[outcome]
+rule = "direction"
+body = "ball"
+after = 0.0
+[objective]
+{objective}
+"""
+
+
+def write_tiny_scene(folder, *, alpha: bool = True, directed: bool = False) -> str:
+    """Write the tiny test scene into ``folder``; returns its path."""
+    objective = 'kind = "target_x"\nbody = "ball"\ntarget = 0.0' if directed else 'kind = "divergence"'
+    name = f"tiny-{'a' if alpha else 'na'}-{'dir' if directed else 'div'}.toml"
+    path = folder / name
+    path.write_text(TINY_SCENE.format(alpha="true" if alpha else "false", objective=objective))
+    return str(path)
+
+
+@pytest.fixture(scope="module")
+def scenes(tmp_path_factory):
+    d = tmp_path_factory.mktemp("scenes")
+    return dict(alpha=write_tiny_scene(d), no_alpha=write_tiny_scene(d, alpha=False),
+                directed=write_tiny_scene(d, directed=True))
+
+
+def _env(path, **kw):
+    from rbadv.gym.env import AttackEnv
+
+    return AttackEnv(path, **kw)
+
+
+def _random_action(env, seed):
+    """An interior action (alpha column in [0.5, 1]: no near-void tets)."""
+    rng = np.random.default_rng(seed)
+    x = rng.uniform(-0.9, 0.9, size=env.action_space.shape)
+    if env.bounds.optimise_alpha:
+        x[:, 3] = rng.uniform(0.5, 1.0, size=len(x))
+    return x
+
+
+def test_registered_ids():
+    """Every paper scene has an id on import rbadv, with a string entry point and a time limit."""
+    assert set(ENV_IDS) == {"ball", "star", "bunny", "cubes", "bat"}
+    for scene, env_id in ENV_IDS.items():
+        spec = gym.spec(env_id)
+        assert spec.entry_point == "rbadv.gym.env:AttackEnv"
+        assert spec.kwargs["scene"] == scene
+        assert spec.max_episode_steps == MAX_EPISODE_STEPS
+
+
+_IDS = [pytest.param(i, marks=pytest.mark.slow) if i == "rbadv/Ball-v0" else i for i in ENV_IDS.values()]
+# the ball meets its plane in its first step (pre-rolled to 2 cm), so even one step costs Newton
+# iterations with contact (~20 s here); the other ids cover the same code path
+
+
+@pytest.mark.parametrize("env_id", _IDS)
+def test_check_env(env_id):
+    """gymnasium's env checker passes without warnings at small size and one construct step."""
+    from gymnasium.utils.env_checker import check_env
+
+    env = gym.make(env_id, size="small", max_steps=1)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        check_env(env.unwrapped)
+    gym_warnings = [str(w.message) for w in caught if "WARN" in str(w.message)]
+    assert gym_warnings == []
+    u = env.unwrapped
+    F = 3 if env_id in ("rbadv/Star-v0", "rbadv/Bat-v0") else 4
+    assert env.action_space.shape == (u.num_tets, F) and env.action_space.dtype == np.float32
+    env.close()
+
+
+def test_truncation_by_time_limit():
+    """Episodes never terminate; the TimeLimit wrapper truncates after max_episode_steps."""
+    env = gym.make("rbadv/Star-v0", size="small", max_steps=1, max_episode_steps=2)
+    env.reset(seed=0)
+    a = env.unwrapped.reference_field.to_normalised(env.unwrapped.bounds).astype(np.float32)
+    flags = [env.step(a)[2:4] for _ in range(2)]
+    assert flags == [(False, False), (False, True)]
+
+
+@pytest.mark.parametrize("mode", ["sync", "async"])
+def test_make_vec(mode):
+    """make_vec builds two environments (async: in forked processes) that reset and step."""
+    envs = gym.make_vec("rbadv/Star-v0", num_envs=2, vectorization_mode=mode, size="small", max_steps=1)
+    try:
+        obs, _ = envs.reset(seed=0)
+        assert obs.shape == (2, 23) and obs.dtype == np.float32
+        obs, rew, term, trunc, info = envs.step(envs.action_space.sample())
+        assert obs.shape == (2, 23) and np.isfinite(obs).all() and np.isfinite(rew).all()
+        assert not term.any() and not trunc.any()
+        assert info["max_moment_residual"].shape == (2,) and (info["max_moment_residual"] < 1e-10).all()
+    finally:
+        envs.close()
+
+
+@pytest.mark.parametrize("mode,fields", [("project", "alpha"), ("project", "no_alpha"), ("penalty", "alpha")])
+def test_gradient_matches_central_differences(scenes, mode, fields):
+    """d reward / d action from the adjoint (through the moment projection) against central
+    finite differences of the reward in a random direction."""
+    env = _env(scenes[fields], gradients=True, moment_mode=mode)
+    x = _random_action(env, seed=1)
+    ev = env.evaluate(x, gradients=True)
+    rng = np.random.default_rng(2)
+    d = rng.standard_normal(x.shape)
+    d /= np.abs(d).max()
+    adj = float((ev.gradient * d).sum())
+    eps = 1e-4
+    fd = (env.evaluate(x + eps * d).reward - env.evaluate(x - eps * d).reward) / (2 * eps)
+    assert abs(fd) > 1e-3 * abs(ev.reward)  # the direction matters at all
+    assert abs(adj - fd) <= 1e-4 * abs(fd), (adj, fd)
+
+
+def test_projection_gradient_is_tangent(scenes):
+    """In project mode the reward's gradient w.r.t. the mass per tet is orthogonal to the
+    moment rows of the free tets (moving along it keeps the moments)."""
+    env = _env(scenes["no_alpha"], gradients=True)
+    x = _random_action(env, seed=3)
+    ev = env.evaluate(x, gradients=True)
+    # alpha = 1: w = rho V, rho linear in x_rho, so dR/dw is the rho column up to a per-tet factor
+    lo, hi = env.bounds.range("rho")
+    g_w = ev.gradient[:, 2] * 2.0 / ((hi - lo) * env.volumes)
+    free = (ev.field.rho > lo) & (ev.field.rho < hi)
+    A = env.A[:, free] / np.linalg.norm(env.A[:, free], axis=1, keepdims=True)
+    assert np.abs(A @ g_w[free]).max() <= 1e-9 * np.linalg.norm(g_w[free])
+    assert np.linalg.norm(g_w[free]) > 0
+
+
+def test_moments_exact_and_paths_agree(scenes):
+    """Project mode simulates a moment-exact field; forward-only and adjoint evaluations give
+    the same reward; the reference field scores zero with a zero gradient."""
+    env = _env(scenes["alpha"])
+    x = _random_action(env, seed=4)
+    raw = env.A @ MaterialField.from_normalised(x, env.bounds).per_tet_mass(env.volumes)
+    assert np.abs((raw - env.m_ref) / env.scales).max() > 1e-2  # the raw action is far off
+    e0, e1 = env.evaluate(x), env.evaluate(x, gradients=True)
+    assert e0.max_moment_residual <= 1e-12
+    assert abs(e0.reward - e1.reward) <= 1e-12 * abs(e0.reward)
+    ref = env.evaluate(env.reference_field.to_normalised(env.bounds), gradients=True)
+    assert abs(ref.reward) < 1e-25 and np.abs(ref.gradient).max() < 1e-15
+
+
+def test_step_observation_and_info(scenes):
+    """step returns a float32 observation in the space whose blocks match info, and a float32
+    gradient of the action's shape."""
+    env = _env(scenes["alpha"], gradients=True)
+    env.reset(seed=0)
+    a = _random_action(env, seed=5).astype(np.float32)
+    obs, rew, term, trunc, info = env.step(a)
+    assert obs.dtype == np.float32 and env.observation_space.contains(obs)
+    assert (term, trunc) == (False, False)
+    assert info["gradient"].dtype == np.float32 and info["gradient"].shape == a.shape
+    assert np.allclose(obs[12:22], info["moment_residuals"].astype(np.float32))
+    assert obs[22] == np.float32(info["divergence"]) and rew == info["objective"] == info["divergence"]
+    assert "target_cost" not in info and info["diagnostics"]["steps"] == 5
+
+
+def test_directed_objective(scenes):
+    """A target_x scene's reward is -(final centre-of-mass x - target)^2 of the tracked body."""
+    env = _env(scenes["directed"])
+    ref = env.reference()
+    m = ref.vertex_masses
+    x_ref = float(m @ ref.positions[-1, :, 0] / m.sum())
+    ev = env.evaluate(env.reference_field.to_normalised(env.bounds))
+    assert ev.target_cost == pytest.approx(x_ref**2, rel=1e-10)
+    assert ev.reward == pytest.approx(-x_ref**2, rel=1e-10)
+
+
+@pytest.mark.parametrize("bad,msg", [
+    (lambda a: a[:-1], "expected shape"),
+    (lambda a: a * 2.0, "outside the allowed range"),
+    (lambda a: np.where(a > 0.5, np.nan, a), "not finite"),
+    (lambda a: a.astype(np.int64), "float array"),
+])
+def test_bad_actions_raise(scenes, bad, msg):
+    """Malformed actions raise ValueError naming the problem (nothing is clamped)."""
+    env = _env(scenes["alpha"])
+    a = _random_action(env, seed=6)
+    a[0, 0] = 0.9
+    with pytest.raises(ValueError, match=msg):
+        env.evaluate(bad(a))
+
+
+def test_bad_arguments_raise(scenes):
+    """Constructor options outside their ranges raise ValueError naming them."""
+    for kw, name in ((dict(moment_mode="soft"), "moment_mode"), (dict(max_steps=0), "max_steps"),
+                     (dict(penalty_coefficient=-1.0), "penalty_coefficient"), (dict(horizon=-1.0), "horizon")):
+        with pytest.raises(ValueError, match=name):
+            _env(scenes["alpha"], **kw)
