@@ -1,0 +1,376 @@
+"""The attack: gradient ascent with Adam on the attacker environment's reward.
+
+The optimiser's variable is the normalised material field x (T, F) in [-1, 1] (``rbadv.gym.env``).
+Each iteration evaluates x with the adjoint (reward and d reward / dx, moments made exact by the
+environment's ``project`` mode), replaces x by the simulated, moment-exact field's normalised form,
+and takes one Adam ascent step (beta1 = 0.7, beta2 = 0.95 as in the paper); the updated x is
+clipped to [-1, 1] (the optimiser's own variable, not user input). Adam's epsilon is relative:
+``eps`` times the root mean square of the first gradient (rewards are O(1e-6) m^2, so an absolute
+1e-8 would swamp the update). The last update is evaluated once more without gradients (the
+"final" iterate); the best iterate is the highest reward seen.
+
+A run folder holds ``config.json``, ``checkpoint.npz`` + ``history.json`` (every
+``checkpoint_every`` iterations and at the end) and, when the run ends, ``best_field.npz``,
+``final_field.npz``, ``objective.png``, ``material.png``, ``construct.rrd``/``construct.mcap``
+(reference, best and final construct runs) and ``summary.json`` (with the evaluation's result
+when ``rbadv.evaluation`` is available). ``resume`` continues a run folder from its checkpoint up
+to ``iterations`` updates in total.
+"""
+from __future__ import annotations
+
+import json
+import math
+import sys
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+from .errors import SimulationError
+
+CHECKPOINT = "checkpoint.npz"
+CONFIG = "config.json"
+HISTORY = "history.json"
+SUMMARY = "summary.json"
+MAX_RETRIES = 3
+"""consecutive failed simulations (each halves the step back towards the last good iterate) before giving up"""
+
+
+@dataclass
+class AttackConfig:
+    """What an attack run is (``config.json`` of its folder)."""
+
+    scene: str
+    """scene name or path"""
+    size: str = "full"
+    """"full" or "small" (the scene's reduced meshes)"""
+    iterations: int = 20
+    """Adam updates in total (a resumed run continues up to this count)"""
+    lr: float = 0.05
+    """Adam step size in normalised units (the box is [-1, 1])"""
+    beta1: float = 0.7
+    beta2: float = 0.95
+    eps: float = 1e-8
+    """Adam's epsilon relative to the first gradient's root mean square"""
+    seed: int = 0
+    """seed of the initial field's noise"""
+    init_noise: float = 0.5
+    """initial field: the reference's normalised field plus uniform noise of this amplitude, clipped"""
+    checkpoint_every: int = 5
+    max_steps: int | None = None
+    """simulate at most this many construct steps (None: the whole stage)"""
+    moment_mode: str = "project"
+
+    def validate(self) -> None:
+        def bad(name, v, allowed):
+            raise ValueError(f"{name}: got {v!r}, allowed: {allowed}")
+
+        if self.size not in ("full", "small"):
+            bad("size", self.size, "full, small")
+        if not (isinstance(self.iterations, int) and self.iterations >= 0):
+            bad("iterations", self.iterations, "an integer >= 0")
+        for name in ("lr", "eps"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+                bad(name, v, "a finite number > 0")
+        for name in ("beta1", "beta2"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and 0 <= v < 1):
+                bad(name, v, "[0, 1)")
+        if not (isinstance(self.init_noise, (int, float)) and 0 <= self.init_noise <= 2):
+            bad("init_noise", self.init_noise, "[0, 2]")
+        if not (isinstance(self.checkpoint_every, int) and self.checkpoint_every >= 1):
+            bad("checkpoint_every", self.checkpoint_every, "an integer >= 1")
+        if self.max_steps is not None and not (isinstance(self.max_steps, int) and self.max_steps >= 1):
+            bad("max_steps", self.max_steps, "an integer >= 1 or None")
+        if self.moment_mode not in ("project", "penalty", "none"):
+            bad("moment_mode", self.moment_mode, "project, penalty, none")
+
+
+class Adam:
+    """Adam ascent on an array variable (float64); state m, v, t is what a checkpoint keeps."""
+
+    def __init__(self, shape, lr: float, beta1: float, beta2: float):
+        self.lr, self.beta1, self.beta2 = lr, beta1, beta2
+        self.m = np.zeros(shape)
+        self.v = np.zeros(shape)
+        self.t = 0
+        self.eps_abs: float | None = None
+        """absolute epsilon, fixed from the first gradient"""
+
+    def step(self, g: np.ndarray, eps_rel: float) -> np.ndarray:
+        """The ascent step for gradient ``g`` (to add to the variable)."""
+        if self.eps_abs is None:
+            rms = float(np.sqrt(np.mean(g * g)))
+            self.eps_abs = eps_rel * rms if rms > 0 else eps_rel
+        self.t += 1
+        self.m = self.beta1 * self.m + (1 - self.beta1) * g
+        self.v = self.beta2 * self.v + (1 - self.beta2) * g * g
+        mh = self.m / (1 - self.beta1**self.t)
+        vh = self.v / (1 - self.beta2**self.t)
+        return self.lr * mh / (np.sqrt(vh) + self.eps_abs)
+
+    def state(self) -> dict:
+        return dict(adam_m=self.m, adam_v=self.v, adam_t=np.array(self.t),
+                    adam_eps=np.array(np.nan if self.eps_abs is None else self.eps_abs))
+
+    def load(self, z) -> None:
+        self.m, self.v, self.t = np.array(z["adam_m"]), np.array(z["adam_v"]), int(z["adam_t"])
+        e = float(z["adam_eps"])
+        self.eps_abs = None if not math.isfinite(e) else e
+
+
+def _jsonable(x):
+    if isinstance(x, dict):
+        return {str(k): _jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_jsonable(v) for v in x]
+    if isinstance(x, np.ndarray):
+        return _jsonable(x.tolist())
+    if isinstance(x, (bool, np.bool_)):
+        return bool(x)
+    if isinstance(x, (np.integer, int)):
+        return int(x)
+    if isinstance(x, (np.floating, float)):
+        return float(x) if math.isfinite(x) else None
+    return x
+
+
+def _record(k: int, ev, wall_s: float, kind: str) -> dict:
+    r = dict(iteration=k, kind=kind, reward=ev.reward, objective=ev.objective, divergence=ev.divergence,
+             target_cost=ev.target_cost, penalty=ev.penalty, max_moment_residual=ev.max_moment_residual,
+             rotation_deg=ev.rotation_deg, direction_deg=ev.direction_deg, wall_s=wall_s,
+             newton_iterations=ev.diagnostics.get("newton_iterations"),
+             forward_s=ev.timings["forward_s"], backward_s=ev.timings["backward_s"])
+    if ev.gradient is not None:
+        r["gradient_rms"] = float(np.sqrt(np.mean(ev.gradient**2)))
+    return r
+
+
+def initial_field(env, cfg: AttackConfig) -> np.ndarray:
+    """The reference's normalised field plus seeded uniform noise of amplitude ``init_noise``, clipped."""
+    rng = np.random.default_rng(cfg.seed)
+    x = env.reference_field.to_normalised(env.bounds)
+    return np.clip(x + cfg.init_noise * rng.uniform(-1.0, 1.0, size=x.shape), -1.0, 1.0)
+
+
+def _write_json(path: Path, data) -> None:
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    tmp.write_text(json.dumps(_jsonable(data), indent=1))
+    tmp.replace(path)
+
+
+def _save_checkpoint(out: Path, x, adam: Adam, k_next: int, best_x, best_reward: float, history: list) -> None:
+    tmp = out / (CHECKPOINT + ".tmp")
+    with open(tmp, "wb") as fh:
+        np.savez(fh, x=x, next_iteration=np.array(k_next), best_x=best_x, best_reward=np.array(best_reward),
+                 **adam.state())
+    tmp.replace(out / CHECKPOINT)
+    _write_json(out / HISTORY, history)
+
+
+def make_env(cfg: AttackConfig, *, gradients: bool = True):
+    from .gym.env import AttackEnv
+
+    return AttackEnv(cfg.scene, size=cfg.size, gradients=gradients, moment_mode=cfg.moment_mode,
+                     max_steps=cfg.max_steps)
+
+
+def run_attack(cfg: AttackConfig, out: Path, *, resume: bool = False, progress: bool = True,
+               evaluate: bool = True, log=print) -> dict:
+    """Run (or with ``resume`` continue) an attack in folder ``out``; returns the summary dict."""
+    cfg.validate()
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    env = make_env(cfg)
+    T, F = env.action_space.shape
+    adam = Adam((T, F), cfg.lr, cfg.beta1, cfg.beta2)
+    history: list = []
+    if resume:
+        z = np.load(out / CHECKPOINT)
+        x, k0 = np.array(z["x"]), int(z["next_iteration"])
+        best_x, best_reward = np.array(z["best_x"]), float(z["best_reward"])
+        if x.shape != (T, F):
+            raise ValueError(f"{out / CHECKPOINT}: field shape {x.shape} does not match the scene's ({T}, {F})")
+        adam.load(z)
+        history = json.loads((out / HISTORY).read_text())
+        history = [h for h in history if h["kind"] == "gradient" and h["iteration"] < k0]
+    else:
+        x, k0 = initial_field(env, cfg), 0
+        best_x, best_reward = x.copy(), -math.inf
+    _write_json(out / CONFIG, asdict(cfg))
+    t_start = time.perf_counter()
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=cfg.iterations, initial=min(k0, cfg.iterations), desc=f"attack {env.scene.name}",
+                   unit="it", file=sys.stderr)
+    x_good, last_step, failures = None, None, 0
+    k = k0
+    while k < cfg.iterations:
+        t0 = time.perf_counter()
+        try:
+            ev = env.evaluate(x, gradients=True)
+        except SimulationError as e:
+            failures += 1
+            history.append(dict(iteration=k, kind="failed", error=str(e)))
+            if x_good is None or failures > MAX_RETRIES:
+                raise
+            last_step = 0.5 * last_step
+            x = np.clip(x_good + last_step, -1.0, 1.0)
+            log(f"iteration {k}: simulation failed ({e}); retrying with half the step")
+            continue
+        failures = 0
+        history.append(_record(k, ev, time.perf_counter() - t0, "gradient"))
+        if ev.reward > best_reward:
+            best_reward, best_x = ev.reward, ev.normalised.copy()
+        x_good = ev.normalised
+        last_step = adam.step(ev.gradient, cfg.eps)
+        x = np.clip(x_good + last_step, -1.0, 1.0)
+        k += 1
+        if bar is not None:
+            bar.set_postfix(objective=f"{ev.objective:.4g}", best=f"{best_reward:.4g}",
+                            residual=f"{ev.max_moment_residual:.1e}")
+            bar.update(1)
+        if k % cfg.checkpoint_every == 0 or k == cfg.iterations:
+            _save_checkpoint(out, x, adam, k, best_x, best_reward, history)
+    if bar is not None:
+        bar.close()
+    if k0 >= cfg.iterations and not resume:
+        _save_checkpoint(out, x, adam, k, best_x, best_reward, history)
+    opt_wall = time.perf_counter() - t_start
+    # the final iterate (the last update), forward only
+    t0 = time.perf_counter()
+    fwd = env
+    ev_final = fwd.evaluate(x)
+    history.append(_record(cfg.iterations, ev_final, time.perf_counter() - t0, "final"))
+    if ev_final.reward > best_reward:
+        best_reward, best_x = ev_final.reward, ev_final.normalised.copy()
+    ev_best = ev_final if np.array_equal(best_x, ev_final.normalised) else fwd.evaluate(best_x)
+    _write_json(out / HISTORY, history)
+    summary = _finish(cfg, out, fwd, ev_best, ev_final, history, opt_wall, evaluate=evaluate, log=log)
+    return summary
+
+
+def _finish(cfg, out: Path, env, ev_best, ev_final, history, opt_wall: float, *, evaluate: bool, log) -> dict:
+    ev_best.field.save(out / "best_field.npz", env.bounds)
+    ev_final.field.save(out / "final_field.npz", env.bounds)
+    grads = [h for h in history if h["kind"] == "gradient"]
+    first = grads[0] if grads else None
+    summary = dict(
+        scene=env.scene.name, size=cfg.size, tets=env.num_tets, fields=list(env.bounds.field_names),
+        objective_kind=env.objective_kind, iterations=cfg.iterations, construct_steps=env.steps,
+        optimisation_wall_s=float(sum(h["wall_s"] for h in grads)), session_wall_s=opt_wall,
+        seconds_per_iteration=float(np.median([h["wall_s"] for h in grads])) if grads else None,
+        initial_objective=first["objective"] if first else None,
+        best=dict(objective=ev_best.objective, divergence=ev_best.divergence, target_cost=ev_best.target_cost,
+                  max_moment_residual=ev_best.max_moment_residual, rotation_deg=ev_best.rotation_deg,
+                  direction_deg=ev_best.direction_deg, rigid=ev_best.rigid),
+        final=dict(objective=ev_final.objective, max_moment_residual=ev_final.max_moment_residual,
+                   rotation_deg=ev_final.rotation_deg, direction_deg=ev_final.direction_deg),
+        out=str(out))
+    _plot_history(history, env, out / "objective.png")
+    _plot_field(env, ev_best.field, out / "material.png")
+    _write_logs(env, ev_best, ev_final, out)
+    summary["evaluation"] = _evaluation(env, out / "best_field.npz", out, log) if evaluate else None
+    _write_json(out / SUMMARY, summary)
+    return summary
+
+
+def _evaluation(env, field_path: Path, out: Path, log):
+    """Run the scene's evaluation (``rbadv.evaluation``) on the best field, when that module exists."""
+    try:
+        from . import evaluation
+    except ImportError:
+        log("evaluation: rbadv.evaluation is not available; skipped")
+        return None
+    fn = getattr(evaluation, "evaluate_scene", None)
+    if fn is None:
+        log("evaluation: rbadv.evaluation has no evaluate_scene; skipped")
+        return None
+    from .material_field import load_material
+
+    field, _ = load_material(field_path)
+    res = fn(env.scene_arg, field, size=env.size, out=out / "evaluation")
+    return res if isinstance(res, dict) else getattr(res, "__dict__", str(res))
+
+
+def _write_logs(env, ev_best, ev_final, out: Path) -> None:
+    import torch
+
+    from .gym.env import FIELDS
+    from .logging import run_metadata
+    from .logging.mcap_log import write_mcap
+    from .logging.rrd import write_rrd
+
+    fem = {"reference": env.reference(), "best": ev_best.trajectory, "final": ev_final.trajectory}
+    colors = {}
+    for key, fld in (("reference", env.reference_field), ("best", ev_best.field), ("final", ev_final.field)):
+        mat = env._material({k: torch.from_numpy(getattr(fld, k)) for k in FIELDS})
+        colors[key] = np.log10(mat.E.numpy())
+    meta = run_metadata(scene=env.scene.name, material_file=out / "best_field.npz", stage="construct",
+                        size=env.size, keys="reference, best, final")
+    write_rrd(out / "construct.rrd", fem, None, material_colors=colors, metadata=meta)
+    write_mcap(out / "construct.mcap", fem, None, material_colors=colors, metadata=meta)
+
+
+def _plot_history(history: list, env, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    h = [r for r in history if r["kind"] in ("gradient", "final")]
+    it = [r["iteration"] for r in h]
+    fig, ax = plt.subplots(1, 2, figsize=(10, 3.6))
+    ax[0].plot(it, [r["objective"] for r in h], "o-")
+    ax[0].set_xlabel("iteration")
+    ax[0].set_ylabel("divergence [m^2]" if env.objective_kind == "divergence" else "-(x - target)^2 [m^2]")
+    ax[0].set_title(f"{env.scene.name} ({env.size}): objective")
+    res = [max(r["max_moment_residual"], 1e-18) for r in h]
+    ax[1].semilogy(it, res, "o-", color="C1")
+    ax[1].set_xlabel("iteration")
+    ax[1].set_ylabel("max |m - m_ref| / scale")
+    ax[1].set_title("moment residual")
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+
+
+def _plot_field(env, fld, path: Path) -> None:
+    """Mid-slices of each field (tets whose centroid lies in the middle fifth along the mesh's
+    thinnest axis), in the template mesh's frame."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    mesh = env.mesh
+    c = mesh.vertices[mesh.tets].mean(1)
+    ext = mesh.vertices.max(0) - mesh.vertices.min(0)
+    ax_n = int(np.argmin(ext))
+    mid = 0.5 * (mesh.vertices[:, ax_n].max() + mesh.vertices[:, ax_n].min())
+    sel = np.abs(c[:, ax_n] - mid) <= 0.1 * ext[ax_n]
+    if sel.sum() < 10:
+        sel = np.ones(len(c), bool)
+    u, v = [i for i in range(3) if i != ax_n]
+    names = env.bounds.field_names
+    fig, axes = plt.subplots(1, len(names), figsize=(3.6 * len(names), 3.4))
+    labels = dict(E="log10 E [Pa]", nu="nu [-]", rho="rho [kg/m^3]", alpha="alpha [-]")
+    for a, name in zip(np.atleast_1d(axes), names):
+        val = np.log10(fld.E) if name == "E" else getattr(fld, name)
+        lo, hi = env.bounds.range(name)
+        if name == "E":
+            lo, hi = np.log10(lo), np.log10(hi)
+        sc = a.scatter(c[sel, u], c[sel, v], c=val[sel], s=8, cmap="viridis", vmin=lo, vmax=hi)
+        a.set_aspect("equal")
+        a.set_title(labels[name])
+        a.set_xlabel("xyz"[u] + " [m]")
+        a.set_ylabel("xyz"[v] + " [m]")
+        fig.colorbar(sc, ax=a, shrink=0.8)
+    fig.suptitle(f"{env.scene.name}: material mid-slice ({'xyz'[ax_n]} = {mid:.3g} m, {int(sel.sum())} tets)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)

@@ -1,0 +1,94 @@
+"""``rbadv attack SCENE [--size small|full] [--iterations N] [--lr LR] [--resume DIR] [--out DIR]``.
+
+Gradient ascent (Adam, beta1 = 0.7, beta2 = 0.95) on the scene's attack objective through the
+attacker environment's adjoint gradient, moments kept exact. Writes ``logs/<run>/`` (see
+``rbadv.attack``) and prints a summary.
+"""
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+
+def add_arguments(p):
+    p.add_argument("scene", nargs="?", default=None,
+                   help="scene name (envs/NAME.toml) or path (optional with --resume: the run's own)")
+    p.add_argument("--size", choices=("full", "small"), default=None, help="mesh size (default full)")
+    p.add_argument("--iterations", type=int, default=None, help="Adam updates in total (default 20)")
+    p.add_argument("--lr", type=float, default=None, help="Adam step in normalised units (default 0.05)")
+    p.add_argument("--seed", type=int, default=None, help="seed of the initial field's noise (default 0)")
+    p.add_argument("--init-noise", type=float, default=None,
+                   help="amplitude of the initial noise around the reference field, normalised (default 0.5)")
+    p.add_argument("--checkpoint-every", type=int, default=None, help="iterations between checkpoints (default 5)")
+    p.add_argument("--max-steps", type=int, default=None,
+                   help="simulate at most this many construct steps (default: the whole stage)")
+    p.add_argument("--resume", type=Path, default=None, help="continue the run in this folder")
+    p.add_argument("--out", type=Path, default=None, help="run folder (default logs/attack-<scene>-<size>-<time>)")
+    p.add_argument("--no-evaluate", action="store_true", help="skip the evaluation at the end")
+    p.add_argument("--json", action="store_true", help="print the summary as JSON")
+
+
+_OPTIONS = {"size": "size", "iterations": "iterations", "lr": "lr", "seed": "seed", "init_noise": "init_noise",
+            "checkpoint_every": "checkpoint_every", "max_steps": "max_steps"}
+
+
+def config_from_args(args):
+    """The run's AttackConfig: the defaults (new run) or the resumed run's config, with the
+    options given on the command line applied (a resumed run takes only --iterations)."""
+    from rbadv.attack import CONFIG, AttackConfig
+
+    given = {k: getattr(args, a) for a, k in _OPTIONS.items() if getattr(args, a, None) is not None}
+    if args.resume is not None:
+        path = args.resume / CONFIG
+        if not path.is_file():
+            raise ValueError(f"--resume: {args.resume} has no {CONFIG} (not an attack run folder)")
+        cfg = AttackConfig(**json.loads(path.read_text()))
+        if args.scene is not None and args.scene != cfg.scene:
+            raise ValueError(f"scene: {args.scene!r} differs from the resumed run's {cfg.scene!r}")
+        other = sorted(set(given) - {"iterations"})
+        if other:
+            raise ValueError(f"--resume: only --iterations may change in a resumed run (got {', '.join(other)})")
+        if "iterations" in given:
+            cfg.iterations = given["iterations"]
+        return cfg, args.resume
+    if args.scene is None:
+        raise ValueError("scene: required (a scene name such as ball, star, bunny, cubes, bat, or a path)")
+    cfg = AttackConfig(scene=args.scene, **given)
+    out = args.out or Path("logs") / f"attack-{Path(args.scene).stem}-{cfg.size}-{time.strftime('%Y%m%d-%H%M%S')}"
+    return cfg, out
+
+
+def print_summary(s: dict) -> None:
+    b = s["best"]
+    lines = [
+        ("scene", f"{s['scene']} ({s['size']}, {s['tets']} tets, fields {', '.join(s['fields'])})"),
+        ("objective", s["objective_kind"]),
+        ("iterations", f"{s['iterations']} ({s['construct_steps']} construct steps each)"),
+        ("wall time", f"{s['optimisation_wall_s']:.1f} s ({s['seconds_per_iteration'] or 0:.2f} s per iteration)"),
+        ("initial objective", f"{s['initial_objective']:.6g}" if s["initial_objective"] is not None else "-"),
+        ("best objective", f"{b['objective']:.6g}"),
+        ("final objective", f"{s['final']['objective']:.6g}"),
+        ("moment residual", f"{b['max_moment_residual']:.2e} (max |m - m_ref| / scale, best field)"),
+        ("angle", f"rotation {b['rotation_deg']:.3f} deg, direction {b['direction_deg']:.3f} deg (construct end)"),
+    ]
+    ev = s.get("evaluation")
+    if isinstance(ev, dict):
+        lines.append(("evaluation", json.dumps(ev.get("summary", ev), default=str)[:400]))
+    lines.append(("logs", s["out"]))
+    for k, v in lines:
+        print(f"{k:>18}: {v}")
+
+
+def run(args) -> int:
+    from rbadv.attack import run_attack
+
+    cfg, out = config_from_args(args)
+    summary = run_attack(cfg, out, resume=args.resume is not None, evaluate=not args.no_evaluate)
+    if args.json:
+        from rbadv.attack import _jsonable
+
+        print(json.dumps(_jsonable(summary)))
+    else:
+        print_summary(summary)
+    return 0

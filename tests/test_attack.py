@@ -1,0 +1,75 @@
+"""The attack loop (rbadv.attack) and its CLI: Adam ascent, files written, checkpoints and resume.
+
+Runs on the tiny test scene of test_gym_env (80 tets, 5 steps: ~0.5 s per iteration here); the
+evaluation at the end is switched off (it runs the scene's long demo).
+"""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from rbadv.attack import Adam, AttackConfig, run_attack
+from rbadv.cli import main as cli
+from rbadv.material_field import load_material
+from test_gym_env import write_tiny_scene
+
+FILES = ("best_field.npz", "final_field.npz", "history.json", "objective.png", "material.png", "construct.rrd",
+         "construct.mcap", "summary.json", "checkpoint.npz", "config.json")
+
+
+@pytest.fixture(scope="module")
+def scene(tmp_path_factory):
+    return write_tiny_scene(tmp_path_factory.mktemp("scene"))
+
+
+def test_adam_ascends_a_concave_quadratic():
+    """Adam with the paper's betas climbs to the maximum of -(x - c)^2 per entry."""
+    c = np.array([[0.3, -0.6], [0.1, 0.9]])
+    x = np.zeros_like(c)
+    opt = Adam(x.shape, lr=0.05, beta1=0.7, beta2=0.95)
+    for _ in range(400):
+        x = np.clip(x + opt.step(-2.0 * (x - c), 1e-8), -1, 1)
+    assert np.abs(x - c).max() < 0.02
+
+
+def test_attack_writes_everything_and_resumes(scene, tmp_path):
+    """Two iterations raise the objective, keep moments exact, write every file; --resume to 3
+    continues bit for bit like an uninterrupted 3-iteration run."""
+    cfg = AttackConfig(scene=scene, iterations=2, lr=0.2, checkpoint_every=1)
+    out = tmp_path / "run"
+    s = run_attack(cfg, out, progress=False, evaluate=False)
+    for name in FILES:
+        assert (out / name).is_file() and (out / name).stat().st_size > 0, name
+    hist = json.loads((out / "history.json").read_text())
+    assert [h["kind"] for h in hist] == ["gradient", "gradient", "final"]
+    assert all(h["max_moment_residual"] < 1e-12 for h in hist)
+    assert s["best"]["objective"] > s["initial_objective"]
+    field, bounds = load_material(out / "best_field.npz")
+    assert bounds is not None and field.num_tets == s["tets"]
+    # resume through the CLI up to 3 iterations
+    assert cli(["attack", "--resume", str(out), "--iterations", "3", "--no-evaluate"]) == 0
+    resumed = json.loads((out / "history.json").read_text())
+    assert [h["iteration"] for h in resumed if h["kind"] == "gradient"] == [0, 1, 2]
+    assert [h["reward"] for h in resumed[:2]] == [h["reward"] for h in hist[:2]]
+    # an uninterrupted run
+    full = tmp_path / "full"
+    run_attack(AttackConfig(scene=scene, iterations=3, lr=0.2, checkpoint_every=1), full, progress=False,
+               evaluate=False)
+    ref = json.loads((full / "history.json").read_text())
+    assert resumed[2]["reward"] == pytest.approx(ref[2]["reward"], rel=1e-12)
+    assert int(np.load(out / "checkpoint.npz")["next_iteration"]) == 3
+
+
+def test_cli_rejects_bad_options(scene, tmp_path):
+    """Bad options raise ValueError naming them; a resumed run takes no other option than --iterations."""
+    with pytest.raises(ValueError, match="lr"):
+        cli(["attack", scene, "--lr", "-1", "--out", str(tmp_path / "x")])
+    with pytest.raises(ValueError, match="config.json"):
+        cli(["attack", "--resume", str(tmp_path)])
+    (tmp_path / "config.json").write_text(json.dumps(dict(scene=scene)))
+    with pytest.raises(ValueError, match="only --iterations"):
+        cli(["attack", "--resume", str(tmp_path), "--lr", "0.1"])
+    with pytest.raises(ValueError, match="scene"):
+        cli(["attack"])
