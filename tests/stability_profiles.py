@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import os
 
-from hypothesis import HealthCheck, settings
+from hypothesis import HealthCheck, Phase, settings
 
 PROFILE_VARIABLE = "RBADV_HYPOTHESIS_PROFILE"
 PROFILES = ("default", "thorough")
@@ -44,6 +44,9 @@ def stability_settings(max_examples: int) -> settings:
         max_examples=max_examples * (THOROUGH_FACTOR if thorough else 1),
         deadline=None,
         derandomize=not thorough,
+        # no shrinking in the default (CI) profile: a failing case is reported as found,
+        # instead of spending minutes shrinking it (seen: 5 min on one case)
+        phases=list(Phase) if thorough else [Phase.explicit, Phase.reuse, Phase.generate],
         database=None,
         print_blob=True,
         suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large, HealthCheck.filter_too_much],
