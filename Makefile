@@ -14,7 +14,7 @@ $(STAMP): requirements.txt pyproject.toml scripts/install_system_deps.sh
 
 ## The main job: an attack on a small default scene (prints its result, writes logs/)
 attack: $(STAMP)
-	$(PY) -m rbadv.cli drop
+	$(PY) -m rbadv.cli attack-default
 
 ## The tests (what CI runs)
 test: $(STAMP)

@@ -280,21 +280,29 @@ def _finish(cfg, out: Path, env, ev_best, ev_final, history, opt_wall: float, *,
 
 
 def _evaluation(env, field_path: Path, out: Path, log):
-    """Run the scene's evaluation (``rbadv.evaluation``) on the best field, when that module exists."""
+    """Run the scene's evaluation (``rbadv.evaluation``: the demo in MuJoCo, PyBullet and the FEM)
+    on the best field, when that module exists; returns a compact summary (the full report is in
+    ``out/evaluation/evaluation.json``) or None."""
     try:
-        from . import evaluation
+        from .evaluation import evaluate, format_table, write_outputs
     except ImportError:
         log("evaluation: rbadv.evaluation is not available; skipped")
         return None
-    fn = getattr(evaluation, "evaluate_scene", None)
-    if fn is None:
-        log("evaluation: rbadv.evaluation has no evaluate_scene; skipped")
-        return None
-    from .material_field import load_material
-
-    field, _ = load_material(field_path)
-    res = fn(env.scene_arg, field, size=env.size, out=out / "evaluation")
-    return res if isinstance(res, dict) else getattr(res, "__dict__", str(res))
+    try:
+        ev = evaluate(env.scene_arg, str(field_path), size=env.size)
+    except (SimulationError, ValueError) as e:  # the attack's result stays; the failure is reported
+        log(f"evaluation failed: {e}")
+        return dict(error=str(e))
+    files = write_outputs(ev, out / "evaluation")
+    log(format_table(ev.report))
+    rep = ev.report
+    keys = ("rigid_reference_vs_adversarial_max_m", "angle_rule", "angles_deg", "angles_after_impact_deg",
+            "outcomes_agree")
+    summary = {k: rep.get(k) for k in keys}
+    summary["outcomes"] = {name: (r.get("outcome") or {}).get("label", r.get("status"))
+                           for name, r in rep.get("runs", {}).items()}
+    summary["files"] = files
+    return summary
 
 
 def _write_logs(env, ev_best, ev_final, out: Path) -> None:

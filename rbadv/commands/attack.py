@@ -73,8 +73,16 @@ def print_summary(s: dict) -> None:
         ("angle", f"rotation {b['rotation_deg']:.3f} deg, direction {b['direction_deg']:.3f} deg (construct end)"),
     ]
     ev = s.get("evaluation")
-    if isinstance(ev, dict):
-        lines.append(("evaluation", json.dumps(ev.get("summary", ev), default=str)[:400]))
+    if isinstance(ev, dict) and "error" in ev:
+        lines.append(("evaluation", f"failed: {ev['error']}"))
+    elif isinstance(ev, dict):
+        lines.append(("demo outcomes", ", ".join(f"{k}: {v}" for k, v in ev["outcomes"].items())))
+        lines.append(("rigid ref vs adv", ", ".join(f"{k}: {v:.3g} m" for k, v in
+                                                  (ev["rigid_reference_vs_adversarial_max_m"] or {}).items())))
+        ang = ev.get("angles_after_impact_deg") or ev.get("angles_deg") or {}
+        pick = {k: v for k, v in ang.items() if k.startswith(("fem_adversarial_vs", "fem_reference_vs_fem_stiff"))}
+        if pick:
+            lines.append(("demo angles", ", ".join(f"{k}: {v:.2f} deg" for k, v in pick.items() if v is not None)))
     lines.append(("logs", s["out"]))
     for k, v in lines:
         print(f"{k:>18}: {v}")

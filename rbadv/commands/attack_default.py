@@ -1,7 +1,9 @@
 """``rbadv attack-default``: the README's main job, a small attack end to end.
 
 The ball scene at its reduced size, a handful of Adam iterations on the whole construct stage,
-then the logs and (when available) the evaluation: a few minutes on a 2-core machine.
+then the logs and the evaluation (``rbadv.evaluation``: the 1.5 s demo in MuJoCo, PyBullet and the
+FEM). Measured on the shared 2-core machine: ~1.5 min of attack, ~10 min of evaluation (three
+150-step FEM demos); ``--no-evaluate`` stops after the attack.
 """
 from __future__ import annotations
 
@@ -15,6 +17,7 @@ def add_arguments(p):
     p.add_argument("--out", type=Path, default=None, help="run folder (default logs/attack-default-<time>)")
     p.add_argument("--iterations", type=int, default=DEFAULT["iterations"],
                    help=f"Adam updates (default {DEFAULT['iterations']})")
+    p.add_argument("--no-evaluate", action="store_true", help="skip the evaluation (the demo in MuJoCo, PyBullet, FEM)")
 
 
 def run(args) -> int:
@@ -24,6 +27,9 @@ def run(args) -> int:
     cfg = AttackConfig(**{**DEFAULT, "iterations": args.iterations})
     out = args.out or Path("logs") / f"attack-default-{time.strftime('%Y%m%d-%H%M%S')}"
     print(f"attack-default: {cfg.scene} at size {cfg.size}, {cfg.iterations} iterations, lr {cfg.lr} -> {out}")
-    summary = run_attack(cfg, out)
+    if not args.no_evaluate:
+        print("attack-default: the evaluation at the end runs the 1.5 s demo in MuJoCo, PyBullet and three times"
+              " in the FEM (most of the run's time)")
+    summary = run_attack(cfg, out, evaluate=not args.no_evaluate)
     print_summary(summary)
     return 0
