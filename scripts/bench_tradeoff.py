@@ -165,6 +165,8 @@ def main(argv=None) -> int:
     ap.add_argument("--tets", type=int, default=800, help="base tet count (the size knob scales it)")
     ap.add_argument("--out", type=Path, default=Path("logs/tradeoff"))
     ap.add_argument("--peer", action="store_true", help="also run the explicit peer on the drop test")
+    ap.add_argument("--peer-dt", type=float, nargs="+", default=[2e-6, 1e-6],
+                    help="explicit peer steps [s] (stable below ~3e-6 s for 1.5 cm tets at 65 GPa)")
     args = ap.parse_args(argv)
     from tqdm import tqdm
 
@@ -188,11 +190,12 @@ def main(argv=None) -> int:
             p["errors"] = _errors(p, ref)
             pts.append(p)
         result["sweeps"][case] = pts
+        _write(result, args.out)  # after every case: a long sweep that is cut keeps what it did
     if args.peer:
         ref = result["references"].get("drop") or _run("drop", dict(DEFAULTS, h=0.0025, newton_tol=1e-7, size=2.0),
                                                         args.tets)
         peer = []
-        for dt in (2e-6, 1e-6, 5e-7):
+        for dt in args.peer_dt:
             p = explicit_peer(args.tets, dt)
             if "final_com" in p:
                 p["errors"] = dict(com_m=float(np.linalg.norm(np.subtract(p["final_com"], ref["final_com"]))),
@@ -200,12 +203,7 @@ def main(argv=None) -> int:
             peer.append(p)
             print(f"[peer explicit] dt={dt:g}: {p.get('wall_s', 0):.1f} s, {p.get('errors')}", file=sys.stderr)
         result["peer_explicit_drop"] = peer
-    clean = json.loads(json.dumps(result, default=lambda o: o.tolist() if hasattr(o, "tolist") else str(o)))
-    for case in clean["sweeps"]:
-        for p in clean["sweeps"][case]:
-            p.pop("com_path", None)
-    (args.out / "tradeoff.json").write_text(json.dumps(clean, indent=1))
-    _plots(clean, args.out)
+    clean = _write(result, args.out)
     for case, pts in clean["sweeps"].items():
         print(f"\n{case}: knob value wall_s newton com_err_m orient_err_deg vel_err objective_rel")
         for p in pts:
@@ -216,6 +214,13 @@ def main(argv=None) -> int:
                   f"{e.get('objective_rel', float('nan')):.2e} {p.get('failed', '')[:60]}")
     print(f"wrote {args.out / 'tradeoff.json'}", file=sys.stderr)
     return 0
+
+
+def _write(result: dict, out: Path) -> dict:
+    clean = json.loads(json.dumps(result, default=lambda o: o.tolist() if hasattr(o, "tolist") else str(o)))
+    (out / "tradeoff.json").write_text(json.dumps(clean, indent=1))
+    _plots(clean, out)
+    return clean
 
 
 def _plots(res: dict, out: Path):
