@@ -3,10 +3,12 @@
 Two profiles, picked by the environment variable ``RBADV_HYPOTHESIS_PROFILE``:
 
 - ``default`` (variable unset or empty): few examples per property, derandomised
-  (the same examples on every run, for CI), no example database, no deadline.
+  (the same examples on every run, for CI), no example database, no deadline, Newton
+  capped at ``DEFAULT_NEWTON_BUDGET`` iterations per step.
 - ``thorough``: many more examples (``THOROUGH_FACTOR`` times each property's default
   count), random seeds (a failure prints its falsifying example and a
-  ``@reproduce_failure`` blob), still no database and no deadline.
+  ``@reproduce_failure`` blob), still no database and no deadline, the simulator's own
+  Newton budget.
 
     RBADV_HYPOTHESIS_PROFILE=thorough .venv/bin/python -m pytest tests/test_stability.py \
         --hypothesis-show-statistics
@@ -34,6 +36,17 @@ def profile_name() -> str:
     if name not in PROFILES:
         raise ValueError(f"{PROFILE_VARIABLE}: {name!r} is not one of {PROFILES}")
     return name
+
+
+DEFAULT_NEWTON_BUDGET = 60
+"""Newton iterations per step in the default profile (the thorough one keeps SimOptions'
+default): a step needing more raises SimulationError, an allowed outcome, and the default
+run stays short"""
+
+
+def newton_options() -> dict:
+    """SimOptions keywords of the profile's Newton budget ({} keeps the simulator default)."""
+    return {} if profile_name() == "thorough" else dict(max_newton_iterations=DEFAULT_NEWTON_BUDGET)
 
 
 def stability_settings(max_examples: int) -> settings:

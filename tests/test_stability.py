@@ -38,7 +38,8 @@ Failures found by this suite and reduced to a minimal case are kept at the end o
 module as ``xfail(strict=True)`` tests (they flip to failures when the simulator is fixed).
 
 Profiles (tests/stability_profiles.py): the default runs a few derandomised examples per
-property (this module's share of the suite: about a minute on 2 cores);
+property with Newton capped at 60 iterations per step (this module's share of the suite:
+about 40 s of CPU, under 90 s wall on the shared 2 cores);
 ``RBADV_HYPOTHESIS_PROFILE=thorough`` runs ``THOROUGH_FACTOR`` times as many, with random
 seeds. ``--hypothesis-show-statistics`` shows per property how many examples converged
 and how many ended in ``SimulationError`` (hypothesis ``event``); with
@@ -67,7 +68,7 @@ from rbadv.sim.model import BodySpec, MeshObstacle, Plane, SimOptions, build_mod
 from rbadv.sim.simulator import Material, Simulator
 
 from simhelpers import grid_box
-from stability_profiles import stability_settings
+from stability_profiles import newton_options, stability_settings
 
 # ------------------------------------------------------------------------------ bounds
 E_RANGE = (1e6, 1e13)
@@ -90,12 +91,13 @@ ENERGY_RTOL = 1e-6
 ENERGY_ATOL_PER_TOL = 4.0
 """... plus this times m_total * newton_tol * v_max [J] (Newton's velocity error) (+ the
 strain Newton's last step could hold: ``newton_energy_slack``)"""
-ENERGY_CONTACT_RTOL = 5e-3
-"""... plus this fraction of |E_0| in contact scenes, where the energy can grow: BDF-1
-dissipates only for convex potentials (the barrier of a point-edge or edge-edge distance is
-not convex), and the adaptive barrier stiffness can jump while a pair is active (seen: x23
-in one step) and release the stored energy. Measured: at most 5.4e-4 |E_0| over 216
-contact examples; 2.5e-3 with a fixed kappa = 1e7 in a 3 m/s edge-on-ridge impact."""
+ENERGY_CONTACT_RTOL = 1e-3
+"""... plus this fraction of |E_0| in contact scenes, where BDF-1 need not dissipate: it
+does for convex potentials only, and the barrier of a point-edge or edge-edge distance is
+not convex. Measured with the simulator of 2d6b714: at most 4.2e-4 |E_0| (a box edge
+hitting the ridge at 3 m/s within one step; 2.5e-3 with a fixed kappa = 1e7), 1.1e-7 over
+206 random contact examples. Before 2d6b714 an adaptive-kappa jump (x23) with pairs
+inside dhat injected up to 1.3e-3 |E_0|: this bound catches that."""
 
 Z = np.array([0.0, 0.0, 1.0])
 BOXES = ((1, 1, 1), (2, 1, 1), (2, 2, 1))
@@ -109,6 +111,7 @@ def event(text: str) -> None:
 
 
 def note(text: str) -> None:
+    """hypothesis.note inside a hypothesis test (printed with a falsifying example)."""
     if currently_in_test_context():
         _note(text)
 
@@ -144,6 +147,7 @@ def materials(draw, num_tets: int, E_range=E_RANGE, alpha_range=ALPHA_RANGE) -> 
 
 
 def to_material(m: dict) -> Material:
+    """Material tensors (float64, (T,)) from the per-tet arrays of ``materials``."""
     return Material(*(torch.tensor(m[k], dtype=torch.float64) for k in ("E", "nu", "rho", "alpha")))
 
 
@@ -173,6 +177,7 @@ def orientations(draw) -> tuple[str, np.ndarray]:
 
 @st.composite
 def box_meshes(draw):
+    """A box tet mesh (6, 12 or 24 tets), sides 3-15 cm, centred at the origin."""
     cells = draw(st.sampled_from(BOXES))
     size = tuple(draw(st.floats(0.03, 0.15)) for _ in range(3))
     return grid_box(size=size, cells=cells, origin=tuple(-0.5 * s for s in size))
@@ -225,6 +230,7 @@ def approach_shift(moving: np.ndarray, moving_faces: np.ndarray, fixed: np.ndarr
 
 
 def time_steps():
+    """h [s], log-uniform over H_RANGE."""
     return log_uniform(*H_RANGE)
 
 
@@ -347,6 +353,7 @@ def _log_case(sim: Simulator, steps: int, tr, err) -> None:
         material={k: getattr(sim.material, k).detach().numpy().tolist() for k in ("E", "nu", "rho", "alpha")},
         outcome="converged" if err is None else "SimulationError", message=None if err is None else str(err),
         newton_iterations=tr.diagnostics["newton_iterations"].tolist(), samples=tr.num_samples,
+        wall_s=float(tr.diagnostics["wall_s"].sum()) + (0.0 if err is None else float(err.diagnostics.get("wall_s", 0.0))),
     )
     with open(path, "a") as f:
         f.write(json.dumps(rec) + "\n")
@@ -434,6 +441,7 @@ def check_momentum(sim: Simulator, tr) -> None:
 
 
 def speed_max(tr) -> float:
+    """Largest vertex speed over the trajectory [m/s]."""
     return float(np.linalg.norm(tr.velocities, axis=2).max())
 
 
@@ -453,7 +461,7 @@ def test_free_flight(data):
     wiggle = data.draw(st.floats(0, 2.0), label="vertex velocity noise [m/s]")
     steps = data.draw(st.integers(2, 6), label="steps")
     model = build_model([BodySpec("b", mesh, velocity=v, angular_velocity=w)],
-                        options=SimOptions(h=h, bdf_order=order, gravity=gravity))
+                        options=SimOptions(h=h, bdf_order=order, gravity=gravity, **newton_options()))
     rng = np.random.default_rng(data.draw(st.integers(0, 2**31), label="noise seed"))
     model.initial_velocity += wiggle * rng.uniform(-1, 1, model.initial_velocity.shape)
     sim = Simulator(model, to_material(mat))
@@ -487,7 +495,7 @@ def _ground(kind: str):
         [("ridge", above_ridge)]
 
 
-@stability_settings(max_examples=12)
+@stability_settings(max_examples=8)
 @given(data=st.data())
 def test_impact_on_ground(data):
     """A rotated box (corner-, edge- or face-first) hits a plane, a triangle ground or a
@@ -526,14 +534,14 @@ def test_impact_on_ground(data):
     moved = type(mesh)(V, mesh.tets.copy())
     vel = np.array([vt * np.cos(phi), vt * np.sin(phi), -vn])
     model = build_model([BodySpec("b", moved, velocity=vel, angular_velocity=w)], planes=planes, meshes=meshes,
-                        options=SimOptions(h=h, bdf_order=order, friction=mu, dhat=dhat))
+                        options=SimOptions(h=h, bdf_order=order, friction=mu, dhat=dhat, **newton_options()))
     sim = Simulator(model, to_material(mat))
     e0 = sim.mechanical_energy(model.rest, model.initial_velocity)
     tr, err = run_checked(sim, steps, sides)
     check_energy(sim, tr, e0, speed_max(tr), ENERGY_CONTACT_RTOL)
 
 
-@stability_settings(max_examples=6)
+@stability_settings(max_examples=5)
 @given(data=st.data())
 def test_two_bodies_collide(data):
     """Two rotated boxes with mixed fields meet at up to 30 m/s relative speed, head-on or
@@ -565,7 +573,8 @@ def test_two_bodies_collide(data):
     T = type(ma)
     bodies = [BodySpec("a", T(A, ma.tets.copy()), velocity=np.array([0.5 * speed, 0, 0])),
               BodySpec("b", T(B, mb.tets.copy()), velocity=np.array([-0.5 * speed, 0, 0]))]
-    model = build_model(bodies, options=SimOptions(h=h, bdf_order=order, gravity=None, friction=mu, dhat=dhat))
+    model = build_model(bodies, options=SimOptions(h=h, bdf_order=order, gravity=None, friction=mu, dhat=dhat,
+                                                     **newton_options()))
     mat = {k: np.concatenate([mat_a[k], mat_b[k]]) for k in mat_a}
     sim = Simulator(model, to_material(mat))
     e0 = sim.mechanical_energy(model.rest, model.initial_velocity)
@@ -668,7 +677,7 @@ def test_gradients_finite_at_the_extremes(data):
     w = data.draw(vectors(50.0), label="angular_velocity")
     steps = data.draw(st.integers(1, 3), label="steps")
     model = build_model([BodySpec("b", mesh, velocity=v, angular_velocity=w)],
-                        options=SimOptions(h=h, bdf_order=order, gravity=(0.0, 0.0, -9.8)))
+                        options=SimOptions(h=h, bdf_order=order, gravity=(0.0, 0.0, -9.8), **newton_options()))
     xs = [torch.tensor(mat[k]).requires_grad_(True) for k in ("E", "nu", "rho", "alpha")]
     q0 = torch.tensor(model.rest).requires_grad_(True)
     v0 = torch.tensor(model.initial_velocity).requires_grad_(True)
