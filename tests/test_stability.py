@@ -701,11 +701,6 @@ def test_gradients_finite_at_the_extremes(data):
 
 
 # ------------------------------------------------------------------------------ reduced failures
-@pytest.mark.xfail(strict=True, raises=SimulationError, reason=(
-    "simulator bug: the lagged friction term is added to the energy, gradient and Hessian only while the current "
-    "Newton iterate has active normal pairs (Simulator._energy/_grad_hess gate it on `not col.empty()`), so the "
-    "incremental potential jumps by the friction energy when a vertex crosses d = dhat inside a step and the line "
-    "search finds no decrease"))
 def test_friction_lift_off_line_search():
     """Reduced from test_impact_on_ground: a stiff cube sliding (1 m/s) with mu = 1 onto a
     plane bounces; at step 2 a Newton iterate leaves the barrier zone and the line search

@@ -421,17 +421,23 @@ class Simulator:
         data = self._mass_data() + wgt * mdl.pattern.scatter_blocks(H12.numpy())
         timer["assembly"] += time.perf_counter() - tc0
         c = mdl.contact
-        if c is not None and col is not None and not col.empty():
+        active = c is not None and col is not None and not col.empty()
+        if active or ctx["fric"] is not None:
+            # the lagged friction term belongs to the whole step, whether or not the current
+            # iterate has pairs inside dhat (gating it made the energy jump mid line search)
             tc0 = time.perf_counter()
-            pot = ctx["pot"]
-            grad = grad + c.barrier_grad(pot, col, V)
-            Hc = c.barrier_hess(pot, col, V)
+            Hc = None
+            if active:
+                pot = ctx["pot"]
+                grad = grad + c.barrier_grad(pot, col, V)
+                Hc = c.barrier_hess(pot, col, V)
             if ctx["fric"] is not None:
                 fp, tcol = ctx["fric"]
                 cv = ctx["bdf"].velocity_gain
                 U = c.collision_vertices(self._friction_U(q, ctx), np.zeros_like(ctx["obstacle"]) if ctx["obstacle"] is not None else None)
                 grad = grad + c.to_full_grad(fp.gradient(tcol, c.mesh, U))
-                Hc = Hc + cv * c.to_full_hess(fp.hessian(tcol, c.mesh, U, c.ipctk.PSDProjectionMethod.CLAMP))
+                Hf = cv * c.to_full_hess(fp.hessian(tcol, c.mesh, U, c.ipctk.PSDProjectionMethod.CLAMP))
+                Hc = Hf if Hc is None else Hc + Hf
             Hc = self._restrict(Hc)
             data = mdl.pattern.add_sparse(data, Hc)
             timer["contact"] += time.perf_counter() - tc0
@@ -456,6 +462,7 @@ class Simulator:
         c = mdl.contact
         if c is not None and col is not None and not col.empty():
             e += c.barrier_value(ctx["pot"], col, V)
+        if c is not None:
             if ctx["fric"] is not None:
                 fp, tcol = ctx["fric"]
                 U = c.collision_vertices(self._friction_U(q, ctx), np.zeros_like(ctx["obstacle"]) if ctx["obstacle"] is not None else None)
