@@ -245,7 +245,8 @@ def build_stage(scene: Scene, stage_name: str, *, size: str = "full", linear_sol
 
             handles.append(Handle(b.instance.name, b.handle, motion))
     opts = dict(h=stage.h, bdf_order=scene.bdf_order, gravity=None if scene.gravity is None else tuple(scene.gravity),
-                dhat=scene.dhat, kappa=scene.kappa, friction=stage.friction, newton_tol=scene.newton_tol,
+                dhat=scene.dhat, kappa=scene.kappa, friction=stage.friction,
+                newton_tol=stage.newton_tol if stage.newton_tol is not None else scene.newton_tol,
                 linear_solver=linear_solver)
     opts.update(options or {})
     specs = [BodySpec(b.instance.name, b.mesh) for b in bodies]

@@ -154,6 +154,8 @@ class Stage:
     friction: float
     bodies: list[BodyInstance]
     obstacles: list[ObstacleDef]
+    newton_tol: float | None = None
+    """stage override of the integrator's Newton tolerance [m/s] (None: the scene's)"""
 
 
 @dataclass
@@ -246,7 +248,7 @@ def parse_scene(data: dict, path: str) -> Scene:
     stages = {}
     for sname in ("construct", "demo"):
         s = r.sub(sname)
-        s.unknown(["duration", "h", "friction", "bodies", "obstacles"])
+        s.unknown(["duration", "h", "friction", "newton_tol", "bodies", "obstacles"])
         inst = []
         for br in s.list("bodies"):
             br.unknown(["name", "body", "position", "rotation_deg", "velocity", "angular_velocity", "preroll_clearance",
@@ -279,7 +281,8 @@ def parse_scene(data: dict, path: str) -> Scene:
             obs.append(ObstacleDef(orr.str("name", f"{typ}{i}"), typ, _obstacle_params(orr, typ)))
         stages[sname] = Stage(duration=s.num("duration", lo=0, hi=100, lo_open=True),
                               h=s.num("h", h, lo=0, hi=1.0, lo_open=True),
-                              friction=s.num("friction", friction, lo=0, hi=10), bodies=inst, obstacles=obs)
+                              friction=s.num("friction", friction, lo=0, hi=10), bodies=inst, obstacles=obs,
+                              newton_tol=s.num("newton_tol", lo=0, lo_open=True) if "newton_tol" in s.data else None)
     out = r.sub("outcome")
     rule = out.str("rule", choices=OUTCOME_RULES)
     outcome = dict(out.data)
