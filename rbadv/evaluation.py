@@ -241,10 +241,21 @@ def default_calibration(scene) -> dict:
     return out
 
 
+_KEYED_SOURCES = ("sim", "scenes", "rigid", "meshgen", "moments.py", "materials.py", "mesh.py", "evaluation.py")
+"""the sources (under rbadv/) whose text keys the calibration cache: a simulator change recalibrates"""
+
+
 def _cache_key(scene, size: str) -> str:
     h = hashlib.sha256()
     h.update(Path(scene.path).read_bytes())
     h.update(f"|{size}|v{CALIBRATION_VERSION}".encode())
+    root = Path(__file__).resolve().parent
+    for name in _KEYED_SOURCES:
+        p = root / name
+        for f in sorted(p.rglob("*.py")) if p.is_dir() else [p]:
+            if f.exists():
+                h.update(f.relative_to(root).as_posix().encode())
+                h.update(f.read_bytes())
     return h.hexdigest()
 
 
@@ -387,7 +398,8 @@ def calibrate_scene(scene, size: str = "small", *, cache_dir: str | Path | None 
     tangential_ratio, status}`` (status "ok", or "out_of_reach" with the engine's ``reach``
     [e_min, e_max] when the target lies outside it and the nearest end is used), and
     ``cached``. Results are cached in ``cache_dir/<scene>_<size>.json`` (None: no cache)
-    keyed by the scene file's bytes, the size and :data:`CALIBRATION_VERSION`.
+    keyed by the scene file's bytes, the size, :data:`CALIBRATION_VERSION` and the text of
+    the simulator, scene, rigid-engine and mesh sources (:data:`_KEYED_SOURCES`).
     """
     from rbadv.rigid.from_scene import rigid_scene_from_stage
     from rbadv.scenes.build import build_stage
