@@ -349,7 +349,7 @@ def _plot_history(history: list, env, path: Path) -> None:
 
 def _plot_field(env, fld, path: Path) -> None:
     """Mid-slices of each field (tets whose centroid lies in the middle fifth along the mesh's
-    thinnest axis), in the template mesh's frame."""
+    thinnest axis; every tet for a plate-like mesh), in the template mesh's frame."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -360,9 +360,12 @@ def _plot_field(env, fld, path: Path) -> None:
     ext = mesh.vertices.max(0) - mesh.vertices.min(0)
     ax_n = int(np.argmin(ext))
     mid = 0.5 * (mesh.vertices[:, ax_n].max() + mesh.vertices[:, ax_n].min())
-    sel = np.abs(c[:, ax_n] - mid) <= 0.1 * ext[ax_n]
-    if sel.sum() < 10:
+    if ext[ax_n] < 0.5 * np.sort(ext)[1]:  # a plate (the star): every tet, seen through the plate
         sel = np.ones(len(c), bool)
+    else:
+        sel = np.abs(c[:, ax_n] - mid) <= 0.1 * ext[ax_n]
+        if sel.sum() < 10:
+            sel = np.ones(len(c), bool)
     u, v = [i for i in range(3) if i != ax_n]
     names = env.bounds.field_names
     fig, axes = plt.subplots(1, len(names), figsize=(3.6 * len(names), 3.4))
@@ -378,7 +381,9 @@ def _plot_field(env, fld, path: Path) -> None:
         a.set_xlabel("xyz"[u] + " [m]")
         a.set_ylabel("xyz"[v] + " [m]")
         fig.colorbar(sc, ax=a, shrink=0.8)
-    fig.suptitle(f"{env.scene.name}: material mid-slice ({'xyz'[ax_n]} = {mid:.3g} m, {int(sel.sum())} tets)")
+    where = (f"all {len(c)} tets, seen along {'xyz'[ax_n]}" if sel.all() else
+             f"mid-slice {'xyz'[ax_n]} = {mid:.3g} m, {int(sel.sum())} tets")
+    fig.suptitle(f"{env.scene.name}: material field ({where})")
     fig.tight_layout()
     fig.savefig(path, dpi=90)
     plt.close(fig)
