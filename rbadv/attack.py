@@ -61,6 +61,10 @@ class AttackConfig:
     max_steps: int | None = None
     """simulate at most this many construct steps (None: the whole stage)"""
     moment_mode: str = "project"
+    orientation_weight: float = 1.0
+    """weight of the divergence's non-centre-of-mass part (``AttackEnv``; 0: direction of travel only)"""
+    init_field: str | None = None
+    """start from this material field (.npz, ``MaterialField.save``) instead of the noisy reference"""
 
     def validate(self) -> None:
         def bad(name, v, allowed):
@@ -86,6 +90,11 @@ class AttackConfig:
             bad("max_steps", self.max_steps, "an integer >= 1 or None")
         if self.moment_mode not in ("project", "penalty", "none"):
             bad("moment_mode", self.moment_mode, "project, penalty, none")
+        w = self.orientation_weight
+        if not (isinstance(w, (int, float)) and math.isfinite(w) and w >= 0):
+            bad("orientation_weight", w, "a finite number >= 0")
+        if self.init_field is not None and not Path(self.init_field).is_file():
+            bad("init_field", self.init_field, "an existing .npz material field")
 
 
 class Adam:
@@ -149,7 +158,16 @@ def _record(k: int, ev, wall_s: float, kind: str) -> dict:
 
 
 def initial_field(env, cfg: AttackConfig) -> np.ndarray:
-    """The reference's normalised field plus seeded uniform noise of amplitude ``init_noise``, clipped."""
+    """``cfg.init_field`` normalised, or the reference's normalised field plus seeded uniform noise
+    of amplitude ``init_noise``, clipped."""
+    if cfg.init_field is not None:
+        from .material_field import load_material
+
+        fld, _ = load_material(cfg.init_field)
+        if fld.num_tets != env.num_tets:
+            raise ValueError(f"init_field: {cfg.init_field} has {fld.num_tets} tets, the attacked mesh"
+                             f" {env.num_tets} (made for another size?)")
+        return fld.to_normalised(env.bounds)
     rng = np.random.default_rng(cfg.seed)
     x = env.reference_field.to_normalised(env.bounds)
     return np.clip(x + cfg.init_noise * rng.uniform(-1.0, 1.0, size=x.shape), -1.0, 1.0)
@@ -174,7 +192,7 @@ def make_env(cfg: AttackConfig, *, gradients: bool = True):
     from .gym.env import AttackEnv
 
     return AttackEnv(cfg.scene, size=cfg.size, gradients=gradients, moment_mode=cfg.moment_mode,
-                     max_steps=cfg.max_steps)
+                     max_steps=cfg.max_steps, orientation_weight=cfg.orientation_weight)
 
 
 def run_attack(cfg: AttackConfig, out: Path, *, resume: bool = False, progress: bool = True,

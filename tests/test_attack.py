@@ -60,6 +60,11 @@ def test_attack_writes_everything_and_resumes(scene, tmp_path):
     ref = json.loads((full / "history.json").read_text())
     assert resumed[2]["reward"] == pytest.approx(ref[2]["reward"], rel=1e-12)
     assert int(np.load(out / "checkpoint.npz")["next_iteration"]) == 3
+    # a run started from the best field (no update) scores what that field scored
+    again = run_attack(AttackConfig(scene=scene, iterations=0, init_field=str(out / "best_field.npz")),
+                       tmp_path / "init", progress=False, evaluate=False)
+    best = json.loads((out / "summary.json").read_text())["best"]["objective"]
+    assert again["final"]["objective"] == pytest.approx(best, rel=1e-9)
 
 
 def test_cli_rejects_bad_options(scene, tmp_path):
@@ -73,3 +78,5 @@ def test_cli_rejects_bad_options(scene, tmp_path):
         cli(["attack", "--resume", str(tmp_path), "--lr", "0.1"])
     with pytest.raises(ValueError, match="scene"):
         cli(["attack"])
+    with pytest.raises(ValueError, match="init_field"):
+        cli(["attack", scene, "--init-field", str(tmp_path / "missing.npz"), "--out", str(tmp_path / "y")])

@@ -205,6 +205,28 @@ def test_moments_exact_and_paths_agree(scenes):
     assert abs(ref.reward) < 1e-25 and np.abs(ref.gradient).max() < 1e-15
 
 
+def test_divergence_formula_and_orientation_weight(scenes):
+    """The divergence is the mass-weighted mean squared vertex distance plus tau^2 times the final
+    velocity one (reference masses); orientation_weight = 0 keeps the centre of mass's part only."""
+    x = None
+    for w in (1.0, 0.0, 2.5):
+        env = _env(scenes["alpha"], orientation_weight=w, horizon=0.7)
+        x = _random_action(env, seed=8) if x is None else x
+        ev = env.evaluate(x)
+        ref, adv = env.reference(), ev.trajectory
+        m = ref.vertex_masses / ref.vertex_masses.sum()
+        dq, dv = adv.positions[1:] - ref.positions[1:], adv.velocities[-1] - ref.velocities[-1]
+        dqc, dvc = np.einsum("n,snk->sk", m, dq), m @ dv
+        rot = np.einsum("n,snk,snk->s", m, dq - dqc[:, None], dq - dqc[:, None]).mean()
+        rot_v = np.einsum("n,nk,nk->", m, dv - dvc, dv - dvc)
+        want = (dqc**2).sum(1).mean() + w * rot + 0.7**2 * ((dvc**2).sum() + w * rot_v)
+        assert ev.divergence == pytest.approx(want, rel=1e-10)
+        if w == 1.0:
+            full = np.einsum("n,snk,snk->s", m, dq, dq).mean() + 0.49 * np.einsum("n,nk,nk->", m, dv, dv)
+            assert ev.divergence == pytest.approx(full, rel=1e-10)
+            assert rot > 1e-3 * (dqc**2).sum(1).mean()  # both parts matter here
+
+
 def test_step_observation_and_info(scenes):
     """step returns a float32 observation in the space whose blocks match info, and a float32
     gradient of the action's shape."""
@@ -249,6 +271,7 @@ def test_bad_actions_raise(scenes, bad, msg):
 def test_bad_arguments_raise(scenes):
     """Constructor options outside their ranges raise ValueError naming them."""
     for kw, name in ((dict(moment_mode="soft"), "moment_mode"), (dict(max_steps=0), "max_steps"),
-                     (dict(penalty_coefficient=-1.0), "penalty_coefficient"), (dict(horizon=-1.0), "horizon")):
+                     (dict(penalty_coefficient=-1.0), "penalty_coefficient"), (dict(horizon=-1.0), "horizon"),
+                     (dict(orientation_weight=-1.0), "orientation_weight")):
         with pytest.raises(ValueError, match=name):
             _env(scenes["alpha"], **kw)

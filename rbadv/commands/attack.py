@@ -23,6 +23,9 @@ def add_arguments(p):
     p.add_argument("--checkpoint-every", type=int, default=None, help="iterations between checkpoints (default 5)")
     p.add_argument("--max-steps", type=int, default=None,
                    help="simulate at most this many construct steps (default: the whole stage)")
+    p.add_argument("--orientation-weight", type=float, default=None,
+                   help="weight of the divergence's orientation part (default 1; 0: centre-of-mass path only)")
+    p.add_argument("--init-field", default=None, help="start from this material field .npz (default: noisy reference)")
     p.add_argument("--resume", type=Path, default=None, help="continue the run in this folder")
     p.add_argument("--out", type=Path, default=None, help="run folder (default logs/attack-<scene>-<size>-<time>)")
     p.add_argument("--no-evaluate", action="store_true", help="skip the evaluation at the end")
@@ -30,7 +33,8 @@ def add_arguments(p):
 
 
 _OPTIONS = {"size": "size", "iterations": "iterations", "lr": "lr", "seed": "seed", "init_noise": "init_noise",
-            "checkpoint_every": "checkpoint_every", "max_steps": "max_steps"}
+            "checkpoint_every": "checkpoint_every", "max_steps": "max_steps",
+            "orientation_weight": "orientation_weight", "init_field": "init_field"}
 
 
 def config_from_args(args):

@@ -24,7 +24,10 @@ Reward (the attack's objective, ``scene.objective.kind``):
   distance of the centres of mass plus a mass-weighted orientation (and deformation) term (parallel
   axis theorem); the second extrapolates the final velocity difference over ``horizon`` tau [s]
   (default: the demo's duration beyond the construct stage's, the divergence the demo would show
-  if the bodies flew on ballistically).
+  if the bodies flew on ballistically). ``orientation_weight`` w (default 1) scales the part of
+  both terms that is not the centre of mass's (sum_a (m_a/M) |d_a - d_c|^2, d_c = sum_a (m_a/M) d_a):
+  w = 1 is D as written, w = 0 the centre of mass's path and velocity alone (the direction of
+  travel, e.g. the star's angular separation).
 - ``target_x`` (directed) [m^2]: -(x_c(S) - target)^2, x_c the tracked body's final centre of mass x.
 The tracked body is the objective's ``body`` when the scene names one, else the attacked body.
 
@@ -214,8 +217,9 @@ class AttackEnv(gym.Env):
     "project" | "penalty" | "none". penalty_coefficient: c >= 0 of the penalty mode [m^2].
     max_steps: simulate at most this many construct steps (None: the stage's duration; tests use
     a few). horizon: tau [s] of the divergence's velocity term (None: demo minus construct
-    duration). newton_tol: override of the scene's Newton tolerance [m/s]. linear_solver: the
-    simulator's backend ("auto": CHOLMOD, except in a forked child process where CHOLMOD's OpenMP
+    duration). orientation_weight: w >= 0 of the divergence's non-centre-of-mass part.
+    newton_tol: override of the scene's Newton tolerance [m/s]. linear_solver: the simulator's
+    backend ("auto": CHOLMOD, except in a forked child process where CHOLMOD's OpenMP
     hangs: cholespy, else scipy). checkpoint: the adjoint's low-memory mode (refactorise in backward).
     """
 
@@ -223,8 +227,8 @@ class AttackEnv(gym.Env):
 
     def __init__(self, scene: str = "ball", *, size: str = "full", gradients: bool = False,
                  moment_mode: str = "project", penalty_coefficient: float = 1.0, max_steps: int | None = None,
-                 horizon: float | None = None, newton_tol: float | None = None, linear_solver: str = "auto",
-                 checkpoint: bool = False, render_mode: str | None = None):
+                 horizon: float | None = None, orientation_weight: float = 1.0, newton_tol: float | None = None,
+                 linear_solver: str = "auto", checkpoint: bool = False, render_mode: str | None = None):
         if render_mode is not None:
             raise ValueError(f"render_mode: {render_mode!r} is not supported (allowed: None)")
         if moment_mode not in MOMENT_MODES:
@@ -236,6 +240,10 @@ class AttackEnv(gym.Env):
             raise ValueError(f"max_steps: expected an integer >= 1 or None, got {max_steps!r}")
         if horizon is not None and not (isinstance(horizon, (int, float)) and math.isfinite(horizon) and horizon >= 0):
             raise ValueError(f"horizon: expected a finite number >= 0 [s] or None, got {horizon!r}")
+        if not (isinstance(orientation_weight, (int, float)) and math.isfinite(orientation_weight)
+                and orientation_weight >= 0):
+            raise ValueError(f"orientation_weight: expected a finite number >= 0, got {orientation_weight!r}")
+        self.orientation_weight = float(orientation_weight)
         if newton_tol is not None and not (isinstance(newton_tol, (int, float)) and newton_tol > 0):
             raise ValueError(f"newton_tol: expected a number > 0 [m/s] or None, got {newton_tol!r}")
         self.scene = load_scene(scene)
@@ -382,9 +390,13 @@ class AttackEnv(gym.Env):
         s, e = self.stage.model.body_vertex_ranges[self.tracked]
         w = self._weights
         dq = qs[1:, s:e] - self._ref_q[1:]
-        pos = torch.einsum("n,snk,snk->s", w, dq, dq).mean()
         dv = vs[-1, s:e] - self._ref_v[-1]
-        div = pos + self.horizon**2 * torch.einsum("n,nk,nk->", w, dv, dv)
+        wo = self.orientation_weight
+        dqc = torch.einsum("n,snk->sk", w, dq)  # centre-of-mass differences (S, 3)
+        dvc = torch.einsum("n,nk->k", w, dv)
+        dqr, dvr = dq - dqc[:, None], dv - dvc  # the rest (orientation, deformation)
+        pos = ((dqc * dqc).sum(1) + wo * torch.einsum("n,snk,snk->s", w, dqr, dqr)).mean()
+        div = pos + self.horizon**2 * ((dvc * dvc).sum() + wo * torch.einsum("n,nk,nk->", w, dvr, dvr))
         xc = torch.einsum("n,n->", w, qs[-1, s:e, 0])
         return div, (xc - self.target) ** 2
 
