@@ -319,13 +319,11 @@ class AttackEnv(gym.Env):
 
     def step(self, action):
         ev = self.evaluate(action, gradients=self.gradients)
-        info = dict(objective=ev.objective, divergence=ev.divergence,
-                    target_cost=np.nan if ev.target_cost is None else ev.target_cost, penalty=ev.penalty,
-                    moments=ev.moments, moment_residuals=ev.moment_residuals,
-                    max_moment_residual=ev.max_moment_residual, rotation_deg=ev.rotation_deg,
-                    direction_deg=ev.direction_deg, diagnostics=ev.diagnostics)
-        if ev.target_cost is None:
-            del info["target_cost"]
+        info = dict(objective=ev.objective, divergence=ev.divergence, penalty=ev.penalty, moments=ev.moments,
+                    moment_residuals=ev.moment_residuals, max_moment_residual=ev.max_moment_residual,
+                    rotation_deg=ev.rotation_deg, direction_deg=ev.direction_deg, diagnostics=ev.diagnostics)
+        if ev.target_cost is not None:
+            info["target_cost"] = ev.target_cost
         if ev.gradient is not None:
             info["gradient"] = ev.gradient.astype(np.float32)
         return ev.observation(), float(ev.reward), False, False, info
