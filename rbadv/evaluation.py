@@ -38,6 +38,7 @@ from pathlib import Path
 
 import numpy as np
 
+from rbadv.rigid.from_scene import INPUT_DIGITS
 from rbadv.errors import SimulationError
 from rbadv.material_field import MaterialField, load_material
 from rbadv.trajectory import RigidTrajectory, Trajectory
@@ -592,6 +593,9 @@ def evaluate(
     moments, runs (name -> {status "ok"|"failed"|"skipped", outcome (the rule's dict or
     None), wall_s, final_com, error}), rigid_reference_vs_adversarial_max_m (engine ->
     largest surface-point distance), rigid_reference_vs_adversarial_com_max_m,
+    rigid_input_digits (significant digits of the inertial inputs the engines get:
+    :func:`rbadv.rigid.from_scene.canonical_inputs`), rigid_reference_vs_adversarial_unrounded_max_m
+    (the same distance with every bit of the moments given to the engines),
     rigid_round_off_sensitivity_m (engine -> the same distance between the reference run and
     a copy with every mass × (1 + 1e-15): how much the engine itself amplifies a round-off
     change of its input, e.g. in chaotic multi-contact runs), angle_rule,
@@ -672,7 +676,7 @@ def evaluate(
         runs[name]["outcome"] = evaluate_outcome(scene.outcome, mo)
         runs[name]["final_com"] = {b: rt.com[-1].tolist() for b, rt in mo.items()}
     # rigid reference vs adversarial, and the engines' own sensitivity to a round-off change
-    dev, dev_com, sens = {}, {}, {}
+    dev, dev_com, sens, dev_raw = {}, {}, {}, {}
     bumped = dataclasses.replace(rs["reference"], bodies=[dataclasses.replace(b, mass=b.mass * (1.0 + ROUND_OFF))
                                                           for b in rs["reference"].bodies])
     for engine in ENGINES:
@@ -680,6 +684,11 @@ def evaluate(
                                                      rs["reference"].bodies)
         out, _ = _run_rigid(engine, bumped, params_from_dict(engine, calib[engine]["params"]))
         sens[engine] = max_deviation(motions[f"{engine}_reference"], out, rs["reference"].bodies)[0]
+        # the same pair with every bit of the moments (no rounding of the engine inputs)
+        raw = [_run_rigid(engine, rigid_scene_from_stage(sm, w, f, duration=duration, input_digits=None),
+                          params_from_dict(engine, calib[engine]["params"]))[0]
+               for w, f in (("reference", None), ("adversarial", mat.field))]
+        dev_raw[engine] = max_deviation(raw[0], raw[1], rs["reference"].bodies)[0]
     # directions and angles
     body, after = angle_rule(scene)
     base = "fem_stiff" if "fem_stiff" in motions else "mujoco_reference"
@@ -728,6 +737,8 @@ def evaluate(
         rigid_reference_vs_adversarial_max_m=dev,
         rigid_reference_vs_adversarial_com_max_m=dev_com,
         rigid_round_off_sensitivity_m=sens,
+        rigid_input_digits=INPUT_DIGITS,
+        rigid_reference_vs_adversarial_unrounded_max_m=dev_raw,
         angle_rule=dict(body=body, after_s=rule_after, from_scene_rule=after is not None),
         directions={n: d.tolist() for n, d in directions.items()},
         angles_deg=angles,
@@ -769,7 +780,9 @@ def format_table(report: dict) -> str:
         lines.append(f"{n:22s}{r['status']:9s}{label:20s}{'' if w is None else f'{w:9.2f}':>9s}   {fcs}")
     lines.append("rigid reference vs adversarial, max over samples [m]: " + ", ".join(
         f"{e} {report['rigid_reference_vs_adversarial_max_m'][e]:.3e}" for e in ENGINES)
-        + "  (reference vs mass x (1 + 1e-15): " + ", ".join(
+        + f"  (inputs to {report['rigid_input_digits']} digits; with every bit: " + ", ".join(
+        f"{e} {report['rigid_reference_vs_adversarial_unrounded_max_m'][e]:.3e}" for e in ENGINES)
+        + "; reference vs mass x (1 + 1e-15): " + ", ".join(
         f"{e} {report['rigid_round_off_sensitivity_m'][e]:.3e}" for e in ENGINES) + ")")
     ar = report["angle_rule"]
     lines.append(f"angles between directions of {ar['body']} from t = {ar['after_s']:g} s [deg]"

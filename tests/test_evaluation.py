@@ -20,7 +20,7 @@ from rbadv.evaluation import (
 )
 from rbadv.moments import moments, second_moment_matrix
 from rbadv.rigid import Box, KinematicBody, MujocoContactParams, Plane, PybulletContactParams, Torus, simulate
-from rbadv.rigid.from_scene import default_substeps, rigid_scene_from_stage, rigid_velocity
+from rbadv.rigid.from_scene import canonical_inputs, default_substeps, rigid_scene_from_stage, rigid_velocity
 from rbadv.rigid.kinematics import rigid_from_moments
 from rbadv.scenes import load_scene
 from rbadv.scenes.build import build_stage
@@ -40,10 +40,14 @@ def _centroid(mesh):
 
 
 def test_ball_stage_maps_moments_obstacles_and_state(stages):
-    """The ball's mass, com and inertia are exactly those of its ten moments; backboard, rim and
-    ground are a Box, a Torus and a Plane; the release velocity, h and substeps carry over."""
+    """The ball's mass, com and inertia are exactly those of its ten moments (to 12 digits by
+    default, every bit with input_digits=None); backboard, rim and ground are a Box, a Torus
+    and a Plane; the release velocity, h and substeps carry over."""
     sm = stages["ball"]
-    rs = rigid_scene_from_stage(sm)
+    rs = rigid_scene_from_stage(sm, input_digits=None)
+    rounded = rigid_scene_from_stage(sm).bodies[0]
+    assert rounded.mass == pytest.approx(rs.bodies[0].mass, rel=1e-11) and rounded.mass != rs.bodies[0].mass
+    np.testing.assert_allclose(rounded.inertia, rs.bodies[0].inertia, rtol=0, atol=1e-11 * rounded.inertia.max())
     b = sm.bodies[0]
     origin = _centroid(b.mesh)
     m = moments(b.mesh.vertices - origin, b.mesh.tets, 2500.0 * b.mesh.volumes)
@@ -119,21 +123,16 @@ def test_rigid_velocity_fit_and_nonrigid_rejection():
     assert rigid_velocity(x, v + rng.normal(size=v.shape) * 0.1, w)[2] > 0.01
 
 
-_DEGENERATE_FRAME = pytest.mark.xfail(
-    strict=True,
-    reason="PyBullet needs a principal frame (rbadv.rigid.pybullet_engine via kinematics.principal_frame = eigh); the "
-           "star's two equal principal moments leave eigh's axes arbitrary, 1e-16 changes of the tensor turn them, "
-           "and Bullet's contact points follow the collision shape's frame: the runs part by ~1 m. A canonical frame "
-           "within equal-eigenvalue clusters fixes it (2e-14 m measured); that change belongs to rbadv.rigid.")
-
-
 @pytest.mark.parametrize("scene,engine", [
-    ("ball", "mujoco"), ("ball", "pybullet"), ("star", "mujoco"), ("bunny", "pybullet"),
-    pytest.param("star", "pybullet", marks=_DEGENERATE_FRAME),
+    ("ball", "mujoco"), ("ball", "pybullet"), ("star", "mujoco"), ("star", "pybullet"),
+    ("bunny", "mujoco"), ("bunny", "pybullet"),
 ])
 def test_reference_and_projected_field_move_identically(stages, scene, engine):
     """Identical moments in, identical motion out: the reference and a random field projected
-    onto its moments agree to <= 1e-9 m at every sample (all surface points) in both engines."""
+    onto its moments agree to <= 1e-9 m at every sample (all surface points) in both engines.
+    (The star has two equal principal moments, which PyBullet's principal frame must handle;
+    the bunny's run in the bin is chaotic enough that MuJoCo turned 1e-16 into 7e-4 m before
+    the engine inputs were rounded to 12 digits.)"""
     sm = stages[scene]
     mat = resolve_material(sm.scene, "random:7", "small")
     rs_ref = rigid_scene_from_stage(sm)
@@ -146,6 +145,28 @@ def test_reference_and_projected_field_move_identically(stages, scene, engine):
     body = rs_ref.bodies[0].name
     assert np.linalg.norm(a[body].com[-1] - a[body].com[0]) > 1.0
     assert np.abs(np.diff(a[body].lin_vel, axis=0)).max() > 0.5
+
+
+def test_canonical_inputs_equal_up_to_round_off_become_identical():
+    """Inertial inputs that differ by round-off (1e-16 relative) round to bit-identical values;
+    a real difference (1e-9 relative) survives; bad digits are refused."""
+    rng = np.random.default_rng(3)
+    A = rng.normal(size=(3, 3))
+    inertia = A @ A.T + 3 * np.eye(3)
+    args = (18.39, np.array([1e-17, -2e-4, 3e-3]), inertia, np.array([-3.5, 3.5, 6.1]), np.zeros(3))
+    base = canonical_inputs(*args, size=0.12)
+    hits = 0
+    for k in range(20):
+        eps = 1 + rng.uniform(-2, 2) * 1e-16
+        other = canonical_inputs(args[0] * eps, args[1] * eps + 1e-18, args[2] * eps, args[3] * eps, args[4],
+                                 size=0.12)
+        hits += all(np.array_equal(np.asarray(x), np.asarray(y)) for x, y in zip(base, other))
+    assert hits >= 19  # a value next to a rounding boundary may still split (probability ~1e-4 per entry)
+    moved = canonical_inputs(args[0] * (1 + 1e-9), *args[1:], size=0.12)
+    assert moved[0] != base[0]
+    assert np.abs(base[2] - inertia).max() <= 1e-11 * np.abs(inertia).max()
+    with pytest.raises(ValueError, match="input_digits"):
+        canonical_inputs(*args, size=0.12, digits=20)
 
 
 def test_calibration_scene_keeps_the_first_plane():

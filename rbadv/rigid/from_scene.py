@@ -33,7 +33,7 @@ import numpy as np
 from rbadv.errors import check_finite
 from rbadv.moments import moments as tet_moments
 from rbadv.moments import second_moment_matrix
-from rbadv.rigid.kinematics import quat_from_matrix
+from rbadv.rigid.kinematics import quat_from_matrix, rigid_from_moments
 from rbadv.rigid.spec import (
     Box,
     ConstantSpin,
@@ -169,6 +169,48 @@ def stage_rigid_obstacles(scene, stage) -> list:
     return out
 
 
+INPUT_DIGITS = 12
+"""significant digits of the inertial parameters and initial velocities given to the engines"""
+
+
+def _round_to(x, scale: float, digits: int):
+    """x rounded to multiples of 10**(floor(log10(scale)) - digits + 1) (scale > 0).
+
+    The decade of ``scale`` is read with a 1e-6 margin so that a round user value (a speed
+    of 10 m/s) and its round-off neighbour (9.999999999999991) fall in the same decade."""
+    quantum = 10.0 ** (np.floor(np.log10(scale * (1 + 1e-6))) - digits + 1)
+    return np.round(np.asarray(x, dtype=np.float64) / quantum) * quantum
+
+
+def canonical_inputs(mass, com, inertia, lin_vel, ang_vel, size: float, digits: int = INPUT_DIGITS):
+    """The rigid inputs rounded to ``digits`` significant digits of their own scale.
+
+    Two material fields with the same ten moments give the same moments only up to
+    floating-point round-off (~1e-15 relative); a chaotic multi-contact run in an engine
+    amplifies a 1e-16 input difference into a visible one (measured: MuJoCo, bunny in the
+    bin, 7e-4 m), and PyBullet's principal axes of a body with two equal principal moments
+    (the star) are any orthonormal pair of that plane, so round-off picks different ones.
+    Rounding each quantity to a grid far finer than anything physical (1e-12 of mass, of the
+    largest inertia entry, of the body size for the com, of the largest speed) makes equal
+    moments give bit-identical engine inputs, while any real difference of the moments
+    (≥ 1e-11 relative) still reaches the engines. ``size`` [m]: the body's extent (> 0).
+    Returns (mass, com (3,), inertia (3, 3), lin_vel (3,), ang_vel (3,)).
+    """
+    if not isinstance(digits, (int, np.integer)) or not 6 <= digits <= 15:
+        raise ValueError(f"input_digits: must be an integer in [6, 15], got {digits!r}")
+    if not size > 0:
+        raise ValueError(f"size: must be > 0 m, got {size}")
+    mass = float(_round_to(mass, mass, digits))
+    com = _round_to(com, size, digits)
+    inertia = np.asarray(inertia, dtype=np.float64)
+    inertia = _round_to(0.5 * (inertia + inertia.T), np.abs(inertia).max(), digits)
+    speed = max(float(np.abs(lin_vel).max()), float(np.abs(ang_vel).max()) * size)
+    if speed > 0:
+        lin_vel = _round_to(lin_vel, speed, digits)
+        ang_vel = _round_to(ang_vel, speed / size, digits)
+    return mass, com, inertia, np.asarray(lin_vel, float), np.asarray(ang_vel, float)
+
+
 def rigid_scene_from_stage(
     stage_model,
     which: str = "reference",
@@ -177,6 +219,7 @@ def rigid_scene_from_stage(
     substeps: int | None = None,
     duration: float | None = None,
     name: str | None = None,
+    input_digits: int | None = INPUT_DIGITS,
 ) -> RigidScene:
     """The :class:`RigidScene` of ``stage_model`` (a ``StageModel``) with the bodies' material
     ``which`` ("reference", "stiff" or "adversarial" with ``field``, a MaterialField on the
@@ -185,6 +228,8 @@ def rigid_scene_from_stage(
     substeps: engine steps per stage step h (default :func:`default_substeps`); duration [s]:
     simulated time (default the stage's; longer is allowed: the obstacles are static and
     the swing keeps turning), rounded down to whole steps h; samples every h.
+    input_digits: significant digits the engines are given of each body's mass, centre of
+    mass, inertia and initial velocities (:func:`canonical_inputs`; None: every bit).
     """
     scene = stage_model.scene
     stage = scene.stage(stage_model.stage_name)
@@ -217,9 +262,12 @@ def rigid_scene_from_stage(
         if res > RIGID_TOL * max(vmax, 1e-12) and res > 1e-12:
             raise ValueError(f"bodies.{inst.name}.velocity: initial vertex velocities are not a rigid motion"
                              f" (residual {res:.3g} m/s of {vmax:.3g} m/s)")
-        bodies.append(RigidBody.from_moments(
-            inst.name, verts, faces, m[0], m[1:4], second_moment_matrix(m),
-            position=origin, lin_vel=vc, ang_vel=om))
+        mass, com, inertia = rigid_from_moments(m[0], m[1:4], second_moment_matrix(m))
+        if input_digits is not None:
+            size = float(np.abs(verts).max())
+            mass, com, inertia, vc, om = canonical_inputs(mass, com, inertia, vc, om, size, input_digits)
+        bodies.append(RigidBody(inst.name, verts, faces, mass, com, inertia,
+                                position=origin, lin_vel=vc, ang_vel=om))
     if not bodies:
         raise ValueError(f"{scene.path}: stage {stage_model.stage_name} has no free (unswung) body")
     g = np.zeros(3) if scene.gravity is None else np.asarray(scene.gravity, float)
