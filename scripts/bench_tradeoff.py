@@ -142,6 +142,7 @@ def explicit_peer(base_tets: int, dt: float, *, k_penalty: float = 1e9, duration
     q = x.copy()
     g = np.array([0, 0, -9.8])
     steps = int(round(duration / dt))
+    vz_max = -np.inf
     t0 = time.perf_counter()
     for _ in range(steps):
         f = -nh.gradient(torch.from_numpy(q), tets, dmi, vol, mu, lam, one, len(q)).numpy()
@@ -149,13 +150,47 @@ def explicit_peer(base_tets: int, dt: float, *, k_penalty: float = 1e9, duration
         f[:, 2] -= k_penalty * pen
         v += dt * (f / mass[:, None] + g)
         q += dt * v
+        vz_max = max(vz_max, float(mass @ v[:, 2]) / mass.sum())
         if not np.isfinite(q).all():
             return dict(dt=dt, steps=steps, failed="diverged (NaN)", wall_s=time.perf_counter() - t0)
     wall = time.perf_counter() - t0
     com = mass @ q / mass.sum()
     vel = mass @ v / mass.sum()
     return dict(dt=dt, steps=steps, wall_s=wall, final_com=com.tolist(), final_vel=vel.tolist(),
-                min_z=float(q[:, 2].min()))
+                min_z=float(q[:, 2].min()), restitution=vz_max / 5.0)
+
+
+def drop_convergence(base_tets: int, hs, orders=(1, 2)) -> list[dict]:
+    """The drop test at small h: where does the implicit simulator's bounce converge?
+
+    A 65 GPa sphere's contact lasts ~5e-4 s (Hertz), far below the default h; the rebound of
+    a one-step contact is then set by the integrator (BDF-2's multistep velocity, BDF-1's
+    dissipation), not by the material. Returns per (order, h): wall time, Newton iterations,
+    final com / velocity and the normal restitution (largest com rebound speed / 5 m/s)."""
+    from rbadv.errors import SimulationError
+    from rbadv.scenes.outcome import rigid_motion
+    from rbadv.sim.drop import drop_simulator
+    from rbadv.sim.model import SimOptions
+
+    out = []
+    for order in orders:
+        for h in hs:
+            sim = drop_simulator(target_tets=base_tets, options=SimOptions(h=h, bdf_order=order))
+            steps = int(round(0.25 / h))
+            t0 = time.perf_counter()
+            try:
+                tr = sim.rollout(steps)
+            except SimulationError as e:
+                out.append(dict(bdf_order=order, h=h, failed=str(e)[:200], wall_s=time.perf_counter() - t0))
+                continue
+            rm = rigid_motion(tr, 0)
+            out.append(dict(bdf_order=order, h=h, steps=steps, wall_s=time.perf_counter() - t0,
+                            newton_iterations=int(tr.diagnostics["newton_iterations"].sum()),
+                            final_com=rm.com[-1].tolist(), final_vel=rm.lin_vel[-1].tolist(),
+                            restitution=float(rm.lin_vel[:, 2].max()) / 5.0))
+            print(f"[drop convergence] BDF-{order} h={h:g}: {out[-1]['wall_s']:.1f} s, "
+                  f"e = {out[-1]['restitution']:.3f}", file=sys.stderr)
+    return out
 
 
 def main(argv=None) -> int:
@@ -164,7 +199,11 @@ def main(argv=None) -> int:
     ap.add_argument("--knobs", default=",".join(SWEEPS))
     ap.add_argument("--tets", type=int, default=800, help="base tet count (the size knob scales it)")
     ap.add_argument("--out", type=Path, default=Path("logs/tradeoff"))
+    ap.add_argument("--merge", action="store_true",
+                    help="keep the cases already in OUT/tradeoff.json and add (or replace) the ones run now")
     ap.add_argument("--peer", action="store_true", help="also run the explicit peer on the drop test")
+    ap.add_argument("--convergence", type=float, nargs="*", default=None, metavar="H",
+                    help="also run the drop test at these h (BDF-1 and BDF-2) and compare with the explicit peer")
     ap.add_argument("--peer-dt", type=float, nargs="+", default=[2e-6, 1e-6],
                     help="explicit peer steps [s] (stable below ~3e-6 s for 1.5 cm tets at 65 GPa)")
     args = ap.parse_args(argv)
@@ -175,8 +214,18 @@ def main(argv=None) -> int:
     args.out.mkdir(parents=True, exist_ok=True)
     avail = available_backends()
     result = dict(defaults=DEFAULTS, sweeps={}, references={}, base_tets=args.tets, backends=avail)
+    old = args.out / "tradeoff.json"
+    if args.merge and old.exists():
+        prev = json.loads(old.read_text())
+        if prev.get("base_tets") != args.tets:
+            raise SystemExit(f"--merge: {old} was made with --tets {prev.get('base_tets')}, not {args.tets}")
+        for key in ("sweeps", "references"):
+            result[key].update(prev.get(key, {}))
+        for key in ("peer_explicit_drop", "peer_summary"):
+            if key in prev:
+                result[key] = prev[key]
     knobs = [k for k in args.knobs.split(",") if k]
-    for case in args.cases.split(","):
+    for case in [c for c in args.cases.split(",") if c]:
         ref_knobs = dict(DEFAULTS, h=min(SWEEPS["h"]) / 2, newton_tol=1e-7, size=max(SWEEPS["size"]))
         print(f"[{case}] reference {ref_knobs}", file=sys.stderr)
         ref = _run(case, ref_knobs, args.tets)
@@ -203,6 +252,20 @@ def main(argv=None) -> int:
             peer.append(p)
             print(f"[peer explicit] dt={dt:g}: {p.get('wall_s', 0):.1f} s, {p.get('errors')}", file=sys.stderr)
         result["peer_explicit_drop"] = peer
+    if args.convergence:
+        result["drop_convergence"] = drop_convergence(args.tets, args.convergence)
+    peer_ok = [p for p in result.get("peer_explicit_drop", []) if "final_com" in p]
+    if peer_ok and result.get("drop_convergence"):
+        best = min(peer_ok, key=lambda p: p["dt"])  # the converged answer: finest explicit step
+        for c in result["drop_convergence"]:
+            if "final_com" in c:
+                c["errors_vs_explicit"] = dict(
+                    com_m=float(np.linalg.norm(np.subtract(c["final_com"], best["final_com"]))),
+                    velocity_mps=float(np.linalg.norm(np.subtract(c["final_vel"], best["final_vel"]))),
+                    restitution=abs(c["restitution"] - best["restitution"]))
+        for p in peer_ok:
+            p["errors_vs_finest"] = dict(com_m=float(np.linalg.norm(np.subtract(p["final_com"], best["final_com"]))))
+        result["peer_summary"] = _peer_summary(result["drop_convergence"], peer_ok, best)
     clean = _write(result, args.out)
     for case, pts in clean["sweeps"].items():
         print(f"\n{case}: knob value wall_s newton com_err_m orient_err_deg vel_err objective_rel")
@@ -214,6 +277,25 @@ def main(argv=None) -> int:
                   f"{e.get('objective_rel', float('nan')):.2e} {p.get('failed', '')[:60]}")
     print(f"wrote {args.out / 'tradeoff.json'}", file=sys.stderr)
     return 0
+
+
+def _peer_summary(conv: list[dict], peer: list[dict], best: dict) -> dict:
+    """Wall time each simulator needs to bring the final com within a tolerance of the
+    converged (finest explicit) answer: the cheapest run that does, per tolerance."""
+    rows = {}
+    for tol in (1e-1, 3e-2, 1e-2, 3e-3):
+        row = {}
+        for order in (1, 2):
+            ok = [c for c in conv if c.get("bdf_order") == order and "errors_vs_explicit" in c
+                  and c["errors_vs_explicit"]["com_m"] <= tol]
+            row[f"implicit_bdf{order}"] = min(ok, key=lambda c: c["wall_s"])["wall_s"] if ok else None
+            row[f"implicit_bdf{order}_h"] = min(ok, key=lambda c: c["wall_s"])["h"] if ok else None
+        okp = [p for p in peer if p is not best and p["errors_vs_finest"]["com_m"] <= tol]
+        row["explicit"] = min(okp, key=lambda p: p["wall_s"])["wall_s"] if okp else None
+        row["explicit_dt"] = min(okp, key=lambda p: p["wall_s"])["dt"] if okp else None
+        rows[f"{tol:g}"] = row
+    return dict(converged=dict(dt=best["dt"], restitution=best["restitution"], final_com=best["final_com"]),
+                wall_s_to_reach_com_error_m=rows)
 
 
 def _write(result: dict, out: Path) -> dict:
@@ -228,6 +310,35 @@ def _plots(res: dict, out: Path):
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+
+    conv = [c for c in res.get("drop_convergence", []) if "errors_vs_explicit" in c]
+    if conv:
+        peer = [p for p in res.get("peer_explicit_drop", []) if "final_com" in p]
+        fig, ax = plt.subplots(1, 2, figsize=(12, 4.5))
+        for order in (1, 2):
+            cs = sorted((c for c in conv if c["bdf_order"] == order), key=lambda c: c["h"])
+            ax[0].semilogx([c["h"] for c in cs], [c["restitution"] for c in cs], "o-", label=f"implicit BDF-{order}")
+            ax[1].loglog([c["wall_s"] for c in cs], [max(c["errors_vs_explicit"]["com_m"], 1e-9) for c in cs], "o-",
+                         label=f"implicit BDF-{order}")
+            for c in cs:
+                ax[1].annotate(f"h={c['h']:g}", (c["wall_s"], max(c["errors_vs_explicit"]["com_m"], 1e-9)), fontsize=6)
+        for p in peer:
+            ax[0].axhline(p["restitution"], color="k", ls=":", lw=0.8)
+        if peer:
+            ax[0].axhline(peer[-1]["restitution"], color="k", ls=":", lw=0.8, label="explicit peer (converged)")
+            ax[1].loglog([p["wall_s"] for p in peer], [max(p.get("errors_vs_finest", {}).get("com_m", 0), 1e-9)
+                                                     for p in peer], "ks", label="explicit peer (vs its finest)")
+        ax[0].set_xlabel("h [s]")
+        ax[0].set_ylabel("normal restitution of the drop")
+        ax[0].set_title("drop: restitution vs time step")
+        ax[0].legend(fontsize=7)
+        ax[1].set_xlabel("wall time [s]")
+        ax[1].set_ylabel("final com error vs converged explicit [m]")
+        ax[1].set_title("drop: error vs wall time, implicit and explicit")
+        ax[1].legend(fontsize=7)
+        fig.tight_layout()
+        fig.savefig(out / "tradeoff_drop_convergence.png", dpi=90)
+        plt.close(fig)
 
     for case, pts in res["sweeps"].items():
         fig, ax = plt.subplots(1, 2, figsize=(12, 4.5))

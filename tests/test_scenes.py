@@ -56,6 +56,8 @@ def _data(name):
     (lambda d: d["demo"]["obstacles"][1].__setitem__("minor_radius", 1.0), "minor_radius", "below"),
     (lambda d: d["outcome"].__setitem__("rule", "magic"), "outcome.rule", "not one of"),
     (lambda d: d.__setitem__("colour", "red"), "colour", "unknown key"),
+    (lambda d: d["physics"].__setitem__("eps_v", 0.0), "physics.eps_v", "outside"),
+    (lambda d: d["demo"].__setitem__("eps_v", -1.0), "demo.eps_v", "outside"),
 ])
 def test_bad_scene_names_file_key_and_range(mutate, key, words):
     """Errors name the file, the key and what is allowed; nothing is silently fixed."""
@@ -65,6 +67,17 @@ def test_bad_scene_names_file_key_and_range(mutate, key, words):
         parse_scene(d, "envs/ball.toml")
     msg = str(ei.value)
     assert "envs/ball.toml" in msg and key in msg and words in msg, msg
+
+
+def test_friction_eps_v_reaches_the_simulator_only_with_friction():
+    """The cubes demo's stage eps_v (1e-2 m/s) reaches SimOptions; a frictionless stage keeps
+    the default (no friction data at all)."""
+    s = load_scene("cubes")
+    assert s.demo.eps_v == 1e-2 and s.construct.eps_v is None and s.eps_v == 1e-3
+    demo = build_stage(s, "demo", size="small")
+    assert demo.model.options.eps_v == 1e-2 and "friction" in demo.model.active_terms
+    construct = build_stage(s, "construct", size="small")
+    assert "friction" not in construct.model.active_terms
 
 
 def test_preroll_is_reproducible_and_keeps_the_release_state():

@@ -248,6 +248,8 @@ def build_stage(scene: Scene, stage_name: str, *, size: str = "full", linear_sol
                 dhat=scene.dhat, kappa=scene.kappa, friction=stage.friction,
                 newton_tol=stage.newton_tol if stage.newton_tol is not None else scene.newton_tol,
                 linear_solver=linear_solver)
+    if stage.friction > 0:
+        opts["eps_v"] = stage.eps_v if stage.eps_v is not None else scene.eps_v
     opts.update(options or {})
     specs = [BodySpec(b.instance.name, b.mesh) for b in bodies]
     model = build_model(specs, planes=planes, meshes=meshes, handles=handles, options=SimOptions(**opts))

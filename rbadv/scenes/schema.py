@@ -156,6 +156,8 @@ class Stage:
     obstacles: list[ObstacleDef]
     newton_tol: float | None = None
     """stage override of the integrator's Newton tolerance [m/s] (None: the scene's)"""
+    eps_v: float | None = None
+    """stage override of the friction's static-to-dynamic velocity eps_v [m/s] (None: the scene's)"""
 
 
 @dataclass
@@ -175,6 +177,8 @@ class Scene:
     outcome: dict
     objective: dict
     stiff: ReferenceMaterial = field(default_factory=lambda: ReferenceMaterial(1e13, 0.28, 2500.0))
+    eps_v: float = 1e-3
+    """friction: tangential speed [m/s] below which friction is static-like (IPC's eps_v)"""
 
     def stage(self, name: str) -> Stage:
         if name not in ("construct", "demo"):
@@ -192,7 +196,7 @@ def parse_scene(data: dict, path: str) -> Scene:
                "objective"])
     name = r.str("name")
     phys = r.sub("physics")
-    phys.unknown(["gravity", "dhat", "kappa", "friction"])
+    phys.unknown(["gravity", "dhat", "kappa", "friction", "eps_v"])
     grav = phys.data.get("gravity", [0.0, 0.0, -9.8])
     gravity = None if grav is False else phys.vec("gravity", grav)
     dhat = phys.num("dhat", 1e-3, lo=0, hi=0.1, lo_open=True)
@@ -200,6 +204,7 @@ def parse_scene(data: dict, path: str) -> Scene:
     if kappa != "adaptive":
         kappa = phys.num("kappa", lo=0, lo_open=True)
     friction = phys.num("friction", 0.0, lo=0.0, hi=10.0)
+    eps_v = phys.num("eps_v", 1e-3, lo=0, hi=10.0, lo_open=True)
     integ = r.sub("integrator")
     integ.unknown(["h", "bdf_order", "newton_tol"])
     h = integ.num("h", lo=0, hi=1.0, lo_open=True)
@@ -248,7 +253,7 @@ def parse_scene(data: dict, path: str) -> Scene:
     stages = {}
     for sname in ("construct", "demo"):
         s = r.sub(sname)
-        s.unknown(["duration", "h", "friction", "newton_tol", "bodies", "obstacles"])
+        s.unknown(["duration", "h", "friction", "eps_v", "newton_tol", "bodies", "obstacles"])
         inst = []
         for br in s.list("bodies"):
             br.unknown(["name", "body", "position", "rotation_deg", "velocity", "angular_velocity", "preroll_clearance",
@@ -282,7 +287,8 @@ def parse_scene(data: dict, path: str) -> Scene:
         stages[sname] = Stage(duration=s.num("duration", lo=0, hi=100, lo_open=True),
                               h=s.num("h", h, lo=0, hi=1.0, lo_open=True),
                               friction=s.num("friction", friction, lo=0, hi=10), bodies=inst, obstacles=obs,
-                              newton_tol=s.num("newton_tol", lo=0, lo_open=True) if "newton_tol" in s.data else None)
+                              newton_tol=s.num("newton_tol", lo=0, lo_open=True) if "newton_tol" in s.data else None,
+                              eps_v=s.num("eps_v", lo=0, hi=10.0, lo_open=True) if "eps_v" in s.data else None)
     out = r.sub("outcome")
     rule = out.str("rule", choices=OUTCOME_RULES)
     outcome = dict(out.data)
@@ -295,7 +301,7 @@ def parse_scene(data: dict, path: str) -> Scene:
         obj.num("target", 0.0)
     return Scene(name=name, path=path, description=str(data.get("description", "")), templates=templates,
                  gravity=gravity, dhat=dhat, kappa=kappa, bdf_order=bdf, newton_tol=tol, bounds=bounds,
-                 construct=stages["construct"], demo=stages["demo"], outcome=outcome, objective=objective)
+                 construct=stages["construct"], demo=stages["demo"], outcome=outcome, objective=objective, eps_v=eps_v)
 
 
 def _obstacle_params(o: _Reader, typ: str) -> dict:
