@@ -314,6 +314,7 @@ def _plots(res: dict, out: Path):
     conv = [c for c in res.get("drop_convergence", []) if "errors_vs_explicit" in c]
     if conv:
         peer = [p for p in res.get("peer_explicit_drop", []) if "final_com" in p]
+        peer_err = [p for p in peer if p.get("errors_vs_finest", {}).get("com_m", 0) > 0]  # not the finest itself
         fig, ax = plt.subplots(1, 2, figsize=(12, 4.5))
         for order in (1, 2):
             cs = sorted((c for c in conv if c["bdf_order"] == order), key=lambda c: c["h"])
@@ -326,8 +327,8 @@ def _plots(res: dict, out: Path):
             ax[0].axhline(p["restitution"], color="k", ls=":", lw=0.8)
         if peer:
             ax[0].axhline(peer[-1]["restitution"], color="k", ls=":", lw=0.8, label="explicit peer (converged)")
-            ax[1].loglog([p["wall_s"] for p in peer], [max(p.get("errors_vs_finest", {}).get("com_m", 0), 1e-9)
-                                                     for p in peer], "ks", label="explicit peer (vs its finest)")
+            ax[1].loglog([p["wall_s"] for p in peer_err], [p["errors_vs_finest"]["com_m"] for p in peer_err], "ks",
+                         label=f"explicit peer (vs its dt = {min(q['dt'] for q in peer):g} s)")
         ax[0].set_xlabel("h [s]")
         ax[0].set_ylabel("normal restitution of the drop")
         ax[0].set_title("drop: restitution vs time step")
