@@ -310,3 +310,31 @@ def test_linear_backends_agree(backend):
                    linear_solver=be, newton_tol=1e-10)
         out.append(sim.rollout(3).positions[-1])
     assert np.abs(out[0] - out[1]).max() < 1e-10
+
+
+def test_impact_substeps_resolve_the_bounce():
+    """A stiff sphere's impact inside one 10 ms step rebounds with whatever BDF-2 makes of it
+    (e ≈ 0.44 here); redoing the impact step in 100 sub-steps of 0.1 ms brings the restitution
+    near the elastic body's (the explicit peer's converged drop gives 1.007), keeps the
+    samples on the h grid, reports the sub-steps, and the adjoint refuses the option."""
+    from rbadv.scenes.outcome import rigid_motion
+    from rbadv.sim.adjoint import differentiable_rollout
+    from rbadv.sim.drop import drop_simulator
+
+    e = {}
+    for n in (1, 100):
+        sim = drop_simulator(target_tets=300, options=SimOptions(h=0.01, impact_substeps=n))
+        tr = sim.rollout(12)
+        assert len(tr.times) == 13 and np.allclose(np.diff(tr.times), 0.01)
+        assert np.nanmin(tr.diagnostics["min_distance_m"]) > 0
+        e[n] = rigid_motion(tr, 0).lin_vel[:, 2].max() / 5.0
+    assert e[1] < 0.6 and 0.85 < e[100] < 1.0, e
+    st, d = sim.step(sim.initial_state())
+    assert d["substeps"] == 100  # 2 cm above the plane at 5 m/s: contact begins at t ≈ 4 ms, in step 1
+    assert st.q_prev is None and abs(st.t - 0.01) < 1e-15  # BDF restarted after the impact
+    st, d = sim.step(st)
+    assert d["substeps"] == 1  # the contact ended inside the first step: a plain step
+    with pytest.raises(ValueError, match="impact_substeps"):
+        differentiable_rollout(sim, steps=1)
+    with pytest.raises(ValueError, match="impact_substeps"):
+        SimOptions(impact_substeps=0).validate()

@@ -557,6 +557,9 @@ def differentiable_rollout(sim_or_model, material: Material | None = None, steps
         if not isinstance(x, torch.Tensor) or x.dtype != torch.float64:
             raise ValueError(f"material.{key}: expected a float64 torch tensor of shape ({model.num_tets},)")
     material.validate(model.num_tets)
+    if model.options.impact_substeps > 1:
+        raise ValueError(f"SimOptions.impact_substeps: {model.options.impact_substeps} is forward-only; the adjoint"
+                         " needs 1 (steps of one h)")
     sim = AdjointSimulator(model, Material(*(getattr(material, k).detach() for k in ("E", "nu", "rho", "alpha"))))
     st = sim.initial_state()
     N = model.num_vertices

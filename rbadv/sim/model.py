@@ -98,6 +98,14 @@ class SimOptions:
     motion it carries (no Newton solve); off by default"""
     contact_window_safety: float = 0.02
     """[m] clearance the rigid path must keep for a contact-window step"""
+    impact_substeps: int = 1
+    """accuracy option: a step in which contact begins (no pair within dhat at its start,
+    some at its end) is redone as this many sub-steps of h / n, the integrator restarted
+    (BDF-1) at the impact step's start and after it, so a stiff body's impact is resolved in
+    time instead of happening inside one step, where the rebound is whatever the integrator
+    makes of it. 1: off (the default). The drop's bounce converges at h / n ≈ 3e-5 s (README).
+    An impact onto a configuration already in contact is not detected. Forward only: the
+    adjoint refuses it."""
 
     def validate(self) -> None:
         def bad(key, val, rng):
@@ -121,6 +129,8 @@ class SimOptions:
             bad("max_newton_iterations", self.max_newton_iterations, "integers >= 1")
         if self.linear_solver not in LINEAR_SOLVERS:
             bad("linear_solver", self.linear_solver, str(LINEAR_SOLVERS))
+        if not (isinstance(self.impact_substeps, (int, np.integer)) and 1 <= self.impact_substeps <= 100000):
+            bad("impact_substeps", self.impact_substeps, "integers in [1, 100000]")
         if not (np.isfinite(self.contact_window_safety) and self.contact_window_safety > self.dhat):
             bad("contact_window_safety", self.contact_window_safety, f"(dhat = {self.dhat:g}, inf) m")
         if self.gravity is not None:

@@ -11,6 +11,8 @@ first and eliminated from the system.
 """
 from __future__ import annotations
 
+import dataclasses
+
 import time
 from dataclasses import dataclass
 
@@ -113,6 +115,54 @@ class Simulator:
 
     # ---------------------------------------------------------------- one step
     def step(self, st: State) -> tuple[State, dict]:
+        """One step of h from ``st``: (new state, diagnostics). With
+        ``SimOptions.impact_substeps`` > 1 a step in which contact begins is redone in sub-steps."""
+        if self.opts.impact_substeps > 1 and self.model.contact is not None:
+            return self._step_resolving_impact(st)
+        return self._step(st)
+
+    def _no_active_pair(self, q, obstacle) -> bool:
+        c = self.model.contact
+        V = c.collision_vertices(q, obstacle)
+        return c.collisions(c.candidates(V), V).empty()
+
+    def _step_resolving_impact(self, st: State) -> tuple[State, dict]:
+        o = self.opts
+        free_at_start = self._no_active_pair(st.q, st.obstacle)
+        new, diag = self._step(st)
+        if not (free_at_start and diag["min_distance_m"] < o.dhat):
+            diag["substeps"] = 1
+            return new, diag
+        n = int(o.impact_substeps)
+        sub_opts = dataclasses.replace(o, h=o.h / n, impact_substeps=1, contact_window=False)
+        sub = State(st.t, st.q.copy(), st.v.copy(), None, None, None, st.obstacle, st.step)
+        diags = []
+        self.opts = sub_opts
+        try:
+            for _ in range(n):
+                sub, d = self._step(sub)
+                diags.append(d)
+        finally:
+            self.opts = o
+        last = diags[-1]
+        # the next step restarts BDF (BDF-1, no history: a BDF-2 history across the impact is
+        # what makes the one-step bounce wrong); kappa keeps the barrier's physical stiffness
+        # kappa / weight for that step's weight h^2
+        w_sub = BDFStep(int(last["bdf_order"]), sub_opts.h).weight
+        kappa = None if sub.kappa is None else sub.kappa * o.h**2 / w_sub
+        out = State(st.t + o.h, sub.q, sub.v, None, None, kappa, sub.obstacle, st.step + 1)
+        split = {k: diag["time_split"][k] + sum(d["time_split"][k] for d in diags) for k in diag["time_split"]}
+        merged = dict(
+            newton_iterations=diag["newton_iterations"] + sum(d["newton_iterations"] for d in diags),
+            residual=max(d["residual"] for d in diags),
+            min_distance_m=min(d["min_distance_m"] for d in diags),
+            min_det_F=min(d["min_det_F"] for d in diags),
+            energy_J=last["energy_J"], kappa=last["kappa"], bdf_order=last["bdf_order"],
+            converged=all(d["converged"] for d in diags), alphas=[a for d in diags for a in d.get("alphas", [])],
+            wall_s=diag["wall_s"] + sum(d["wall_s"] for d in diags), time_split=split, substeps=n)
+        return out, merged
+
+    def _step(self, st: State) -> tuple[State, dict]:
         mdl, o = self.model, self.opts
         if o.contact_window and not mdl.handles:
             rigid = self._rigid_step(st)
