@@ -58,6 +58,8 @@ def _data(name):
     (lambda d: d.__setitem__("colour", "red"), "colour", "unknown key"),
     (lambda d: d["physics"].__setitem__("eps_v", 0.0), "physics.eps_v", "outside"),
     (lambda d: d["demo"].__setitem__("eps_v", -1.0), "demo.eps_v", "outside"),
+    (lambda d: d["integrator"].__setitem__("impact_substeps", 0), "integrator.impact_substeps", "outside"),
+    (lambda d: d["demo"].__setitem__("impact_substeps", 2.5), "demo.impact_substeps", "integer"),
 ])
 def test_bad_scene_names_file_key_and_range(mutate, key, words):
     """Errors name the file, the key and what is allowed; nothing is silently fixed."""
@@ -78,6 +80,17 @@ def test_friction_eps_v_reaches_the_simulator_only_with_friction():
     assert demo.model.options.eps_v == 1e-2 and "friction" in demo.model.active_terms
     construct = build_stage(s, "construct", size="small")
     assert "friction" not in construct.model.active_terms
+
+
+def test_impact_substeps_key_reaches_the_stage():
+    """integrator.impact_substeps sets both stages; a stage key overrides it."""
+    d = _data("bunny")
+    d["integrator"]["impact_substeps"] = 50
+    d["demo"]["impact_substeps"] = 200
+    s = parse_scene(d, "envs/bunny.toml")
+    assert build_stage(s, "construct", size="small").model.options.impact_substeps == 50
+    assert build_stage(s, "demo", size="small").model.options.impact_substeps == 200
+    assert build_stage(load_scene("bunny"), "demo", size="small").model.options.impact_substeps == 1
 
 
 def test_preroll_is_reproducible_and_keeps_the_release_state():

@@ -248,6 +248,9 @@ def build_stage(scene: Scene, stage_name: str, *, size: str = "full", linear_sol
                 dhat=scene.dhat, kappa=scene.kappa, friction=stage.friction,
                 newton_tol=stage.newton_tol if stage.newton_tol is not None else scene.newton_tol,
                 linear_solver=linear_solver)
+    isub = stage.impact_substeps if stage.impact_substeps is not None else scene.impact_substeps
+    if isub != 1:
+        opts["impact_substeps"] = int(isub)
     if stage.friction > 0:
         opts["eps_v"] = stage.eps_v if stage.eps_v is not None else scene.eps_v
     opts.update(options or {})
