@@ -80,6 +80,11 @@ def _scene(name):
         nu[c[:, 1] > 0] = 0.4
         al[c[:, 2] - 0.052 > 0.01] = 1e-3
         return model, [E, nu, rho, al], 6, 0.1
+    if name == "impact":  # contact begins inside step 1: redone in 4 sub-steps (impact_substeps)
+        m = ball(0.05, subdivisions=1, center=(0, 0, 0.053))
+        model = build_model([BodySpec("b", m, velocity=np.array([0.3, 0, -1.0]))], planes=[Plane(Z, np.zeros(3))],
+                            options=SimOptions(kappa=1e3, impact_substeps=4, **tight))
+        return model, _fields(m.num_tets), 4, 0.1
     if name == "mesh":  # a pyramid of triangles: vertex-triangle and edge-edge pairs
         g = np.array([[-0.2, -0.2, 0], [0.2, -0.2, 0], [0.2, 0.2, 0], [-0.2, 0.2, 0], [0.01, 0.005, 0.02]])
         f = np.array([[0, 1, 4], [1, 2, 4], [2, 3, 4], [3, 0, 4]])
@@ -175,13 +180,13 @@ def _check(name, **kw):
     return _CACHE[key]
 
 
-@pytest.mark.parametrize("scene", ["free", "plane", "extreme", "mesh", "friction", "handle"])
+@pytest.mark.parametrize("scene", ["free", "plane", "extreme", "mesh", "friction", "handle", "impact"])
 @pytest.mark.parametrize("field", FIELDS)
 def test_adjoint_matches_finite_differences(scene, field):
     """Each field's (and the initial velocity's) gradient along a random direction agrees
     with a central FD of the whole rollout to 1e-4 relative: free flight, plane contact,
     E = 6.5e11 / nu = 0.4 / alpha = 1e-3 regions on a plane, a triangle-mesh obstacle,
-    friction (mu = 0.5, sliding), a Dirichlet handle."""
+    friction (mu = 0.5, sliding), a Dirichlet handle, an impact step redone in sub-steps."""
     c = _check(scene)
     adj, fd = c.compare([field])
     assert np.isfinite(adj) and abs(fd) > 0
@@ -200,6 +205,10 @@ def test_scenes_exercise_what_they_claim():
     assert (_check("handle").model.free_index < 0).any()
     c = _check("extreme")
     assert c.m0[0].max() == 6.5e11 and c.m0[1].max() == 0.4 and c.m0[3].min() == 1e-3
+    # the impact scene's first step was sub-stepped: 1 discarded + 4 sub-steps + 3 plain steps taped
+    rec = _check("impact").record
+    assert len(rec["forward"]) == 1 + 4 + 3 and len(rec["backward"]) == 4 + 3
+    assert max(s["contact_pairs"] for s in rec["backward"]) > 0
 
 
 def test_two_bodies_in_contact():

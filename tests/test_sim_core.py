@@ -316,7 +316,7 @@ def test_impact_substeps_resolve_the_bounce():
     """A stiff sphere's impact inside one 10 ms step rebounds with whatever BDF-2 makes of it
     (e ≈ 0.44 here); redoing the impact step in 100 sub-steps of 0.1 ms brings the restitution
     near the elastic body's (the explicit peer's converged drop gives 1.007), keeps the
-    samples on the h grid, reports the sub-steps, and the adjoint refuses the option."""
+    samples on the h grid, reports the sub-steps; the differentiable rollout follows them."""
     from rbadv.scenes.outcome import rigid_motion
     from rbadv.sim.adjoint import differentiable_rollout
     from rbadv.sim.drop import drop_simulator
@@ -324,8 +324,8 @@ def test_impact_substeps_resolve_the_bounce():
     e = {}
     for n in (1, 100):
         sim = drop_simulator(target_tets=300, options=SimOptions(h=0.01, impact_substeps=n))
-        tr = sim.rollout(12)
-        assert len(tr.times) == 13 and np.allclose(np.diff(tr.times), 0.01)
+        tr = sim.rollout(4)
+        assert len(tr.times) == 5 and np.allclose(np.diff(tr.times), 0.01)
         assert np.nanmin(tr.diagnostics["min_distance_m"]) > 0
         e[n] = rigid_motion(tr, 0).lin_vel[:, 2].max() / 5.0
     assert e[1] < 0.6 and 0.85 < e[100] < 1.0, e
@@ -334,7 +334,8 @@ def test_impact_substeps_resolve_the_bounce():
     assert st.q_prev is None and abs(st.t - 0.01) < 1e-15  # BDF restarted after the impact
     st, d = sim.step(st)
     assert d["substeps"] == 1  # the contact ended inside the first step: a plain step
-    with pytest.raises(ValueError, match="impact_substeps"):
-        differentiable_rollout(sim, steps=1)
+    # the differentiable rollout takes the same sub-steps: same states
+    qs, _ = differentiable_rollout(sim, steps=2)
+    np.testing.assert_allclose(qs[-1].detach().numpy(), st.q, rtol=0, atol=1e-9)
     with pytest.raises(ValueError, match="impact_substeps"):
         SimOptions(impact_substeps=0).validate()

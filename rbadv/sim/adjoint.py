@@ -46,6 +46,8 @@ converges within CHECKPOINT_REUSE_ITERATIONS, refactorising when it does not.
 """
 from __future__ import annotations
 
+import dataclasses
+
 import time
 from dataclasses import dataclass, field
 
@@ -345,7 +347,8 @@ class StepFunction(torch.autograd.Function):
         st = State(st0.t, _np(q_n), _np(v_n), _np(q_prev), _np(v_prev), st0.kappa, st0.obstacle, st0.step)
         t0 = time.perf_counter()
         new, diag, tape = runner.sim.taped_step(st, keep_factor=not runner.checkpoint)
-        runner.forward_stats.append(dict(wall_s=time.perf_counter() - t0, newton_iterations=diag["newton_iterations"]))
+        runner.forward_stats.append(dict(wall_s=time.perf_counter() - t0, newton_iterations=diag["newton_iterations"],
+                                         min_distance_m=diag["min_distance_m"], bdf_order=diag["bdf_order"]))
         runner.state = new
         ctx.runner, ctx.tape = runner, tape
         ctx.save_for_backward(q_n, v_n, q_prev, v_prev, E, nu, rho, alpha)
@@ -502,6 +505,9 @@ def differentiable_step(sim: AdjointSimulator, state: State, q_n, v_n, q_prev, v
     for key in ("E", "nu", "rho", "alpha"):
         if not torch.equal(getattr(sim.material, key).detach(), getattr(material, key).detach()):
             raise ValueError(f"material.{key}: differs from the simulator's material (the forward solves with it)")
+    if sim.opts.impact_substeps > 1:
+        raise ValueError(f"SimOptions.impact_substeps: {sim.opts.impact_substeps} needs differentiable_rollout"
+                         " (a single taped step is one h); use 1 here")
     runner = _Runner(sim, state.copy(), checkpoint, friction_lag)
     return StepFunction.apply(runner, q_n, v_n, q_prev, v_prev, material.E, material.nu, material.rho,
                               material.alpha)
@@ -557,9 +563,6 @@ def differentiable_rollout(sim_or_model, material: Material | None = None, steps
         if not isinstance(x, torch.Tensor) or x.dtype != torch.float64:
             raise ValueError(f"material.{key}: expected a float64 torch tensor of shape ({model.num_tets},)")
     material.validate(model.num_tets)
-    if model.options.impact_substeps > 1:
-        raise ValueError(f"SimOptions.impact_substeps: {model.options.impact_substeps} is forward-only; the adjoint"
-                         " needs 1 (steps of one h)")
     sim = AdjointSimulator(model, Material(*(getattr(material, k).detach() for k in ("E", "nu", "rho", "alpha"))))
     st = sim.initial_state()
     N = model.num_vertices
@@ -572,11 +575,44 @@ def differentiable_rollout(sim_or_model, material: Material | None = None, steps
         record["backward"] = runner.backward_stats
     qs, vs = [q], [v]
     q_prev = v_prev = None
-    order2 = model.options.bdf_order == 2
+    opts = model.options
+    order2 = opts.bdf_order == 2
+    mat = (material.E, material.nu, material.rho, material.alpha)
+    n_sub = int(opts.impact_substeps) if model.contact is not None else 1
+    if n_sub > 1:  # taped steps are plain steps; the impact test and the sub-steps are done here
+        plain = dataclasses.replace(opts, impact_substeps=1)
+        sub_opts = dataclasses.replace(opts, h=opts.h / n_sub, impact_substeps=1, contact_window=False)
+        sim.opts = plain
     for _ in range(steps):
+        st0 = runner.state
+        free_at_start = n_sub > 1 and sim._no_active_pair(st0.q, st0.obstacle)
         hist = (q_prev, v_prev) if order2 else (None, None)
-        q1, v1 = StepFunction.apply(runner, q, v, *hist, material.E, material.nu, material.rho, material.alpha)
-        q_prev, v_prev, q, v = q, v, q1, v1
+        q1, v1 = StepFunction.apply(runner, q, v, *hist, *mat)
+        if free_at_start and runner.forward_stats[-1]["min_distance_m"] < opts.dhat:
+            # contact began inside this step: redo it in n_sub sub-steps from a BDF restart,
+            # each taped with its own h (the discarded step gets no gradient)
+            runner.state = State(st0.t, st0.q, st0.v, None, None, None, st0.obstacle, st0.step)
+            sim.opts = sub_opts
+            try:
+                sq, sv, sqp, svp = q, v, None, None
+                for _k in range(n_sub):
+                    sh = (sqp, svp) if order2 else (None, None)
+                    s1, w1 = StepFunction.apply(runner, sq, sv, *sh, *mat)
+                    sqp, svp, sq, sv = sq, sv, s1, w1
+            finally:
+                sim.opts = plain
+            last = runner.state
+            w_sub = BDFStep(int(runner.forward_stats[-1]["bdf_order"]), sub_opts.h).weight
+            kappa = None if last.kappa is None else last.kappa * opts.h**2 / w_sub
+            runner.state = State(st0.t + opts.h, last.q, last.v, None, None, kappa, last.obstacle, st0.step + 1)
+            q1, v1 = sq, sv
+            q_prev = v_prev = None  # the next step restarts BDF (as Simulator.step does)
+            q = q1
+            v = v1
+        else:
+            q_prev, v_prev, q, v = q, v, q1, v1
         qs.append(q)
         vs.append(v)
+    if n_sub > 1:
+        sim.opts = opts
     return qs, vs
