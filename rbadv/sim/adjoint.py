@@ -601,10 +601,8 @@ def differentiable_rollout(sim_or_model, material: Material | None = None, steps
                     sqp, svp, sq, sv = sq, sv, s1, w1
             finally:
                 sim.opts = plain
-            last = runner.state
-            w_sub = BDFStep(int(runner.forward_stats[-1]["bdf_order"]), sub_opts.h).weight
-            kappa = None if last.kappa is None else last.kappa * opts.h**2 / w_sub
-            runner.state = State(st0.t + opts.h, last.q, last.v, None, None, kappa, last.obstacle, st0.step + 1)
+            runner.state = sim._state_after_substeps(st0, runner.state, int(runner.forward_stats[-1]["bdf_order"]),
+                                                     opts.h, sub_opts.h)
             q1, v1 = sq, sv
             q_prev = v_prev = None  # the next step restarts BDF (as Simulator.step does)
             q = q1

@@ -145,12 +145,7 @@ class Simulator:
         finally:
             self.opts = o
         last = diags[-1]
-        # the next step restarts BDF (BDF-1, no history: a BDF-2 history across the impact is
-        # what makes the one-step bounce wrong); kappa keeps the barrier's physical stiffness
-        # kappa / weight for that step's weight h^2
-        w_sub = BDFStep(int(last["bdf_order"]), sub_opts.h).weight
-        kappa = None if sub.kappa is None else sub.kappa * o.h**2 / w_sub
-        out = State(st.t + o.h, sub.q, sub.v, None, None, kappa, sub.obstacle, st.step + 1)
+        out = self._state_after_substeps(st, sub, int(last["bdf_order"]), o.h, sub_opts.h)
         split = {k: diag["time_split"][k] + sum(d["time_split"][k] for d in diags) for k in diag["time_split"]}
         merged = dict(
             newton_iterations=diag["newton_iterations"] + sum(d["newton_iterations"] for d in diags),
@@ -161,6 +156,15 @@ class Simulator:
             converged=all(d["converged"] for d in diags), alphas=[a for d in diags for a in d.get("alphas", [])],
             wall_s=diag["wall_s"] + sum(d["wall_s"] for d in diags), time_split=split, substeps=n)
         return out, merged
+
+    @staticmethod
+    def _state_after_substeps(st0: State, last: State, last_order: int, h: float, h_sub: float) -> State:
+        """The state at st0.t + h after an impact step's sub-steps (``last``): the next step
+        restarts BDF (BDF-1, no history: a BDF-2 history across the impact is what makes the
+        one-step bounce wrong), and kappa keeps the barrier's physical stiffness kappa / weight
+        for that step's weight h^2."""
+        kappa = None if last.kappa is None else last.kappa * h**2 / BDFStep(last_order, h_sub).weight
+        return State(st0.t + h, last.q, last.v, None, None, kappa, last.obstacle, st0.step + 1)
 
     def _step(self, st: State) -> tuple[State, dict]:
         mdl, o = self.model, self.opts
