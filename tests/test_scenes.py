@@ -55,6 +55,10 @@ def _data(name):
     (lambda d: d["construct"]["bodies"][0].__setitem__("body", "nope"), "body", "not a body template"),
     (lambda d: d["demo"]["obstacles"][1].__setitem__("minor_radius", 1.0), "minor_radius", "below"),
     (lambda d: d["outcome"].__setitem__("rule", "magic"), "outcome.rule", "not one of"),
+    (lambda d: d.__setitem__("outcome", dict(rule="in_bin", center=[0, 0, 0], inner_size=[1, 1, 1], when="later")),
+     "outcome.when", "not one of end, entered"),
+    (lambda d: d.__setitem__("outcome", dict(rule="in_bin", center=[0, 0, 0], inner_size=[1, 0, 1])),
+     "outcome.inner_size", "positive"),
     (lambda d: d.__setitem__("colour", "red"), "colour", "unknown key"),
     (lambda d: d["physics"].__setitem__("eps_v", 0.0), "physics.eps_v", "outside"),
     (lambda d: d["demo"].__setitem__("eps_v", -1.0), "demo.eps_v", "outside"),
@@ -90,7 +94,8 @@ def test_impact_substeps_key_reaches_the_stage():
     s = parse_scene(d, "envs/bunny.toml")
     assert build_stage(s, "construct", size="small").model.options.impact_substeps == 50
     assert build_stage(s, "demo", size="small").model.options.impact_substeps == 200
-    assert build_stage(load_scene("bunny"), "demo", size="small").model.options.impact_substeps == 1
+    assert build_stage(load_scene("bunny"), "demo", size="small").model.options.impact_substeps == 333
+    assert build_stage(load_scene("ball"), "demo", size="small").model.options.impact_substeps == 1
 
 
 def test_preroll_is_reproducible_and_keeps_the_release_state():
@@ -140,6 +145,13 @@ def test_outcome_rules():
     b = dict(rule="in_bin", center=[0, -13.75, 0.1], inner_size=[3, 3, 1.2])
     assert evaluate_outcome(b, {"x": _rt([[0, 0, 1], [0, -13.0, 0.5]])})["success"]
     assert not evaluate_outcome(b, {"x": _rt([[0, 0, 1], [0, -16.0, 0.5]])})["success"]
+    # in and out again: "end" (the default) says missed, "entered" says in, at the sample it was
+    through = {"x": _rt([[0, 0, 1], [0, -13.0, 0.5], [0, -14.0, 2.0], [0, -17.0, 2.0]])}
+    assert not evaluate_outcome(b, through)["success"]
+    o = evaluate_outcome(dict(b, when="entered"), through)
+    assert o["success"] and not o["inside_at_end"] and o["first_inside_t"] == pytest.approx(0.01)
+    over = {"x": _rt([[0, 0, 1], [0, -13.0, 1.5], [0, -17.0, 0.5]])}  # above the rim, then beyond
+    assert not evaluate_outcome(dict(b, when="entered"), over)["success"]
     d = evaluate_outcome(dict(rule="direction", body="x", after=0.0), {"x": _rt([[0, 0, 0], [1, 1, 0]])})
     assert np.allclose(d["direction"], [2**-0.5, 2**-0.5, 0])
 

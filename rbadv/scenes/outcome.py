@@ -5,7 +5,9 @@ mass and the rotation of the polar decomposition of sum_a m_a (x_a - c)(X_a - C)
 Rules (``scene.outcome.rule``):
 - ``through_hoop``: the ball's centre crosses the rim plane (z = center z) downward within
   ``inner_radius`` of the rim's axis.
-- ``in_bin``: the body's centre ends inside the bin's inner box.
+- ``in_bin``: the body's centre is inside the bin's inner box at the end (``when = "end"``,
+  the default) or at some sample (``when = "entered"``: it went into the bin, whatever it
+  did after — a bouncy frictionless body leaves any bin of plausible size again).
 - ``stack_standing``: the named body's tilt (angle between its rest z axis and world z)
   stays below ``max_tilt_deg`` and its centre above ``min_height`` at the end.
 - ``direction``: the direction of the body's centre-of-mass motion after ``after`` seconds
@@ -81,9 +83,14 @@ def evaluate_outcome(outcome: dict, motions: dict[str, RigidTrajectory]) -> dict
         rt = next(iter(motions.values()))
         c = np.asarray(outcome["center"], float)
         s = np.asarray(outcome["inner_size"], float)
-        p = rt.com[-1]
-        ok = bool(np.all(np.abs(p[:2] - c[:2]) <= s[:2] / 2) and c[2] <= p[2] <= c[2] + s[2])
-        return dict(rule=rule, success=ok, label="in the bin" if ok else "missed the bin", final_com=p.tolist())
+        P = rt.com
+        inside = np.all(np.abs(P[:, :2] - c[:2]) <= s[:2] / 2, axis=1) & (c[2] <= P[:, 2]) & (P[:, 2] <= c[2] + s[2])
+        when = outcome.get("when", "end")
+        ok = bool(inside[-1]) if when == "end" else bool(inside.any())
+        first = int(np.argmax(inside)) if inside.any() else None
+        return dict(rule=rule, success=ok, label="in the bin" if ok else "missed the bin", when=when,
+                    final_com=P[-1].tolist(), inside_at_end=bool(inside[-1]),
+                    first_inside_t=None if first is None else float(rt.times[first]))
     if rule == "stack_standing":
         rt = motions[outcome["body"]]
         tilt = float(tilt_deg(rt.quat)[-1])

@@ -350,9 +350,11 @@ def _check_outcome(o: _Reader, rule: str):
         o.vec("center")
         o.num("inner_radius", lo=0, lo_open=True)
     elif rule == "in_bin":
-        o.unknown(["rule", "center", "inner_size"])
+        o.unknown(["rule", "center", "inner_size", "when"])
         o.vec("center")
-        o.vec("inner_size")
+        if any(x <= 0 for x in o.vec("inner_size")):
+            o.err("inner_size", "must be positive [m]")
+        o.str("when", "end", choices=("end", "entered"))
     elif rule == "stack_standing":
         o.unknown(["rule", "body", "max_tilt_deg", "min_height"])
         o.str("body")
