@@ -143,6 +143,23 @@ def test_bat_shape_and_handle_vertices(paper_meshes):
         bat_handle_vertices(mesh, count=0)
 
 
+@pytest.mark.parametrize("target", [1500, 9098])
+def test_bat_barrel_faces_on_the_swing_plane_are_vertical(target):
+    """Where the bat meets a ball moving in its swing plane (the barrel's +-y sides), the
+    surface is planar quads with normals in the x-y plane: a staggered ring layout put a
+    zig-zag of triangles tilted ~ +-pi/(2n) there, and the rigid engines' single contact took
+    one of them (the ball left 7-14 degrees out of the plane; the FEM's barrier averaged)."""
+    mesh = bat(target_tets=target)
+    V, F = mesh.vertices, mesh.faces
+    c = V[F].mean(1)
+    n = np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]])
+    n /= np.linalg.norm(n, axis=1, keepdims=True)
+    barrel = (c[:, 0] > 0.62) & (c[:, 0] < 0.8)
+    side = barrel & (np.abs(c[:, 2]) < 0.2 * np.abs(c[:, 1]))  # within ~11 degrees of +-y
+    assert side.sum() >= 8 and (c[side, 1] > 0).any() and (c[side, 1] < 0).any()
+    assert np.abs(n[side, 2]).max() < 1e-9
+
+
 def test_baseball(paper_meshes):
     """The baseball is a few-hundred-tet ball of radius 0.037 m."""
     mesh = paper_meshes["baseball"]

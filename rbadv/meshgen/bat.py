@@ -78,7 +78,7 @@ def bat(length: float = 0.84, target_tets: int = 9098) -> TetMesh:
 
     def build(res: int):
         spacing = 2 * np.pi * BARREL_RADIUS / res
-        return revolve_profile(bat_profile(length, spacing), spacing)
+        return revolve_profile(bat_profile(length, spacing), spacing, stagger=False)
 
     res0 = int(np.clip(round(22 * (target_tets / 9098) ** 0.4), 6, 400))
     return fit_resolution(build, res0, target_tets, name="bat", res_min=6, res_max=400)

@@ -3,7 +3,8 @@
 A result is stored as ``<cache_dir>/<name>-<key>.npz`` (arrays ``vertices`` (N, 3)
 float64 [m], ``tets`` (T, 4) int64), the key a SHA-256 of the name, the parameters with
 defaults filled in (a surface file also by its content's hash) and GENERATOR_VERSION.
-Bump GENERATOR_VERSION whenever a generator's output changes.
+Bump GENERATOR_VERSION whenever every generator's output changes, or a generator's entry in
+GENERATOR_REVISIONS when only its own does.
 """
 from __future__ import annotations
 
@@ -25,6 +26,8 @@ from rbadv.meshgen.sphere import baseball, sphere
 from rbadv.meshgen.star import star
 
 GENERATOR_VERSION = "meshgen-1"
+GENERATOR_REVISIONS = {"bat": 2}
+"""per-generator revisions (absent: 1); bat 2: unstaggered rings, facets centred on +-y"""
 GENERATORS = {
     "sphere": sphere,
     "box": box,
@@ -74,6 +77,8 @@ def _bind(name: str, params: dict) -> dict:
 def cache_key(name: str, params: dict) -> str:
     """Hex key (24 chars) for ``name`` and the full parameter set ``params``."""
     doc = {"name": name, "version": GENERATOR_VERSION, "params": {k: _plain(v) for k, v in params.items()}}
+    if GENERATOR_REVISIONS.get(name, 1) != 1:
+        doc["revision"] = GENERATOR_REVISIONS[name]
     if name == "file":
         doc["file_sha256"] = hashlib.sha256(Path(params["path"]).read_bytes()).hexdigest()
         doc["params"]["path"] = str(Path(params["path"]).resolve())

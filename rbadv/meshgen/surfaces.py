@@ -155,12 +155,20 @@ def _ring(x: float, r: float, n: int, phase: float) -> np.ndarray:
     return np.column_stack([np.full(n, x), r * np.cos(t), r * np.sin(t)])
 
 
-def revolve_profile(profile: np.ndarray, spacing: float, min_segments: int = 6) -> tuple[np.ndarray, np.ndarray]:
+def revolve_profile(profile: np.ndarray, spacing: float, min_segments: int = 6,
+                    stagger: bool = True) -> tuple[np.ndarray, np.ndarray]:
     """Body of revolution about the x axis.
 
     ``profile`` (P, 2) holds (x [m], r [m]) points from one pole (r = 0) to the other
     (r = 0), r > 0 in between. Ring k gets max(min_segments, round(2 pi r_k / spacing))
     points; neighbouring rings are zipped by angle, the poles are single vertices.
+
+    stagger: every other ring turned by half a segment (better-shaped triangles). False:
+    every ring has an even count n and its points at angles (j + 1/2) 2 pi / n, so that the
+    directions +-y (angles 0 and pi) fall mid-facet on every ring: where two rings of equal
+    count meet, the surface there is a planar quad with its normal in the x-y plane. A
+    staggered surface is a zig-zag of triangles tilted by about +-pi/(2n) out of that plane,
+    and a contact on the equator picks one of them (rigid engines do; see the bat scene).
     """
     prof = np.asarray(profile, np.float64)
     if prof[0, 1] != 0 or prof[-1, 1] != 0 or (prof[1:-1, 1] <= 0).any():
@@ -170,7 +178,11 @@ def revolve_profile(profile: np.ndarray, spacing: float, min_segments: int = 6) 
     start = 1
     for k in range(1, len(prof) - 1):
         n = max(min_segments, int(round(2 * np.pi * prof[k, 1] / spacing)))
-        phase = (np.pi / n) * (k % 2)  # stagger rings for better triangles
+        if stagger:
+            phase = (np.pi / n) * (k % 2)  # stagger rings for better triangles
+        else:
+            n += n % 2
+            phase = np.pi / n
         pts.append(_ring(prof[k, 0], prof[k, 1], n, phase))
         rings.append((start, n, phase))
         start += n
