@@ -339,3 +339,25 @@ def test_impact_substeps_resolve_the_bounce():
     np.testing.assert_allclose(qs[-1].detach().numpy(), st.q, rtol=0, atol=1e-9)
     with pytest.raises(ValueError, match="impact_substeps"):
         SimOptions(impact_substeps=0).validate()
+
+
+def test_an_unsolvable_plain_step_from_free_flight_is_sub_stepped():
+    """The drop's 10 ms impact step needs 9 Newton iterations, its 0.1 ms sub-steps at most 5:
+    with a cap of 6 the plain step fails, and with impact_substeps the simulator (and the
+    differentiable rollout) take it for the impact it is and sub-step it, reaching the state
+    an uncapped run reaches; without sub-steps the failure is raised."""
+    from rbadv.errors import SimulationError
+    from rbadv.sim.adjoint import differentiable_rollout
+    from rbadv.sim.drop import drop_simulator
+
+    ref = drop_simulator(target_tets=300, options=SimOptions(h=0.01, impact_substeps=100))
+    st_ref, _ = ref.step(ref.initial_state())
+    capped = drop_simulator(target_tets=300, options=SimOptions(h=0.01, impact_substeps=100, max_newton_iterations=6))
+    st, d = capped.step(capped.initial_state())
+    assert d["substeps"] == 100 and "did not converge" in d["plain_step_failed"]
+    np.testing.assert_array_equal(st.q, st_ref.q)
+    qs, _ = differentiable_rollout(capped, steps=1)
+    np.testing.assert_allclose(qs[-1].detach().numpy(), st.q, rtol=0, atol=1e-9)
+    plain = drop_simulator(target_tets=300, options=SimOptions(h=0.01, max_newton_iterations=6))
+    with pytest.raises(SimulationError, match="did not converge"):
+        plain.step(plain.initial_state())

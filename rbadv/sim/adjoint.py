@@ -587,8 +587,14 @@ def differentiable_rollout(sim_or_model, material: Material | None = None, steps
         st0 = runner.state
         free_at_start = n_sub > 1 and sim._no_active_pair(st0.q, st0.obstacle)
         hist = (q_prev, v_prev) if order2 else (None, None)
-        q1, v1 = StepFunction.apply(runner, q, v, *hist, *mat)
-        if free_at_start and runner.forward_stats[-1]["min_distance_m"] < opts.dhat:
+        try:
+            q1, v1 = StepFunction.apply(runner, q, v, *hist, *mat)
+            impact = free_at_start and runner.forward_stats[-1]["min_distance_m"] < opts.dhat
+        except SimulationError:
+            if not free_at_start:  # as Simulator.step: from a contact-free start an unsolvable
+                raise  # plain step is taken for an impact (runner.state is still st0)
+            impact = True
+        if impact:
             # contact began inside this step: redo it in n_sub sub-steps from a BDF restart,
             # each taped with its own h (the discarded step gets no gradient)
             runner.state = State(st0.t, st0.q, st0.v, None, None, None, st0.obstacle, st0.step)

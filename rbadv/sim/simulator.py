@@ -129,10 +129,22 @@ class Simulator:
     def _step_resolving_impact(self, st: State) -> tuple[State, dict]:
         o = self.opts
         free_at_start = self._no_active_pair(st.q, st.obstacle)
-        new, diag = self._step(st)
-        if not (free_at_start and diag["min_distance_m"] < o.dhat):
-            diag["substeps"] = 1
-            return new, diag
+        try:
+            new, diag = self._step(st)
+        except SimulationError as exc:
+            # from a contact-free start a plain step that cannot be solved is taken for an
+            # impact (seen: a heterogeneous bunny's 10 ms impact step, 300 Newton iterations)
+            if not free_at_start:
+                raise
+            failed, dx = str(exc), exc.diagnostics
+            diag = dict(newton_iterations=int(dx.get("newton_iterations", dx.get("iteration", 0))),
+                        wall_s=float(dx.get("wall_s", 0.0)),
+                        time_split=dx.get("time_split") or {k: 0.0 for k in PHASES})
+        else:
+            failed = None
+            if not (free_at_start and diag["min_distance_m"] < o.dhat):
+                diag["substeps"] = 1
+                return new, diag
         n = int(o.impact_substeps)
         sub_opts = dataclasses.replace(o, h=o.h / n, impact_substeps=1, contact_window=False)
         sub = State(st.t, st.q.copy(), st.v.copy(), None, None, None, st.obstacle, st.step)
@@ -155,6 +167,8 @@ class Simulator:
             energy_J=last["energy_J"], kappa=last["kappa"], bdf_order=last["bdf_order"],
             converged=all(d["converged"] for d in diags), alphas=[a for d in diags for a in d.get("alphas", [])],
             wall_s=diag["wall_s"] + sum(d["wall_s"] for d in diags), time_split=split, substeps=n)
+        if failed is not None:
+            merged["plain_step_failed"] = failed
         return out, merged
 
     @staticmethod
