@@ -64,6 +64,7 @@ def _data(name):
     (lambda d: d["demo"].__setitem__("eps_v", -1.0), "demo.eps_v", "outside"),
     (lambda d: d["integrator"].__setitem__("impact_substeps", 0), "integrator.impact_substeps", "outside"),
     (lambda d: d["demo"].__setitem__("impact_substeps", 2.5), "demo.impact_substeps", "integer"),
+    (lambda d: d["integrator"].__setitem__("impact_window", 0), "integrator.impact_window", "outside"),
 ])
 def test_bad_scene_names_file_key_and_range(mutate, key, words):
     """Errors name the file, the key and what is allowed; nothing is silently fixed."""
@@ -91,7 +92,10 @@ def test_impact_substeps_key_reaches_the_stage():
     d = _data("bunny")
     d["integrator"]["impact_substeps"] = 50
     d["demo"]["impact_substeps"] = 200
+    d["demo"]["impact_window"] = 3
     s = parse_scene(d, "envs/bunny.toml")
+    assert build_stage(s, "demo", size="small").model.options.impact_window == 3
+    assert build_stage(s, "construct", size="small").model.options.impact_window == 1
     assert build_stage(s, "construct", size="small").model.options.impact_substeps == 50
     assert build_stage(s, "demo", size="small").model.options.impact_substeps == 200
     assert build_stage(load_scene("bunny"), "demo", size="small").model.options.impact_substeps == 333

@@ -341,6 +341,35 @@ def test_impact_substeps_resolve_the_bounce():
         SimOptions(impact_substeps=0).validate()
 
 
+def test_impact_window_sub_steps_a_contact_that_outlasts_the_impact_step():
+    """A soft sphere (E = 1e7 Pa) stays on the plane ~15 ms: with impact_window = 1 only the
+    step in which contact begins is sub-stepped, with 4 the following steps are too while a
+    pair is within dhat (no trial step, kappa carried), at most 4 in a row; the differentiable
+    rollout takes the same steps."""
+    from rbadv.sim.adjoint import differentiable_rollout
+    from rbadv.sim.drop import drop_simulator
+
+    def run(window, steps=8):
+        sim = drop_simulator(target_tets=300, E=1e7, height=0.004,
+                             options=SimOptions(h=0.005, impact_substeps=10, impact_window=window))
+        st, subs, dmin = sim.initial_state(), [], []
+        for _ in range(steps):
+            st, d = sim.step(st)
+            subs.append(d["substeps"])
+            dmin.append(d["min_distance_m"])
+        return sim, st, subs, dmin
+
+    _, _, subs1, d1 = run(1)
+    assert subs1[0] == 10 and subs1[1:].count(10) == 0 and d1[1] < 1e-3  # still in contact, plain
+    sim, st, subs4, d4 = run(4)
+    assert subs4[:4] == [10, 10, 10, 10] and subs4[4] == 1, subs4
+    assert np.nanmin(d4) > 0
+    qs, _ = differentiable_rollout(sim, steps=8)
+    np.testing.assert_allclose(qs[-1].detach().numpy(), st.q, rtol=0, atol=1e-9)
+    with pytest.raises(ValueError, match="impact_window"):
+        SimOptions(impact_window=0).validate()
+
+
 def test_an_unsolvable_plain_step_from_free_flight_is_sub_stepped():
     """The drop's 10 ms impact step needs 9 Newton iterations, its 0.1 ms sub-steps at most 5:
     with a cap of 6 the plain step fails, and with impact_substeps the simulator (and the

@@ -251,6 +251,9 @@ def build_stage(scene: Scene, stage_name: str, *, size: str = "full", linear_sol
     isub = stage.impact_substeps if stage.impact_substeps is not None else scene.impact_substeps
     if isub != 1:
         opts["impact_substeps"] = int(isub)
+    iwin = stage.impact_window if stage.impact_window is not None else scene.impact_window
+    if iwin != 1:
+        opts["impact_window"] = int(iwin)
     if stage.friction > 0:
         opts["eps_v"] = stage.eps_v if stage.eps_v is not None else scene.eps_v
     opts.update(options or {})

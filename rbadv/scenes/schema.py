@@ -160,6 +160,8 @@ class Stage:
     """stage override of the friction's static-to-dynamic velocity eps_v [m/s] (None: the scene's)"""
     impact_substeps: int | None = None
     """stage override of SimOptions.impact_substeps (None: the scene's)"""
+    impact_window: int | None = None
+    """stage override of SimOptions.impact_window (None: the scene's)"""
 
 
 @dataclass
@@ -183,6 +185,8 @@ class Scene:
     """friction: tangential speed [m/s] below which friction is static-like (IPC's eps_v)"""
     impact_substeps: int = 1
     """integrator: sub-steps for a step in which contact begins (SimOptions.impact_substeps)"""
+    impact_window: int = 1
+    """integrator: most consecutive steps sub-stepped per impact (SimOptions.impact_window)"""
 
     def stage(self, name: str) -> Stage:
         if name not in ("construct", "demo"):
@@ -210,11 +214,12 @@ def parse_scene(data: dict, path: str) -> Scene:
     friction = phys.num("friction", 0.0, lo=0.0, hi=10.0)
     eps_v = phys.num("eps_v", 1e-3, lo=0, hi=10.0, lo_open=True)
     integ = r.sub("integrator")
-    integ.unknown(["h", "bdf_order", "newton_tol", "impact_substeps"])
+    integ.unknown(["h", "bdf_order", "newton_tol", "impact_substeps", "impact_window"])
     h = integ.num("h", lo=0, hi=1.0, lo_open=True)
     bdf = integ.num("bdf_order", 2, lo=1, hi=2, integer=True)
     tol = integ.num("newton_tol", 1e-5, lo=0, lo_open=True)
     isub = integ.num("impact_substeps", 1, lo=1, hi=100000, integer=True)
+    iwin = integ.num("impact_window", 1, lo=1, hi=1000, integer=True)
     b = r.sub("bounds")
     b.unknown(["E", "nu", "rho", "alpha_min", "optimise_alpha"])
     bl = {}
@@ -258,7 +263,8 @@ def parse_scene(data: dict, path: str) -> Scene:
     stages = {}
     for sname in ("construct", "demo"):
         s = r.sub(sname)
-        s.unknown(["duration", "h", "friction", "eps_v", "newton_tol", "impact_substeps", "bodies", "obstacles"])
+        s.unknown(["duration", "h", "friction", "eps_v", "newton_tol", "impact_substeps", "impact_window", "bodies",
+                   "obstacles"])
         inst = []
         for br in s.list("bodies"):
             br.unknown(["name", "body", "position", "rotation_deg", "velocity", "angular_velocity", "preroll_clearance",
@@ -295,7 +301,9 @@ def parse_scene(data: dict, path: str) -> Scene:
                               newton_tol=s.num("newton_tol", lo=0, lo_open=True) if "newton_tol" in s.data else None,
                               eps_v=s.num("eps_v", lo=0, hi=10.0, lo_open=True) if "eps_v" in s.data else None,
                               impact_substeps=s.num("impact_substeps", lo=1, hi=100000, integer=True)
-                              if "impact_substeps" in s.data else None)
+                              if "impact_substeps" in s.data else None,
+                              impact_window=s.num("impact_window", lo=1, hi=1000, integer=True)
+                              if "impact_window" in s.data else None)
     out = r.sub("outcome")
     rule = out.str("rule", choices=OUTCOME_RULES)
     outcome = dict(out.data)
@@ -309,7 +317,7 @@ def parse_scene(data: dict, path: str) -> Scene:
     return Scene(name=name, path=path, description=str(data.get("description", "")), templates=templates,
                  gravity=gravity, dhat=dhat, kappa=kappa, bdf_order=bdf, newton_tol=tol, bounds=bounds,
                  construct=stages["construct"], demo=stages["demo"], outcome=outcome, objective=objective, eps_v=eps_v,
-                 impact_substeps=isub)
+                 impact_substeps=isub, impact_window=iwin)
 
 
 def _obstacle_params(o: _Reader, typ: str) -> dict:

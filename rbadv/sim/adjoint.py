@@ -585,19 +585,24 @@ def differentiable_rollout(sim_or_model, material: Material | None = None, steps
         sim.opts = plain
     for _ in range(steps):
         st0 = runner.state
-        free_at_start = n_sub > 1 and sim._no_active_pair(st0.q, st0.obstacle)
         hist = (q_prev, v_prev) if order2 else (None, None)
-        try:
-            q1, v1 = StepFunction.apply(runner, q, v, *hist, *mat)
-            impact = free_at_start and runner.forward_stats[-1]["min_distance_m"] < opts.dhat
-        except SimulationError:
-            if not free_at_start:  # as Simulator.step: from a contact-free start an unsolvable
-                raise  # plain step is taken for an impact (runner.state is still st0)
-            impact = True
+        if n_sub > 1 and sim._continues_impact(st0):
+            impact = True  # the impact's contact goes on: sub-stepped without a trial step
+        else:
+            st0 = dataclasses.replace(st0, impact_steps=0)
+            free_at_start = n_sub > 1 and sim._no_active_pair(st0.q, st0.obstacle)
+            try:
+                q1, v1 = StepFunction.apply(runner, q, v, *hist, *mat)
+                impact = free_at_start and runner.forward_stats[-1]["min_distance_m"] < opts.dhat
+            except SimulationError:
+                if not free_at_start:  # as Simulator.step: from a contact-free start an unsolvable
+                    raise  # plain step is taken for an impact (runner.state is still st0)
+                impact = True
         if impact:
             # contact began inside this step: redo it in n_sub sub-steps from a BDF restart,
             # each taped with its own h (the discarded step gets no gradient)
-            runner.state = State(st0.t, st0.q, st0.v, None, None, None, st0.obstacle, st0.step)
+            sim.opts = plain
+            runner.state = sim._substep_start(st0, sub_opts.h)
             sim.opts = sub_opts
             try:
                 sq, sv, sqp, svp = q, v, None, None

@@ -104,8 +104,14 @@ class SimOptions:
     (BDF-1) at the impact step's start and after it, so a stiff body's impact is resolved in
     time instead of happening inside one step, where the rebound is whatever the integrator
     makes of it. 1: off (the default). The drop's bounce converges at h / n ≈ 3e-5 s (README).
-    An impact onto a configuration already in contact is not detected. Forward only: the
-    adjoint refuses it."""
+    An impact onto a configuration already in contact is not detected. A plain step that
+    fails from a contact-free start is taken for an impact too. ``differentiable_rollout``
+    tapes the sub-steps (``differentiable_step`` refuses them)."""
+    impact_window: int = 1
+    """with ``impact_substeps``: at most this many consecutive steps of h are sub-stepped per
+    impact — a sub-stepped step that ends with a pair still within dhat is followed by another
+    (from a BDF restart, kappa carried), so that a contact longer than the rest of the impact
+    step (a ball on a bending bat) is not finished at h. 1: only the impact step (default)."""
 
     def validate(self) -> None:
         def bad(key, val, rng):
@@ -131,6 +137,8 @@ class SimOptions:
             bad("linear_solver", self.linear_solver, str(LINEAR_SOLVERS))
         if not (isinstance(self.impact_substeps, (int, np.integer)) and 1 <= self.impact_substeps <= 100000):
             bad("impact_substeps", self.impact_substeps, "integers in [1, 100000]")
+        if not (isinstance(self.impact_window, (int, np.integer)) and 1 <= self.impact_window <= 1000):
+            bad("impact_window", self.impact_window, "integers in [1, 1000]")
         if not (np.isfinite(self.contact_window_safety) and self.contact_window_safety > self.dhat):
             bad("contact_window_safety", self.contact_window_safety, f"(dhat = {self.dhat:g}, inf) m")
         if self.gravity is not None:

@@ -126,8 +126,24 @@ class Simulator:
         V = c.collision_vertices(q, obstacle)
         return c.collisions(c.candidates(V), V).empty()
 
+    def _continues_impact(self, st: State) -> bool:
+        """True when ``st`` ends a sub-stepped impact step with a pair still within dhat and the
+        impact window (``SimOptions.impact_window``) has steps left: the next step is sub-stepped
+        without a trial step."""
+        return 0 < st.impact_steps < self.opts.impact_window and not self._no_active_pair(st.q, st.obstacle)
+
+    def _substep_start(self, st: State, h_sub: float) -> State:
+        """The first sub-step's state: BDF restarted; a new impact re-initialises kappa (no pair
+        at st), a continued one carries st's kappa at its physical value kappa / weight."""
+        kappa = None
+        if st.impact_steps > 0 and st.kappa is not None:
+            kappa = st.kappa * BDFStep(1, h_sub).weight / self.opts.h**2
+        return State(st.t, st.q.copy(), st.v.copy(), None, None, kappa, st.obstacle, st.step, st.impact_steps)
+
     def _step_resolving_impact(self, st: State) -> tuple[State, dict]:
         o = self.opts
+        if self._continues_impact(st):
+            return self._substep(st, dict(newton_iterations=0, wall_s=0.0, time_split={k: 0.0 for k in PHASES}), None)
         free_at_start = self._no_active_pair(st.q, st.obstacle)
         try:
             new, diag = self._step(st)
@@ -145,9 +161,14 @@ class Simulator:
             if not (free_at_start and diag["min_distance_m"] < o.dhat):
                 diag["substeps"] = 1
                 return new, diag
+        return self._substep(dataclasses.replace(st, impact_steps=0), diag, failed)
+
+    def _substep(self, st: State, diag: dict, failed: str | None) -> tuple[State, dict]:
+        """Step h as impact_substeps sub-steps from st (``diag``: the discarded trial step's)."""
+        o = self.opts
         n = int(o.impact_substeps)
         sub_opts = dataclasses.replace(o, h=o.h / n, impact_substeps=1, contact_window=False)
-        sub = State(st.t, st.q.copy(), st.v.copy(), None, None, None, st.obstacle, st.step)
+        sub = self._substep_start(st, sub_opts.h)
         diags = []
         self.opts = sub_opts
         try:
@@ -178,7 +199,7 @@ class Simulator:
         one-step bounce wrong), and kappa keeps the barrier's physical stiffness kappa / weight
         for that step's weight h^2."""
         kappa = None if last.kappa is None else last.kappa * h**2 / BDFStep(last_order, h_sub).weight
-        return State(st0.t + h, last.q, last.v, None, None, kappa, last.obstacle, st0.step + 1)
+        return State(st0.t + h, last.q, last.v, None, None, kappa, last.obstacle, st0.step + 1, st0.impact_steps + 1)
 
     def _step(self, st: State) -> tuple[State, dict]:
         mdl, o = self.model, self.opts

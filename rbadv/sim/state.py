@@ -23,8 +23,12 @@ class State:
     obstacle: np.ndarray | None = None
     """current positions of kinematic mesh-obstacle vertices [m], shape (K, 3)"""
     step: int = 0
+    """steps taken"""
+    impact_steps: int = 0
+    """consecutive steps up to this state that were sub-stepped for an impact
+    (``SimOptions.impact_substeps``; 0 after a plain step)"""
 
     def copy(self) -> "State":
         c = lambda a: None if a is None else a.copy()  # noqa: E731
         return State(self.t, self.q.copy(), self.v.copy(), c(self.q_prev), c(self.v_prev), self.kappa,
-                     c(self.obstacle), self.step)
+                     c(self.obstacle), self.step, self.impact_steps)
