@@ -206,27 +206,27 @@ def _plane_hit_time(points: np.ndarray, v: np.ndarray, g: np.ndarray, normal, po
     return pos[0] if pos else np.inf
 
 
-def calibration_scene(scene, size: str = "small"):
-    """``scene`` with its construct stage reduced to a clean first rebound: when the stage has
+def calibration_scene(scene, size: str = "small", stage: str = "construct"):
+    """``scene`` with its ``stage`` reduced to a clean first rebound: when the stage has
     several obstacles, all planes, only the plane the calibration body reaches first
     (ballistically, from the stage start) is kept — the star's floor and wall contacts
     overlap in time in the FEM, which would make one blurred 'impact' of both. Returns
     (scene, kept obstacle names)."""
     from rbadv.scenes.build import build_stage
 
-    st = scene.construct
+    st = scene.stage(stage)
     names = [o.name for o in st.obstacles] + [f"{b.name} (swung)" for b in st.bodies if b.swing is not None]
     if len(st.obstacles) <= 1 or any(o.type != "plane" for o in st.obstacles):
         return scene, names
-    body = calibration_body(scene)
-    sm = build_stage(scene, "construct", size=size)
+    body = calibration_body(scene, stage)
+    sm = build_stage(scene, stage, size=size)
     b = next(x for x in sm.bodies if x.instance.name == body)
     pts = b.mesh.vertices[b.mesh.surface_vertices]
     v = b.velocity.mean(0)
     g = np.zeros(3) if scene.gravity is None else np.asarray(scene.gravity, float)
     times = [_plane_hit_time(pts, v, g, o.params["normal"], o.params["point"]) for o in st.obstacles]
     k = int(np.argmin(times))
-    reduced = dataclasses.replace(scene, construct=dataclasses.replace(st, obstacles=[st.obstacles[k]]))
+    reduced = dataclasses.replace(scene, **{stage: dataclasses.replace(st, obstacles=[st.obstacles[k]])})
     return reduced, [names[k]]
 
 
@@ -417,18 +417,19 @@ def calibrate_scene(scene, size: str = "small", *, cache_dir: str | Path | None 
                 return data
         except (OSError, ValueError):
             pass
-    body = calibration_body(scene)
-    cscene, kept = calibration_scene(scene, size)
-    normal = calibration_normal(cscene)
+    stage = scene.calibration_stage
+    body = calibration_body(scene, stage)
+    cscene, kept = calibration_scene(scene, size, stage)
+    normal = calibration_normal(cscene, stage)
     g = np.zeros(3) if scene.gravity is None else np.asarray(scene.gravity, float)
-    sm = build_stage(cscene, "construct", size=size)
+    sm = build_stage(cscene, stage, size=size)
     errors, fem = {}, None
     for which in ("stiff", "reference"):
         # the stiff baseline is the target; if its run fails, the uniform reference's FEM
         # rebound stands in (flagged as the target's source) — never an adversarial object
         t0 = time.perf_counter()
         try:
-            traj, fem = fem_first_rebound(build_stage(cscene, "construct", size=size).simulator(which), sm.steps,
+            traj, fem = fem_first_rebound(build_stage(cscene, stage, size=size).simulator(which), sm.steps,
                                           body, g, normal=normal)
             source = f"fem_{which}"
             break
@@ -437,16 +438,21 @@ def calibrate_scene(scene, size: str = "small", *, cache_dir: str | Path | None 
     if fem is None:
         # no target to calibrate on: the engines keep their defaults, and the report says why
         out = default_calibration(scene)
-        out.update(status="fem_failed", error=f"FEM on the construct stage: {errors}", obstacles=kept,
+        out.update(status="fem_failed", error=f"FEM on the {stage} stage: {errors}", obstacles=kept,
                    key=key, version=CALIBRATION_VERSION, size=size)
         for engine in ENGINES:
             out[engine]["status"] = "fem_failed"
         _write_cache(cache, out)
         return out
     fem_wall = time.perf_counter() - t0
-    # the rigid runs go on longer than the stage so that a slow (damped) rebound ends in them
-    rs = rigid_scene_from_stage(sm, "reference", duration=RIGID_CALIBRATION_SPAN * cscene.construct.duration)
-    out = dict(key=key, version=CALIBRATION_VERSION, scene=scene.name, size=size, stage="construct",
+    # the rigid runs go on longer than the construct stage so that a slow (damped) rebound
+    # ends in them; on the demo stage (its first rebound, not all of it) as long as that needs
+    if stage == "construct":
+        duration = RIGID_CALIBRATION_SPAN * cscene.construct.duration
+    else:
+        duration = min(cscene.demo.duration, RIGID_CALIBRATION_SPAN * fem.t_out + 4 * cscene.demo.h)
+    rs = rigid_scene_from_stage(sm, "reference", duration=duration)
+    out = dict(key=key, version=CALIBRATION_VERSION, scene=scene.name, size=size, stage=stage,
                status="ok", obstacles=kept, rigid_duration_s=float(rs.duration),
                errors=errors,
                target=dict(source=source, body=body, fem_steps=traj.num_samples - 1, stage_steps=sm.steps,
@@ -758,7 +764,7 @@ def _calibration_line(cal: dict) -> str:
                                                               for e in ENGINES) + ")"
     t = cal["target"]
     src = "FEM stiff" if t["source"] == "fem_stiff" else f"{t['source']} (stiff FEM failed: {cal['errors']})"
-    head = f"{src} e = {t['e_normal']:.4f} ({t['body']} on {', '.join(cal.get('obstacles', []))}, construct)"
+    head = f"{src} e = {t['e_normal']:.4f} ({t['body']} on {', '.join(cal.get('obstacles', []))}, {cal.get('stage', 'construct')})"
     return head + "; " + "; ".join(
         f"{e}: {cal[e]['knob']} = {cal[e]['value']:.6g} -> e = {cal[e]['e_normal']:.4f}"
         + ("" if cal[e]["status"] == "ok" else f" ({cal[e]['status']}, reach {cal[e]['reach']})") for e in ENGINES)

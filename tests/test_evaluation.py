@@ -197,6 +197,26 @@ def test_calibration_matches_the_fem_rebound_and_is_cached(tmp_path):
     assert again["cached"] and again["mujoco"]["value"] == cal["mujoco"]["value"]
 
 
+def test_calibration_on_the_demo_stage(tmp_path):
+    """With [calibration] stage = "demo" the stiff FEM runs the demo until its first rebound
+    (the ball's backboard hit after ~0.6 s of flight from the release, not the construct's
+    pre-rolled start) and the engines are calibrated on that rebound."""
+    import dataclasses
+
+    ball = dataclasses.replace(load_scene("ball"), calibration_stage="demo")
+    cal = calibrate_scene(ball, "small", cache_dir=tmp_path)
+    t = cal["target"]
+    assert cal["stage"] == "demo" and t["t_in_s"] > 0.3 and t["e_normal"] > 0.3  # 1.15: BDF-2 at h = 10 ms
+    assert "rim" in " ".join(cal["obstacles"])  # the demo's own obstacles
+    for engine in ("mujoco", "pybullet"):
+        c = cal[engine]
+        if t["e_normal"] <= 1.0:
+            assert c["status"] == "ok" and abs(c["e_normal"] - t["e_normal"]) < 1e-3
+        else:  # an energy-gaining FEM bounce off a static board: the engines' elastic end is used
+            assert c["status"] == "out_of_reach" and c["reach"][1] < t["e_normal"]
+            assert abs(c["e_normal"] - c["reach"][1]) < 1e-3
+
+
 def _cli(*args, cwd):
     env = dict(os.environ, PYTHONPATH=str(REPO))
     return subprocess.run([sys.executable, "-m", "rbadv.cli", "evaluate", *args], cwd=cwd, env=env,

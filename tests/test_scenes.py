@@ -65,6 +65,7 @@ def _data(name):
     (lambda d: d["integrator"].__setitem__("impact_substeps", 0), "integrator.impact_substeps", "outside"),
     (lambda d: d["demo"].__setitem__("impact_substeps", 2.5), "demo.impact_substeps", "integer"),
     (lambda d: d["integrator"].__setitem__("impact_window", 0), "integrator.impact_window", "outside"),
+    (lambda d: d.__setitem__("calibration", {"stage": "both"}), "calibration.stage", "not one of construct, demo"),
 ])
 def test_bad_scene_names_file_key_and_range(mutate, key, words):
     """Errors name the file, the key and what is allowed; nothing is silently fixed."""

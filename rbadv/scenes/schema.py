@@ -187,6 +187,8 @@ class Scene:
     """integrator: sub-steps for a step in which contact begins (SimOptions.impact_substeps)"""
     impact_window: int = 1
     """integrator: most consecutive steps sub-stepped per impact (SimOptions.impact_window)"""
+    calibration_stage: str = "construct"
+    """stage whose first rebound the rigid engines are calibrated on ([calibration] stage)"""
 
     def stage(self, name: str) -> Stage:
         if name not in ("construct", "demo"):
@@ -201,7 +203,7 @@ class Scene:
 def parse_scene(data: dict, path: str) -> Scene:
     r = _Reader(path, data)
     r.unknown(["name", "description", "bodies", "physics", "integrator", "bounds", "construct", "demo", "outcome",
-               "objective"])
+               "objective", "calibration"])
     name = r.str("name")
     phys = r.sub("physics")
     phys.unknown(["gravity", "dhat", "kappa", "friction", "eps_v"])
@@ -311,13 +313,18 @@ def parse_scene(data: dict, path: str) -> Scene:
     obj = r.sub("objective")
     kind = obj.str("kind", choices=OBJECTIVES)
     objective = dict(obj.data)
+    cal = r.sub("calibration", required=False)
+    cal_stage = "construct"
+    if cal is not None:
+        cal.unknown(["stage"])
+        cal_stage = cal.str("stage", "construct", choices=("construct", "demo"))
     if kind == "target_x":
         obj.str("body")
         obj.num("target", 0.0)
     return Scene(name=name, path=path, description=str(data.get("description", "")), templates=templates,
                  gravity=gravity, dhat=dhat, kappa=kappa, bdf_order=bdf, newton_tol=tol, bounds=bounds,
                  construct=stages["construct"], demo=stages["demo"], outcome=outcome, objective=objective, eps_v=eps_v,
-                 impact_substeps=isub, impact_window=iwin)
+                 impact_substeps=isub, impact_window=iwin, calibration_stage=cal_stage)
 
 
 def _obstacle_params(o: _Reader, typ: str) -> dict:
