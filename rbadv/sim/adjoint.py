@@ -594,9 +594,11 @@ def differentiable_rollout(sim_or_model, material: Material | None = None, steps
             try:
                 q1, v1 = StepFunction.apply(runner, q, v, *hist, *mat)
                 impact = free_at_start and runner.forward_stats[-1]["min_distance_m"] < opts.dhat
-            except SimulationError:
-                if not free_at_start:  # as Simulator.step: from a contact-free start an unsolvable
-                    raise  # plain step is taken for an impact (runner.state is still st0)
+            except SimulationError as exc:
+                # as Simulator.step: from a contact-free start an unsolvable plain step with a
+                # pair within dhat is taken for an impact (runner.state is still st0)
+                if not free_at_start or not exc.diagnostics.get("min_distance_m", np.inf) < opts.dhat:
+                    raise
                 impact = True
         if impact:
             # contact began inside this step: redo it in n_sub sub-steps from a BDF restart,

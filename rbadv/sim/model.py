@@ -105,7 +105,8 @@ class SimOptions:
     time instead of happening inside one step, where the rebound is whatever the integrator
     makes of it. 1: off (the default). The drop's bounce converges at h / n ≈ 3e-5 s (README).
     An impact onto a configuration already in contact is not detected. A plain step that
-    fails from a contact-free start is taken for an impact too. ``differentiable_rollout``
+    fails from a contact-free start, a pair within dhat at its last iterate, is taken for an
+    impact too. ``differentiable_rollout``
     tapes the sub-steps (``differentiable_step`` refuses them)."""
     impact_window: int = 1
     """with ``impact_substeps``: at most this many consecutive steps of h are sub-stepped per

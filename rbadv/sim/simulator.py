@@ -148,11 +148,12 @@ class Simulator:
         try:
             new, diag = self._step(st)
         except SimulationError as exc:
-            # from a contact-free start a plain step that cannot be solved is taken for an
-            # impact (seen: a heterogeneous bunny's 10 ms impact step, 300 Newton iterations)
-            if not free_at_start:
-                raise
+            # from a contact-free start a plain step that cannot be solved with a pair within
+            # dhat at its last iterate is taken for an impact (seen: a heterogeneous bunny's
+            # 10 ms impact step, 300 Newton iterations); any other failure is raised
             failed, dx = str(exc), exc.diagnostics
+            if not free_at_start or not dx.get("min_distance_m", np.inf) < o.dhat:
+                raise
             diag = dict(newton_iterations=int(dx.get("newton_iterations", dx.get("iteration", 0))),
                         wall_s=float(dx.get("wall_s", 0.0)),
                         time_split=dx.get("time_split") or {k: 0.0 for k in PHASES})
@@ -320,7 +321,8 @@ class Simulator:
             timer["line_search"] += time.perf_counter() - tc0
             if not accepted:
                 raise SimulationError(f"step {st.step}: line search failed (no decrease along the Newton direction;"
-                                      f" residual {res:.3g} m/s)", diagnostics=dict(iteration=it, residual=res))
+                                      f" residual {res:.3g} m/s)", diagnostics=dict(iteration=it, residual=res,
+                                                                                    min_distance_m=min_d))
             q = qt
             alphas.append(alpha)
             if self.iterate_hook is not None:
