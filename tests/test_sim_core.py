@@ -390,3 +390,30 @@ def test_an_unsolvable_plain_step_from_free_flight_is_sub_stepped():
     plain = drop_simulator(target_tets=300, options=SimOptions(h=0.01, max_newton_iterations=6))
     with pytest.raises(SimulationError, match="did not converge"):
         plain.step(plain.initial_state())
+
+
+def test_line_search_prefers_a_strict_decrease_over_round_off_slack():
+    """Along e(a) = c a (a - 1/2) (the full Newton step overshoots the line minimum 4x) a
+    round-off slack larger than the decrease lets a = 1/2 pass with no decrease at all; the
+    line search keeps halving while a shorter step can still show a measurable decrease and
+    takes a = 1/4 (the line minimum). The slack is used only when nothing decreases
+    measurably, and no decrease at all gives None."""
+    from rbadv.sim.simulator import backtracking_line_search
+
+    c = 2.7e-9
+    slope = -0.5 * c  # e'(0)
+    calls = []
+
+    def trial(a):
+        calls.append(a)
+        return c * a * (a - 0.5), a
+
+    assert backtracking_line_search(trial, 0.0, slope, 4e-10) == (0.25, 0.25)
+    # flat to round-off: the first trial within the slack is taken, after few trials
+    calls.clear()
+    got = backtracking_line_search(lambda a: (trial(a)[0] * 1e-6 + 1e-16, a), 0.0, slope * 1e-6, 4e-10)
+    assert got == (1.0, 1.0) and len(calls) == 1
+    # an energy that rises along the direction everywhere: no step
+    assert backtracking_line_search(lambda a: (1e-3 * a, a), 0.0, -1.0, 0.0) is None
+    # NaN energies are skipped
+    assert backtracking_line_search(lambda a: (np.nan if a > 0.3 else -a, a), 0.0, -1.0, 0.0) == (0.25, 0.25)

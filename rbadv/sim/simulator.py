@@ -54,6 +54,34 @@ class Material:
         validate_material_arrays(self.E, self.nu, self.rho, self.alpha, num_tets)
 
 
+def backtracking_line_search(trial, e0: float, slope: float, e_round: float, alpha: float = 1.0,
+                             max_halvings: int = 40):
+    """Armijo backtracking (c = 1e-4, halving) along a descent direction.
+
+    ``trial(alpha)`` -> (energy, payload); ``slope`` the directional derivative at alpha = 0
+    (< 0), ``e_round`` the energy's round-off level [J]. Returns (alpha, payload) of the
+    first trial with a strict Armijo decrease, or None when none is found. A trial that
+    passes only within ``e_round`` is kept as a fallback while a shorter step could still
+    show a measurable decrease (alpha |slope| > e_round) and returned when none does.
+    Taking it at once let Newton cycle between two iterates of equal energy (cubes stiff
+    demo, step 131: the full step overshot the line minimum 4x, alpha = 1/2 landed on its
+    other side every iteration and the residual stayed at 0.07 m/s for 300 iterations,
+    where alpha = 1/4 decreases strictly).
+    """
+    fallback = None
+    for _ in range(max_halvings):
+        et, payload = trial(alpha)
+        if np.isfinite(et):
+            if et <= e0 + 1e-4 * alpha * slope:
+                return alpha, payload
+            if fallback is None and et <= e0 + 1e-4 * alpha * slope + e_round:
+                fallback = (alpha, payload)
+            if fallback is not None and alpha * abs(slope) <= e_round:
+                break
+        alpha *= 0.5
+    return fallback
+
+
 class Simulator:
     """Steps a model with one material field."""
 
@@ -304,19 +332,19 @@ class Simulator:
             slope = float((grad * dq).sum())
             # energy differences below this are round-off (the strain energy is a sum of O(mu V) terms)
             e_round = 1e-13 * (abs(e0) + wgt * self._strain_scale)
-            accepted = False
-            for _ in range(40):
-                qt = q + alpha * dq
+            def trial(a):
+                qa = q + a * dq
                 if c is not None:
-                    Vt = c.collision_vertices(qt, obstacle)
-                    colt = c.collisions(sweep, Vt)
+                    Va = c.collision_vertices(qa, obstacle)
+                    cola = c.collisions(sweep, Va)
                 else:
-                    Vt = colt = None
-                et = self._energy(qt, ctx, colt, Vt)
-                if np.isfinite(et) and et <= e0 + 1e-4 * alpha * slope + e_round:
-                    accepted = True
-                    break
-                alpha *= 0.5
+                    Va = cola = None
+                return self._energy(qa, ctx, cola, Va), (qa, Va, cola)
+
+            found = backtracking_line_search(trial, e0, slope, e_round, alpha)
+            accepted = found is not None
+            if accepted:
+                alpha, (qt, Vt, colt) = found
             timer["line_search"] += time.perf_counter() - tc0
             if not accepted:
                 raise SimulationError(f"step {st.step}: line search failed (no decrease along the Newton direction;"
