@@ -417,3 +417,31 @@ def test_line_search_prefers_a_strict_decrease_over_round_off_slack():
     assert backtracking_line_search(lambda a: (1e-3 * a, a), 0.0, -1.0, 0.0) is None
     # NaN energies are skipped
     assert backtracking_line_search(lambda a: (np.nan if a > 0.3 else -a, a), 0.0, -1.0, 0.0) == (0.25, 0.25)
+
+
+def test_kappa_update_gets_squared_distances():
+    """ipctk.update_barrier_stiffness compares its distances with (1e-9 bbox)^2: the
+    simulator must hand it squared distances (below dhat^2 for active pairs), and the
+    doubling must then trigger once a pair comes closer than 1e-9 bbox."""
+    import types
+
+    import ipctk
+
+    m = ball(radius=0.05, center=(0, 0, 0.052))
+    sim = _sim([BodySpec("b", m, velocity=np.array([0, 0, -2.0]))], planes=[Plane(Z, np.zeros(3))], h=0.005)
+    c = sim.model.contact
+    seen = []
+
+    def update(prev, d, kmax, k, diag, *a):
+        seen.append((prev, d))
+        return ipctk.update_barrier_stiffness(prev, d, kmax, k, diag, *a)
+
+    c.ipctk = types.SimpleNamespace(**{n: getattr(ipctk, n) for n in dir(ipctk) if not n.startswith("__")})
+    c.ipctk.update_barrier_stiffness = update
+    sim.rollout(6)
+    assert seen
+    assert all(0 < d <= sim.opts.dhat**2 and 0 < p <= sim.opts.dhat**2 for p, d in seen), seen[:3]
+    eps2 = (1e-9 * 1.0) ** 2
+    assert ipctk.update_barrier_stiffness(0.9 * eps2, 0.5 * eps2, 10.0, 1.0, 1.0) == 2.0
+    assert ipctk.update_barrier_stiffness(2 * eps2, eps2, 10.0, 1.0, 1.0) == 1.0
+

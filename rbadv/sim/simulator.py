@@ -356,7 +356,10 @@ class Simulator:
             if c is not None and o.kappa == "adaptive":
                 d_new = c.min_distance(colt, Vt)
                 if np.isfinite(d_new) and np.isfinite(prev_min_d):
-                    kappa_new = c.ipctk.update_barrier_stiffness(prev_min_d, d_new, self._kappa_max, kappa, mdl.bbox_diagonal)
+                    # ipctk takes squared distances (it compares them with (1e-9 bbox)^2); the
+                    # distances themselves made the doubling test d < 5e-19 m, i.e. never
+                    kappa_new = c.ipctk.update_barrier_stiffness(prev_min_d**2, d_new**2, self._kappa_max, kappa,
+                                                                 mdl.bbox_diagonal)
                     if kappa_new != kappa:
                         kappa = kappa_new
                         ctx["pot"] = c.barrier(kappa)
