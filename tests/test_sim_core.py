@@ -392,31 +392,49 @@ def test_an_unsolvable_plain_step_from_free_flight_is_sub_stepped():
         plain.step(plain.initial_state())
 
 
-def test_line_search_prefers_a_strict_decrease_over_round_off_slack():
+def test_line_search_checks_the_slope_within_round_off():
     """Along e(a) = c a (a - 1/2) (the full Newton step overshoots the line minimum 4x) a
-    round-off slack larger than the decrease lets a = 1/2 pass with no decrease at all; the
-    line search keeps halving while a shorter step can still show a measurable decrease and
-    takes a = 1/4 (the line minimum). The slack is used only when nothing decreases
-    measurably, and no decrease at all gives None."""
+    round-off slack larger than the decrease lets a = 1/2 pass with no decrease at all; its
+    slope (+|e'(0)|) shows the overshoot, so the line search goes on to a = 1/4 (the line
+    minimum). Without a slope the slack trial is taken as before; no passing trial: None;
+    NaN energies are skipped."""
     from rbadv.sim.simulator import backtracking_line_search
 
     c = 2.7e-9
     slope = -0.5 * c  # e'(0)
-    calls = []
-
-    def trial(a):
-        calls.append(a)
-        return c * a * (a - 0.5), a
-
-    assert backtracking_line_search(trial, 0.0, slope, 4e-10) == (0.25, 0.25)
-    # flat to round-off: the first trial within the slack is taken, after few trials
-    calls.clear()
-    got = backtracking_line_search(lambda a: (trial(a)[0] * 1e-6 + 1e-16, a), 0.0, slope * 1e-6, 4e-10)
-    assert got == (1.0, 1.0) and len(calls) == 1
-    # an energy that rises along the direction everywhere: no step
+    e = lambda a: (c * a * (a - 0.5), a)  # noqa: E731
+    de = lambda a, _: c * (2 * a - 0.5)  # noqa: E731
+    assert backtracking_line_search(e, 0.0, slope, 4e-10) == (0.5, 0.5)
+    assert backtracking_line_search(e, 0.0, slope, 4e-10, slope_at=de) == (0.25, 0.25)
+    # flat to round-off: a slack trial whose slope is still negative is taken at once
+    noisy = lambda a: (1e-16 - 1e-18 * a, a)  # noqa: E731
+    assert backtracking_line_search(noisy, 0.0, -1e-17, 4e-10, slope_at=lambda a, _: -1e-17) == (1.0, 1.0)
     assert backtracking_line_search(lambda a: (1e-3 * a, a), 0.0, -1.0, 0.0) is None
-    # NaN energies are skipped
     assert backtracking_line_search(lambda a: (np.nan if a > 0.3 else -a, a), 0.0, -1.0, 0.0) == (0.25, 0.25)
+
+
+def test_gradient_matches_the_newton_gradient():
+    """The line search's slope uses Simulator._gradient: the same gradient as _grad_hess
+    (inertia, strain, gravity, barrier, lagged friction) at a sliding contact state."""
+    m = ball(radius=0.05, center=(0, 0, 0.0515))
+    sim = _sim([BodySpec("b", m, velocity=np.array([1.0, 0.0, -0.5]))], planes=[Plane(Z, np.zeros(3))], h=0.005,
+               friction=0.5)
+    seen = []
+    orig = sim._grad_hess
+
+    def spy(q, ctx, col, V, timer):
+        if ctx["fric"] is not None and col is not None and not col.empty() and not seen:
+            seen.append(dict(q=q.copy(), ctx=ctx, col=col, V=V))
+        return orig(q, ctx, col, V, timer)
+
+    sim._grad_hess = spy
+    sim.rollout(8)
+    assert seen, "no sliding contact state"
+    ctx_seen = seen[0]
+    g_newton, _ = orig(ctx_seen["q"], ctx_seen["ctx"], ctx_seen["col"], ctx_seen["V"], {k: 0.0 for k in
+                                                                                       ("assembly", "contact")})
+    g = sim._gradient(ctx_seen["q"], ctx_seen["ctx"], ctx_seen["col"], ctx_seen["V"])
+    np.testing.assert_array_equal(g, g_newton)
 
 
 def test_kappa_update_gets_squared_distances():

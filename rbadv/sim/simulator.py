@@ -55,31 +55,32 @@ class Material:
 
 
 def backtracking_line_search(trial, e0: float, slope: float, e_round: float, alpha: float = 1.0,
-                             max_halvings: int = 40):
+                             slope_at=None, max_halvings: int = 40):
     """Armijo backtracking (c = 1e-4, halving) along a descent direction.
 
     ``trial(alpha)`` -> (energy, payload); ``slope`` the directional derivative at alpha = 0
-    (< 0), ``e_round`` the energy's round-off level [J]. Returns (alpha, payload) of the
-    first trial with a strict Armijo decrease, or None when none is found. A trial that
-    passes only within ``e_round`` is kept as a fallback while a shorter step could still
-    show a measurable decrease (alpha |slope| > e_round) and returned when none does.
-    Taking it at once let Newton cycle between two iterates of equal energy (cubes stiff
-    demo, step 131: the full step overshot the line minimum 4x, alpha = 1/2 landed on its
-    other side every iteration and the residual stayed at 0.07 m/s for 300 iterations,
-    where alpha = 1/4 decreases strictly).
+    (< 0); ``e_round`` the energy's round-off level [J]. A trial with a strict Armijo decrease
+    is taken. One that passes only within ``e_round`` (the energies cannot tell) is taken if
+    ``slope_at(alpha, payload)``, the directional derivative there, shows that it did not
+    overshoot the line minimum: slope_at <= 0.8 |slope| (the approximate Wolfe condition of
+    Hager & Zhang 2005 with delta = 0.1); without ``slope_at`` at once. Returns (alpha,
+    payload), or None when no trial passes.
+
+    Taking a within-round-off trial at once let Newton cycle between two iterates of equal
+    energy on both sides of the line minimum (cubes stiff demo, steps 13 and 131: the full
+    step overshot it 4x, alpha = 1/2 had slope +|slope| every iteration and the residual stayed
+    at 0.04-0.07 m/s for 300 iterations), where alpha = 1/4 lands on it.
     """
-    fallback = None
     for _ in range(max_halvings):
         et, payload = trial(alpha)
         if np.isfinite(et):
             if et <= e0 + 1e-4 * alpha * slope:
                 return alpha, payload
-            if fallback is None and et <= e0 + 1e-4 * alpha * slope + e_round:
-                fallback = (alpha, payload)
-            if fallback is not None and alpha * abs(slope) <= e_round:
-                break
+            if et <= e0 + 1e-4 * alpha * slope + e_round and (
+                    slope_at is None or slope_at(alpha, payload) <= 0.8 * abs(slope)):
+                return alpha, payload
         alpha *= 0.5
-    return fallback
+    return None
 
 
 class Simulator:
@@ -341,7 +342,11 @@ class Simulator:
                     Va = cola = None
                 return self._energy(qa, ctx, cola, Va), (qa, Va, cola)
 
-            found = backtracking_line_search(trial, e0, slope, e_round, alpha)
+            def slope_at(a, payload):
+                qa, Va, cola = payload
+                return float((self._gradient(qa, ctx, cola, Va) * dq).sum())
+
+            found = backtracking_line_search(trial, e0, slope, e_round, alpha, slope_at)
             accepted = found is not None
             if accepted:
                 alpha, (qt, Vt, colt) = found
@@ -562,6 +567,18 @@ class Simulator:
             data = mdl.pattern.add_sparse(data, Hc)
             timer["contact"] += time.perf_counter() - tc0
         return grad, data
+
+    def _gradient(self, q, ctx, col, V) -> np.ndarray:
+        """The gradient of the step's energy at q (N, 3), as ``_grad_hess`` computes it."""
+        c = self.model.contact
+        grad = self._smooth_gradient(q, ctx["q_tilde"], ctx["q_n"], ctx["bdf"].weight)
+        if c is not None and col is not None and not col.empty():
+            grad = grad + c.barrier_grad(ctx["pot"], col, V)
+        if c is not None and ctx["fric"] is not None:
+            fp, tcol = ctx["fric"]
+            U = c.collision_vertices(self._friction_U(q, ctx), np.zeros_like(ctx["obstacle"]) if ctx["obstacle"] is not None else None)
+            grad = grad + c.to_full_grad(fp.gradient(tcol, c.mesh, U))
+        return grad
 
     def _restrict(self, H):
         free = np.flatnonzero(self.model.free_index >= 0)
