@@ -732,13 +732,13 @@ def _corner_cubes_with_one_stiff_tet(newton_tol: float) -> Simulator:
     return Simulator(model, to_material(dict(E=E, nu=np.zeros(12), rho=np.full(12, 100.0), alpha=np.ones(12))))
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "simulator limitation: Newton stops when max |dq| / h < newton_tol (a velocity), which does not bound the "
-    "energy of the remaining error: newton_tol h = 1e-7 m left in an E = 1e13 Pa tet stores ~1e-4 J, 15 % of this "
-    "scene's energy, and the step is reported converged (with newton_tol = 1e-8 the energy falls as it should)"))
 def test_converged_step_energy_with_a_stiff_tet():
     """Reduced from test_two_bodies_collide: a converged step must not raise the mechanical
-    energy beyond round-off and the kinetic Newton term (no stiff-strain slack)."""
+    energy beyond round-off and the kinetic Newton term (no stiff-strain slack). Was a strict
+    xfail (Newton stopped at max |dq| / h < newton_tol with 6.3e-4 J from 4.9e-4 J: the line
+    search took within-round-off trials past the line minimum); with the slope check of
+    ``backtracking_line_search`` the step at newton_tol = 1e-5 ends at the energy of the
+    1e-8 run (1.95e-4 J vs 1.94e-4 J)."""
     sim = _corner_cubes_with_one_stiff_tet(1e-5)
     e0 = sim.mechanical_energy(sim.model.rest, sim.model.initial_velocity)
     tr, err = run_checked(sim, 2)
@@ -749,8 +749,8 @@ def test_converged_step_energy_with_a_stiff_tet():
 
 
 def test_stiff_tet_energy_falls_with_a_tight_newton_tolerance():
-    """The same scene with newton_tol = 1e-8 m/s: the energy does not grow (so the xfail
-    above is Newton's stopping rule, not the contact model)."""
+    """The same scene with newton_tol = 1e-8 m/s: the energy does not grow (the contact model
+    is not what raised it in the test above)."""
     sim = _corner_cubes_with_one_stiff_tet(1e-8)
     e0 = sim.mechanical_energy(sim.model.rest, sim.model.initial_velocity)
     tr, err = run_checked(sim, 2)
