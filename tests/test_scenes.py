@@ -78,9 +78,11 @@ def test_bad_scene_names_file_key_and_range(mutate, key, words):
 
 
 def test_friction_eps_v_reaches_the_simulator_only_with_friction():
-    """The cubes demo's stage eps_v (1e-2 m/s) reaches SimOptions; a frictionless stage keeps
-    the default (no friction data at all)."""
-    s = load_scene("cubes")
+    """A stage eps_v (1e-2 m/s on the cubes demo) reaches SimOptions; a frictionless stage
+    keeps the default (no friction data at all)."""
+    d = _data("cubes")
+    d["demo"]["eps_v"] = 1e-2
+    s = parse_scene(d, "envs/cubes.toml")
     assert s.demo.eps_v == 1e-2 and s.construct.eps_v is None and s.eps_v == 1e-3
     demo = build_stage(s, "demo", size="small")
     assert demo.model.options.eps_v == 1e-2 and "friction" in demo.model.active_terms
