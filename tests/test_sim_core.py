@@ -463,3 +463,35 @@ def test_kappa_update_gets_squared_distances():
     assert ipctk.update_barrier_stiffness(0.9 * eps2, 0.5 * eps2, 10.0, 1.0, 1.0) == 2.0
     assert ipctk.update_barrier_stiffness(2 * eps2, eps2, 10.0, 1.0, 1.0) == 1.0
 
+
+def test_impact_substeps_detect_a_new_contact_among_touching_bodies():
+    """A ball resting on the floor is struck by a second one: the striking step is redone in
+    sub-steps although a pair (ball-floor) is active at its start (a contact begins between
+    two things that had none); kappa keeps its physical value kappa / weight across it
+    (re-balancing it with the resting pair inside dhat would inject energy); steps that only
+    continue contacts are plain. The detection names the pairs: (floor, lower), (lower, upper)."""
+    from rbadv.sim.integrator import BDFStep
+
+    n, h = 10, 0.005
+    low = ball(radius=0.05, center=(0, 0, 0.0512))
+    high = ball(radius=0.05, center=(0, 0, 0.0512 + 0.1 + 0.03))
+    sim = _sim([BodySpec("low", low), BodySpec("high", high, velocity=np.array([0, 0, -1.0]))],
+               mat_kw=dict(E=1e9, rho=1000.0), planes=[Plane(Z, np.zeros(3))], h=h, impact_substeps=n)
+    st = sim.initial_state()
+    events = []
+    for _ in range(12):
+        before = sim._touching(st.q, st.obstacle)
+        kappa0, order0 = st.kappa, 1 if st.q_prev is None else 2
+        st, d = sim.step(st)
+        after = sim._touching(st.q, st.obstacle)
+        assert d["converged"] and d["min_distance_m"] > 0
+        events.append((before, after, d["substeps"]))
+        if d["substeps"] > 1 and before:
+            # physical stiffness kept: kappa / weight into the sub-steps and back out of them
+            assert st.kappa / h**2 == pytest.approx(kappa0 / BDFStep(order0, h).weight, rel=1e-12)
+    floor_low, low_high = (-2, 0), (0, 1)
+    sub = [(b, a) for b, a, k in events if k == n]
+    assert any(not b and floor_low in a for b, a in sub)  # the lower ball lands: contact from no contact
+    assert any(floor_low in b and low_high not in b and low_high in a for b, a in sub), events  # the strike
+    assert all(k == 1 for b, a, k in events if b and a <= b), events  # contacts only continue or end: plain
+    assert [k for _, _, k in events].count(n) == 3, events  # landing (2 steps: the plain one ended within dhat), strike

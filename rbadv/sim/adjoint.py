@@ -590,12 +590,13 @@ def differentiable_rollout(sim_or_model, material: Material | None = None, steps
             impact = True  # the impact's contact goes on: sub-stepped without a trial step
         else:
             st0 = dataclasses.replace(st0, impact_steps=0)
-            free_at_start = n_sub > 1 and sim._no_active_pair(st0.q, st0.obstacle)
+            before = sim._touching(st0.q, st0.obstacle) if n_sub > 1 else None
             try:
                 q1, v1 = StepFunction.apply(runner, q, v, *hist, *mat)
-                impact = free_at_start and runner.forward_stats[-1]["min_distance_m"] < opts.dhat
+                impact = n_sub > 1 and sim._contact_began(before, runner.state,
+                                                          runner.forward_stats[-1]["min_distance_m"])
             except SimulationError:
-                if not free_at_start:  # as Simulator.step: from a contact-free start an unsolvable
+                if n_sub == 1 or before:  # as Simulator.step: from a contact-free start an unsolvable
                     raise  # plain step is taken for an impact (runner.state is still st0)
                 impact = True
         if impact:

@@ -50,6 +50,10 @@ class ContactSystem:
         self.mesh.planes = [ipctk.Hyperplane(np.asarray(n, float) / np.linalg.norm(n), np.asarray(p, float))
                             for n, p in geom.planes]
         self.n_dyn = n_dyn
+        owner = np.full(self.N + self.K, -1, np.int64)  # body index per full vertex; -1: mesh obstacle
+        owner[np.asarray(body_faces).ravel()] = np.repeat(np.asarray(face_body, np.int64), 3)
+        self.vertex_owner = owner[np.asarray(self.mesh.to_full_vertex_id(), np.int64).ravel()]
+        """per collision-mesh vertex: its body's index, or -1 for a mesh-obstacle vertex"""
         self.broad_phase = ipctk.LBVH() if (self.K or geom.multi_body) else None
         self.obstacle_positions = geom.obstacle_vertices.copy()
         self.psd_method = ipctk.PSDProjectionMethod.CLAMP
@@ -91,6 +95,28 @@ class ContactSystem:
         if col.empty():
             return float("inf")
         return float(np.sqrt(col.compute_minimum_distance(self.mesh, V)))  # ipctk returns d^2
+
+    def touching_pairs(self, col, V: np.ndarray) -> set[tuple[int, int]]:
+        """Which things the collisions ``col`` at collision-mesh positions ``V`` are between:
+        sorted pairs of owners, a body by its index (0, 1, ...), the mesh obstacles as -1,
+        plane k as -2 - k (a vertex within dhat of the plane: ipctk's plane-vertex pairs)."""
+        out: set[tuple[int, int]] = set()
+        if col.empty():
+            return out
+        own = self.vertex_owner
+        for j, p in enumerate(self.mesh.planes):
+            d = (V - np.asarray(p.origin(), float)) @ np.asarray(p.normal(), float)
+            for b in np.unique(own[(d < self.dhat) & (own >= 0)]):
+                out.add((-2 - j, int(b)))
+        E, F = self.mesh.edges, self.mesh.faces
+        for i in range(len(col)):
+            if col.is_plane_vertex(i):
+                continue
+            # (no reference to col[i] may outlive col: pybind11 hands out internal references)
+            ids = np.asarray(col[i].vertex_ids(E, F)).ravel()
+            owners = sorted({int(own[v]) for v in ids if v >= 0})
+            out.add((owners[0], owners[-1]))
+        return out
 
     def all_distances_positive(self, V: np.ndarray) -> bool:
         return not self.ipctk.has_intersections(self.mesh, V)

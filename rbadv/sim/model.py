@@ -99,14 +99,16 @@ class SimOptions:
     contact_window_safety: float = 0.02
     """[m] clearance the rigid path must keep for a contact-window step"""
     impact_substeps: int = 1
-    """accuracy option: a step in which contact begins (no pair within dhat at its start,
-    some at its end) is redone as this many sub-steps of h / n, the integrator restarted
-    (BDF-1) at the impact step's start and after it, so a stiff body's impact is resolved in
-    time instead of happening inside one step, where the rebound is whatever the integrator
-    makes of it. 1: off (the default). The drop's bounce converges at h / n ≈ 3e-5 s (README).
-    An impact onto a configuration already in contact is not detected. A plain step that
-    fails from a contact-free start is taken for an impact too. ``differentiable_rollout``
-    tapes the sub-steps (``differentiable_step`` refuses them)."""
+    """accuracy option: a step in which contact begins between two things (two bodies, or a
+    body and a plane or a mesh obstacle) that had no pair within dhat at its start is redone
+    as this many sub-steps of h / n, the integrator restarted (BDF-1) at the impact step's
+    start and after it, so a stiff body's impact is resolved in time instead of happening
+    inside one step, where the rebound is whatever the integrator makes of it. Other pairs
+    may be in contact (a body striking a resting stack): kappa then keeps its physical value
+    kappa / weight into the sub-steps instead of being re-balanced. 1: off (the default).
+    The drop's bounce converges at h / n ≈ 3e-5 s (README). A plain step that fails from a
+    contact-free start is taken for an impact too. ``differentiable_rollout`` tapes the
+    sub-steps (``differentiable_step`` refuses them)."""
     impact_window: int = 1
     """with ``impact_substeps``: at most this many consecutive steps of h are sub-stepped per
     impact — a sub-stepped step that ends with a pair still within dhat is followed by another

@@ -145,7 +145,9 @@ class Simulator:
     # ---------------------------------------------------------------- one step
     def step(self, st: State) -> tuple[State, dict]:
         """One step of h from ``st``: (new state, diagnostics). With
-        ``SimOptions.impact_substeps`` > 1 a step in which contact begins is redone in sub-steps."""
+        ``SimOptions.impact_substeps`` > 1 a step in which contact begins between two things
+        (two bodies, a body and a plane or a mesh obstacle) that had no pair within dhat at
+        its start is redone in sub-steps, also when other things are in contact."""
         if self.opts.impact_substeps > 1 and self.model.contact is not None:
             return self._step_resolving_impact(st)
         return self._step(st)
@@ -155,6 +157,20 @@ class Simulator:
         V = c.collision_vertices(q, obstacle)
         return c.collisions(c.candidates(V), V).empty()
 
+    def _touching(self, q, obstacle) -> set:
+        """The pairs of things (bodies, planes, mesh obstacles) with a pair within dhat at q
+        (``ContactSystem.touching_pairs``)."""
+        c = self.model.contact
+        V = c.collision_vertices(q, obstacle)
+        return c.touching_pairs(c.collisions(c.candidates(V), V), V)
+
+    def _contact_began(self, touching_before: set, new: State, min_distance: float) -> bool:
+        """Whether a step that started with ``touching_before`` and ended in ``new`` (its
+        min distance ``min_distance``) brought two things into contact that were not."""
+        if not min_distance < self.opts.dhat:
+            return False
+        return bool(self._touching(new.q, new.obstacle) - touching_before)
+
     def _continues_impact(self, st: State) -> bool:
         """True when ``st`` ends a sub-stepped impact step with a pair still within dhat and the
         impact window (``SimOptions.impact_window``) has steps left: the next step is sub-stepped
@@ -162,24 +178,28 @@ class Simulator:
         return 0 < st.impact_steps < self.opts.impact_window and not self._no_active_pair(st.q, st.obstacle)
 
     def _substep_start(self, st: State, h_sub: float) -> State:
-        """The first sub-step's state: BDF restarted; a new impact re-initialises kappa (no pair
-        at st), a continued one carries st's kappa at its physical value kappa / weight."""
+        """The first sub-step's state: BDF restarted; kappa re-initialised when nothing touches
+        at st, else carried at its physical value kappa / weight (a continued impact, or a new
+        contact among things already touching: re-balancing kappa with pairs inside dhat would
+        inject their barrier energy). The weights: the plain step's, and the sub-steps' after
+        their BDF-1 start (the one _state_after_substeps converts back from)."""
         kappa = None
-        if st.impact_steps > 0 and st.kappa is not None:
-            kappa = st.kappa * BDFStep(1, h_sub).weight / self.opts.h**2
+        if st.kappa is not None and (st.impact_steps > 0 or self._touching(st.q, st.obstacle)):
+            order = 1 if (st.q_prev is None or self.opts.bdf_order == 1) else 2
+            kappa = st.kappa * BDFStep(self.opts.bdf_order, h_sub).weight / BDFStep(order, self.opts.h).weight
         return State(st.t, st.q.copy(), st.v.copy(), None, None, kappa, st.obstacle, st.step, st.impact_steps)
 
     def _step_resolving_impact(self, st: State) -> tuple[State, dict]:
         o = self.opts
         if self._continues_impact(st):
             return self._substep(st, dict(newton_iterations=0, wall_s=0.0, time_split={k: 0.0 for k in PHASES}), None)
-        free_at_start = self._no_active_pair(st.q, st.obstacle)
+        before = self._touching(st.q, st.obstacle)
         try:
             new, diag = self._step(st)
         except SimulationError as exc:
             # from a contact-free start a plain step that cannot be solved is taken for an
             # impact (seen: a heterogeneous bunny's 10 ms impact step, 300 Newton iterations)
-            if not free_at_start:
+            if before:
                 raise
             failed, dx = str(exc), exc.diagnostics
             diag = dict(newton_iterations=int(dx.get("newton_iterations", dx.get("iteration", 0))),
@@ -187,7 +207,7 @@ class Simulator:
                         time_split=dx.get("time_split") or {k: 0.0 for k in PHASES})
         else:
             failed = None
-            if not (free_at_start and diag["min_distance_m"] < o.dhat):
+            if not self._contact_began(before, new, diag["min_distance_m"]):
                 diag["substeps"] = 1
                 return new, diag
         return self._substep(dataclasses.replace(st, impact_steps=0), diag, failed)
