@@ -390,3 +390,108 @@ def test_an_unsolvable_plain_step_from_free_flight_is_sub_stepped():
     plain = drop_simulator(target_tets=300, options=SimOptions(h=0.01, max_newton_iterations=6))
     with pytest.raises(SimulationError, match="did not converge"):
         plain.step(plain.initial_state())
+
+
+def test_line_search_checks_the_slope_within_round_off():
+    """Along e(a) = c a (a - 1/2) (the full Newton step overshoots the line minimum 4x) a
+    round-off slack larger than the decrease lets a = 1/2 pass with no decrease at all; its
+    slope (+|e'(0)|) shows the overshoot, so the line search goes on to a = 1/4 (the line
+    minimum). Without a slope the slack trial is taken as before; no passing trial: None;
+    NaN energies are skipped."""
+    from rbadv.sim.simulator import backtracking_line_search
+
+    c = 2.7e-9
+    slope = -0.5 * c  # e'(0)
+    e = lambda a: (c * a * (a - 0.5), a)  # noqa: E731
+    de = lambda a, _: c * (2 * a - 0.5)  # noqa: E731
+    assert backtracking_line_search(e, 0.0, slope, 4e-10) == (0.5, 0.5)
+    assert backtracking_line_search(e, 0.0, slope, 4e-10, slope_at=de) == (0.25, 0.25)
+    # flat to round-off: a slack trial whose slope is still negative is taken at once
+    noisy = lambda a: (1e-16 - 1e-18 * a, a)  # noqa: E731
+    assert backtracking_line_search(noisy, 0.0, -1e-17, 4e-10, slope_at=lambda a, _: -1e-17) == (1.0, 1.0)
+    assert backtracking_line_search(lambda a: (1e-3 * a, a), 0.0, -1.0, 0.0) is None
+    assert backtracking_line_search(lambda a: (np.nan if a > 0.3 else -a, a), 0.0, -1.0, 0.0) == (0.25, 0.25)
+
+
+def test_gradient_matches_the_newton_gradient():
+    """The line search's slope uses Simulator._gradient: the same gradient as _grad_hess
+    (inertia, strain, gravity, barrier, lagged friction) at a sliding contact state."""
+    m = ball(radius=0.05, center=(0, 0, 0.0515))
+    sim = _sim([BodySpec("b", m, velocity=np.array([1.0, 0.0, -0.5]))], planes=[Plane(Z, np.zeros(3))], h=0.005,
+               friction=0.5)
+    seen = []
+    orig = sim._grad_hess
+
+    def spy(q, ctx, col, V, timer):
+        if ctx["fric"] is not None and col is not None and not col.empty() and not seen:
+            seen.append(dict(q=q.copy(), ctx=ctx, col=col, V=V))
+        return orig(q, ctx, col, V, timer)
+
+    sim._grad_hess = spy
+    sim.rollout(8)
+    assert seen, "no sliding contact state"
+    ctx_seen = seen[0]
+    g_newton, _ = orig(ctx_seen["q"], ctx_seen["ctx"], ctx_seen["col"], ctx_seen["V"], {k: 0.0 for k in
+                                                                                       ("assembly", "contact")})
+    g = sim._gradient(ctx_seen["q"], ctx_seen["ctx"], ctx_seen["col"], ctx_seen["V"])
+    np.testing.assert_array_equal(g, g_newton)
+
+
+def test_kappa_update_gets_squared_distances():
+    """ipctk.update_barrier_stiffness compares its distances with (1e-9 bbox)^2: the
+    simulator must hand it squared distances (below dhat^2 for active pairs), and the
+    doubling must then trigger once a pair comes closer than 1e-9 bbox."""
+    import types
+
+    import ipctk
+
+    m = ball(radius=0.05, center=(0, 0, 0.052))
+    sim = _sim([BodySpec("b", m, velocity=np.array([0, 0, -2.0]))], planes=[Plane(Z, np.zeros(3))], h=0.005)
+    c = sim.model.contact
+    seen = []
+
+    def update(prev, d, kmax, k, diag, *a):
+        seen.append((prev, d))
+        return ipctk.update_barrier_stiffness(prev, d, kmax, k, diag, *a)
+
+    c.ipctk = types.SimpleNamespace(**{n: getattr(ipctk, n) for n in dir(ipctk) if not n.startswith("__")})
+    c.ipctk.update_barrier_stiffness = update
+    sim.rollout(6)
+    assert seen
+    assert all(0 < d <= sim.opts.dhat**2 and 0 < p <= sim.opts.dhat**2 for p, d in seen), seen[:3]
+    eps2 = (1e-9 * 1.0) ** 2
+    assert ipctk.update_barrier_stiffness(0.9 * eps2, 0.5 * eps2, 10.0, 1.0, 1.0) == 2.0
+    assert ipctk.update_barrier_stiffness(2 * eps2, eps2, 10.0, 1.0, 1.0) == 1.0
+
+
+def test_impact_substeps_detect_a_new_contact_among_touching_bodies():
+    """A ball resting on the floor is struck by a second one: the striking step is redone in
+    sub-steps although a pair (ball-floor) is active at its start (a contact begins between
+    two things that had none); kappa keeps its physical value kappa / weight across it
+    (re-balancing it with the resting pair inside dhat would inject energy); steps that only
+    continue contacts are plain. The detection names the pairs: (floor, lower), (lower, upper)."""
+    from rbadv.sim.integrator import BDFStep
+
+    n, h = 10, 0.005
+    low = ball(radius=0.05, center=(0, 0, 0.0512))
+    high = ball(radius=0.05, center=(0, 0, 0.0512 + 0.1 + 0.03))
+    sim = _sim([BodySpec("low", low), BodySpec("high", high, velocity=np.array([0, 0, -1.0]))],
+               mat_kw=dict(E=1e9, rho=1000.0), planes=[Plane(Z, np.zeros(3))], h=h, impact_substeps=n)
+    st = sim.initial_state()
+    events = []
+    for _ in range(12):
+        before = sim._touching(st.q, st.obstacle)
+        kappa0, order0 = st.kappa, 1 if st.q_prev is None else 2
+        st, d = sim.step(st)
+        after = sim._touching(st.q, st.obstacle)
+        assert d["converged"] and d["min_distance_m"] > 0
+        events.append((before, after, d["substeps"]))
+        if d["substeps"] > 1 and before:
+            # physical stiffness kept: kappa / weight into the sub-steps and back out of them
+            assert st.kappa / h**2 == pytest.approx(kappa0 / BDFStep(order0, h).weight, rel=1e-12)
+    floor_low, low_high = (-2, 0), (0, 1)
+    sub = [(b, a) for b, a, k in events if k == n]
+    assert any(not b and floor_low in a for b, a in sub)  # the lower ball lands: contact from no contact
+    assert any(floor_low in b and low_high not in b and low_high in a for b, a in sub), events  # the strike
+    assert all(k == 1 for b, a, k in events if b and a <= b), events  # contacts only continue or end: plain
+    assert [k for _, _, k in events].count(n) == 3, events  # landing (2 steps: the plain one ended within dhat), strike

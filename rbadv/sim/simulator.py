@@ -54,6 +54,35 @@ class Material:
         validate_material_arrays(self.E, self.nu, self.rho, self.alpha, num_tets)
 
 
+def backtracking_line_search(trial, e0: float, slope: float, e_round: float, alpha: float = 1.0,
+                             slope_at=None, max_halvings: int = 40):
+    """Armijo backtracking (c = 1e-4, halving) along a descent direction.
+
+    ``trial(alpha)`` -> (energy, payload); ``slope`` the directional derivative at alpha = 0
+    (< 0); ``e_round`` the energy's round-off level [J]. A trial with a strict Armijo decrease
+    is taken. One that passes only within ``e_round`` (the energies cannot tell) is taken if
+    ``slope_at(alpha, payload)``, the directional derivative there, shows that it did not
+    overshoot the line minimum: slope_at <= 0.8 |slope| (the approximate Wolfe condition of
+    Hager & Zhang 2005 with delta = 0.1); without ``slope_at`` at once. Returns (alpha,
+    payload), or None when no trial passes.
+
+    Taking a within-round-off trial at once let Newton cycle between two iterates of equal
+    energy on both sides of the line minimum (cubes stiff demo, steps 13 and 131: the full
+    step overshot it 4x, alpha = 1/2 had slope +|slope| every iteration and the residual stayed
+    at 0.04-0.07 m/s for 300 iterations), where alpha = 1/4 lands on it.
+    """
+    for _ in range(max_halvings):
+        et, payload = trial(alpha)
+        if np.isfinite(et):
+            if et <= e0 + 1e-4 * alpha * slope:
+                return alpha, payload
+            if et <= e0 + 1e-4 * alpha * slope + e_round and (
+                    slope_at is None or slope_at(alpha, payload) <= 0.8 * abs(slope)):
+                return alpha, payload
+        alpha *= 0.5
+    return None
+
+
 class Simulator:
     """Steps a model with one material field."""
 
@@ -116,7 +145,9 @@ class Simulator:
     # ---------------------------------------------------------------- one step
     def step(self, st: State) -> tuple[State, dict]:
         """One step of h from ``st``: (new state, diagnostics). With
-        ``SimOptions.impact_substeps`` > 1 a step in which contact begins is redone in sub-steps."""
+        ``SimOptions.impact_substeps`` > 1 a step in which contact begins between two things
+        (two bodies, a body and a plane or a mesh obstacle) that had no pair within dhat at
+        its start is redone in sub-steps, also when other things are in contact."""
         if self.opts.impact_substeps > 1 and self.model.contact is not None:
             return self._step_resolving_impact(st)
         return self._step(st)
@@ -126,6 +157,20 @@ class Simulator:
         V = c.collision_vertices(q, obstacle)
         return c.collisions(c.candidates(V), V).empty()
 
+    def _touching(self, q, obstacle) -> set:
+        """The pairs of things (bodies, planes, mesh obstacles) with a pair within dhat at q
+        (``ContactSystem.touching_pairs``)."""
+        c = self.model.contact
+        V = c.collision_vertices(q, obstacle)
+        return c.touching_pairs(c.collisions(c.candidates(V), V), V)
+
+    def _contact_began(self, touching_before: set, new: State, min_distance: float) -> bool:
+        """Whether a step that started with ``touching_before`` and ended in ``new`` (its
+        min distance ``min_distance``) brought two things into contact that were not."""
+        if not min_distance < self.opts.dhat:
+            return False
+        return bool(self._touching(new.q, new.obstacle) - touching_before)
+
     def _continues_impact(self, st: State) -> bool:
         """True when ``st`` ends a sub-stepped impact step with a pair still within dhat and the
         impact window (``SimOptions.impact_window``) has steps left: the next step is sub-stepped
@@ -133,18 +178,22 @@ class Simulator:
         return 0 < st.impact_steps < self.opts.impact_window and not self._no_active_pair(st.q, st.obstacle)
 
     def _substep_start(self, st: State, h_sub: float) -> State:
-        """The first sub-step's state: BDF restarted; a new impact re-initialises kappa (no pair
-        at st), a continued one carries st's kappa at its physical value kappa / weight."""
+        """The first sub-step's state: BDF restarted; kappa re-initialised when nothing touches
+        at st, else carried at its physical value kappa / weight (a continued impact, or a new
+        contact among things already touching: re-balancing kappa with pairs inside dhat would
+        inject their barrier energy). The weights: the plain step's, and the sub-steps' after
+        their BDF-1 start (the one _state_after_substeps converts back from)."""
         kappa = None
-        if st.impact_steps > 0 and st.kappa is not None:
-            kappa = st.kappa * BDFStep(1, h_sub).weight / self.opts.h**2
+        if st.kappa is not None and (st.impact_steps > 0 or self._touching(st.q, st.obstacle)):
+            order = 1 if (st.q_prev is None or self.opts.bdf_order == 1) else 2
+            kappa = st.kappa * BDFStep(self.opts.bdf_order, h_sub).weight / BDFStep(order, self.opts.h).weight
         return State(st.t, st.q.copy(), st.v.copy(), None, None, kappa, st.obstacle, st.step, st.impact_steps)
 
     def _step_resolving_impact(self, st: State) -> tuple[State, dict]:
         o = self.opts
         if self._continues_impact(st):
             return self._substep(st, dict(newton_iterations=0, wall_s=0.0, time_split={k: 0.0 for k in PHASES}), None)
-        free_at_start = self._no_active_pair(st.q, st.obstacle)
+        before = self._touching(st.q, st.obstacle)
         try:
             new, diag = self._step(st)
         except SimulationError as exc:
@@ -152,14 +201,14 @@ class Simulator:
             # dhat at its last iterate is taken for an impact (seen: a heterogeneous bunny's
             # 10 ms impact step, 300 Newton iterations); any other failure is raised
             failed, dx = str(exc), exc.diagnostics
-            if not free_at_start or not dx.get("min_distance_m", np.inf) < o.dhat:
+            if before or not dx.get("min_distance_m", np.inf) < o.dhat:
                 raise
             diag = dict(newton_iterations=int(dx.get("newton_iterations", dx.get("iteration", 0))),
                         wall_s=float(dx.get("wall_s", 0.0)),
                         time_split=dx.get("time_split") or {k: 0.0 for k in PHASES})
         else:
             failed = None
-            if not (free_at_start and diag["min_distance_m"] < o.dhat):
+            if not self._contact_began(before, new, diag["min_distance_m"]):
                 diag["substeps"] = 1
                 return new, diag
         return self._substep(dataclasses.replace(st, impact_steps=0), diag, failed)
@@ -305,19 +354,23 @@ class Simulator:
             slope = float((grad * dq).sum())
             # energy differences below this are round-off (the strain energy is a sum of O(mu V) terms)
             e_round = 1e-13 * (abs(e0) + wgt * self._strain_scale)
-            accepted = False
-            for _ in range(40):
-                qt = q + alpha * dq
+            def trial(a):
+                qa = q + a * dq
                 if c is not None:
-                    Vt = c.collision_vertices(qt, obstacle)
-                    colt = c.collisions(sweep, Vt)
+                    Va = c.collision_vertices(qa, obstacle)
+                    cola = c.collisions(sweep, Va)
                 else:
-                    Vt = colt = None
-                et = self._energy(qt, ctx, colt, Vt)
-                if np.isfinite(et) and et <= e0 + 1e-4 * alpha * slope + e_round:
-                    accepted = True
-                    break
-                alpha *= 0.5
+                    Va = cola = None
+                return self._energy(qa, ctx, cola, Va), (qa, Va, cola)
+
+            def slope_at(a, payload):
+                qa, Va, cola = payload
+                return float((self._gradient(qa, ctx, cola, Va) * dq).sum())
+
+            found = backtracking_line_search(trial, e0, slope, e_round, alpha, slope_at)
+            accepted = found is not None
+            if accepted:
+                alpha, (qt, Vt, colt) = found
             timer["line_search"] += time.perf_counter() - tc0
             if not accepted:
                 raise SimulationError(f"step {st.step}: line search failed (no decrease along the Newton direction;"
@@ -330,7 +383,10 @@ class Simulator:
             if c is not None and o.kappa == "adaptive":
                 d_new = c.min_distance(colt, Vt)
                 if np.isfinite(d_new) and np.isfinite(prev_min_d):
-                    kappa_new = c.ipctk.update_barrier_stiffness(prev_min_d, d_new, self._kappa_max, kappa, mdl.bbox_diagonal)
+                    # ipctk takes squared distances (it compares them with (1e-9 bbox)^2); the
+                    # distances themselves made the doubling test d < 5e-19 m, i.e. never
+                    kappa_new = c.ipctk.update_barrier_stiffness(prev_min_d**2, d_new**2, self._kappa_max, kappa,
+                                                                 mdl.bbox_diagonal)
                     if kappa_new != kappa:
                         kappa = kappa_new
                         ctx["pot"] = c.barrier(kappa)
@@ -533,6 +589,18 @@ class Simulator:
             data = mdl.pattern.add_sparse(data, Hc)
             timer["contact"] += time.perf_counter() - tc0
         return grad, data
+
+    def _gradient(self, q, ctx, col, V) -> np.ndarray:
+        """The gradient of the step's energy at q (N, 3), as ``_grad_hess`` computes it."""
+        c = self.model.contact
+        grad = self._smooth_gradient(q, ctx["q_tilde"], ctx["q_n"], ctx["bdf"].weight)
+        if c is not None and col is not None and not col.empty():
+            grad = grad + c.barrier_grad(ctx["pot"], col, V)
+        if c is not None and ctx["fric"] is not None:
+            fp, tcol = ctx["fric"]
+            U = c.collision_vertices(self._friction_U(q, ctx), np.zeros_like(ctx["obstacle"]) if ctx["obstacle"] is not None else None)
+            grad = grad + c.to_full_grad(fp.gradient(tcol, c.mesh, U))
+        return grad
 
     def _restrict(self, H):
         free = np.flatnonzero(self.model.free_index >= 0)
