@@ -180,3 +180,17 @@ def test_rigid_motion_of_a_rotating_body():
     assert np.allclose(rt.ang_vel[1], [0, 0, w], atol=1e-9)
     ang = 2 * np.degrees(np.arccos(rt.quat[1, 0]))
     assert abs(ang - np.degrees(w * 0.1)) < 1e-9
+
+
+def test_contact_window_ignores_a_static_obstacle_near_a_plane():
+    """The bunny demo's bin stands 5 mm above the ground plane, inside the contact window's
+    safety distance: those static pairs must not block the window (they did: no demo step was
+    ever taken rigidly), while a body near the ground still does."""
+    import dataclasses
+
+    sm = build_stage(load_scene("bunny"), "demo", size="small", options=dict(contact_window=True))
+    sim = sm.simulator("reference")
+    st = sim.initial_state()
+    assert sim._rigid_step(st) is not None
+    low = dataclasses.replace(st, q=st.q - [0.0, 0.0, st.q[:, 2].min() - 0.01])  # 1 cm above the ground
+    assert sim._rigid_step(low) is None

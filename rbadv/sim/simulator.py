@@ -468,7 +468,10 @@ class Simulator:
             V1 = c.collision_vertices(q1, st.obstacle)
             cands = self.model.contact.ipctk.Candidates()
             cands.build(c.mesh, V0, V1, o.contact_window_safety, broad_phase=c.broad_phase or c.ipctk.LBVH())
-            if not cands.empty():
+            # plane candidates of static mesh-obstacle vertices (the bin's underside, 5 mm above
+            # the ground) never move: only the others block the window
+            static_pv = sum(1 for x in cands.pv_candidates if x.vertex_id >= c.n_dyn)
+            if len(cands) > static_pv:
                 return None
         wall = time.perf_counter() - t0
         timer = {k: 0.0 for k in PHASES}
