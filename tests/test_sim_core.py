@@ -495,3 +495,28 @@ def test_impact_substeps_detect_a_new_contact_among_touching_bodies():
     assert any(floor_low in b and low_high not in b and low_high in a for b, a in sub), events  # the strike
     assert all(k == 1 for b, a, k in events if b and a <= b), events  # contacts only continue or end: plain
     assert [k for _, _, k in events].count(n) == 3, events  # landing (2 steps: the plain one ended within dhat), strike
+
+
+def test_contact_window_steps_conserve_a_spin():
+    """Consecutive contact-window steps of a spinning body keep its angular momentum and
+    rotational kinetic energy (a BDF-2 re-extrapolation of the rigid velocity grew |L| by
+    0.7 % a step and blew a bunny up to 1e16 m/s)."""
+    from rbadv.sim.drop import drop_simulator
+
+    sim = drop_simulator(target_tets=300, height=3.0, speed=0.0, options=SimOptions(h=0.01, contact_window=True))
+    st = sim.initial_state()
+    m = sim.lumped.numpy()
+    c = m @ st.q / m.sum()
+    st.v = st.v + np.cross([3.0, -2.0, 5.0], st.q - c)
+
+    def spin(s):
+        cc = m @ s.q / m.sum()
+        u = s.v - m @ s.v / m.sum()
+        return (m[:, None] * np.cross(s.q - cc, u)).sum(0), 0.5 * (m * (u * u).sum(1)).sum()
+
+    L0, k0 = spin(st)
+    for _ in range(30):
+        st, d = sim.step(st)
+        assert d.get("rigid_window")
+    L1, k1 = spin(st)
+    assert np.linalg.norm(L1 - L0) < 1e-9 * np.linalg.norm(L0) and abs(k1 - k0) < 1e-9 * k0

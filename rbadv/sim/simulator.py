@@ -438,7 +438,9 @@ class Simulator:
             if bdf.order == 2:
                 cp = w @ st.q_prev[s:e] / w.sum()
                 vp = w @ st.v_prev[s:e] / w.sum()
-                v_eff = 1.5 * st.v[s:e] - 0.5 * st.v_prev[s:e]
+                # handing over from the FEM, its BDF-2 velocity lags; after a rigid step v is the
+                # rigid motion itself (extrapolating it again grew |L| 0.7 % a step: the bunny)
+                v_eff = st.v[s:e] if st.rigid_window else 1.5 * st.v[s:e] - 0.5 * st.v_prev[s:e]
             else:
                 cp = vp = None
                 v_eff = st.v[s:e]
@@ -482,7 +484,8 @@ class Simulator:
         with torch.no_grad():
             F = neo_hookean.deformation_gradient(torch.from_numpy(q1), mdl.tets_t, mdl.dm_inv)
             diag["min_det_F"] = float(neo_hookean.det3(F).min())
-        return State(st.t + h, q1, v1, st.q.copy(), st.v.copy(), st.kappa, st.obstacle, st.step + 1), diag
+        return State(st.t + h, q1, v1, st.q.copy(), st.v.copy(), st.kappa, st.obstacle, st.step + 1,
+                     rigid_window=True), diag
 
     def _initial_guess(self, q_n: np.ndarray, q_tilde: np.ndarray, t1: float) -> np.ndarray:
         """Newton's start: each body moved by a rigid motion, keeping its current

@@ -27,8 +27,11 @@ class State:
     impact_steps: int = 0
     """consecutive steps up to this state that were sub-stepped for an impact
     (``SimOptions.impact_substeps``; 0 after a plain step)"""
+    rigid_window: bool = False
+    """the step that produced this state was a contact-window (rigid) step"""
 
     def copy(self) -> "State":
         c = lambda a: None if a is None else a.copy()  # noqa: E731
         return State(self.t, self.q.copy(), self.v.copy(), c(self.q_prev), c(self.v_prev), self.kappa,
-                     c(self.obstacle), self.step, self.impact_steps)
+                     c(self.obstacle), self.step, self.impact_steps,
+                     self.rigid_window)
