@@ -386,7 +386,8 @@ def calibrate_knob(engine: str, target: float, rs, *, body: str, normal=None, to
 def calibrate_scene(scene, size: str = "small", *, cache_dir: str | Path | None = CACHE_DIR,
                     refresh: bool = False, progress: bool = False) -> dict:
     """Per engine, the contact parameters whose first rebound of the uniform reference object
-    in the ``construct`` stage matches the stiff FEM baseline's normal restitution there.
+    in the scene's calibration stage (``construct``, or the demo with ``[calibration] stage =
+    "demo"``) matches the stiff FEM baseline's normal restitution there.
 
     The stage is :func:`calibration_scene`'s (first-hit plane only when it has several), the
     body :func:`calibration_body`'s, the normal :func:`calibration_normal`'s; the FEM runs
