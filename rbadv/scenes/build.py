@@ -244,18 +244,16 @@ def build_stage(scene: Scene, stage_name: str, *, size: str = "full", linear_sol
                 return (X - sw.pivot) @ R.T + sw.pivot
 
             handles.append(Handle(b.instance.name, b.handle, motion))
+    def pick(key):  # the stage's override, else the scene's (schema.STAGE_OVERRIDES)
+        v = getattr(stage, key)
+        return getattr(scene, key) if v is None else v
+
     opts = dict(h=stage.h, bdf_order=scene.bdf_order, gravity=None if scene.gravity is None else tuple(scene.gravity),
-                dhat=scene.dhat, kappa=scene.kappa, friction=stage.friction,
-                newton_tol=stage.newton_tol if stage.newton_tol is not None else scene.newton_tol,
+                dhat=scene.dhat, kappa=scene.kappa, friction=stage.friction, newton_tol=pick("newton_tol"),
+                impact_substeps=int(pick("impact_substeps")), impact_window=int(pick("impact_window")),
                 linear_solver=linear_solver)
-    isub = stage.impact_substeps if stage.impact_substeps is not None else scene.impact_substeps
-    if isub != 1:
-        opts["impact_substeps"] = int(isub)
-    iwin = stage.impact_window if stage.impact_window is not None else scene.impact_window
-    if iwin != 1:
-        opts["impact_window"] = int(iwin)
-    if stage.friction > 0:
-        opts["eps_v"] = stage.eps_v if stage.eps_v is not None else scene.eps_v
+    if stage.friction > 0:  # no friction data at all without friction
+        opts["eps_v"] = pick("eps_v")
     opts.update(options or {})
     specs = [BodySpec(b.instance.name, b.mesh) for b in bodies]
     model = build_model(specs, planes=planes, meshes=meshes, handles=handles, options=SimOptions(**opts))

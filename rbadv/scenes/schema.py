@@ -18,6 +18,13 @@ import numpy as np
 from ..material_field import MaterialBounds
 
 OBSTACLE_TYPES = ("plane", "box", "torus", "bin", "mesh")
+STAGE_OVERRIDES = {
+    "newton_tol": dict(lo=0, lo_open=True),
+    "eps_v": dict(lo=0, hi=10.0, lo_open=True),
+    "impact_substeps": dict(lo=1, hi=100000, integer=True),
+    "impact_window": dict(lo=1, hi=1000, integer=True),
+}
+"""scene-level settings a stage may override (None on the Stage: the scene's), with their range"""
 OUTCOME_RULES = ("through_hoop", "in_bin", "stack_standing", "direction")
 OBJECTIVES = ("divergence", "target_x")
 
@@ -214,14 +221,14 @@ def parse_scene(data: dict, path: str) -> Scene:
     if kappa != "adaptive":
         kappa = phys.num("kappa", lo=0, lo_open=True)
     friction = phys.num("friction", 0.0, lo=0.0, hi=10.0)
-    eps_v = phys.num("eps_v", 1e-3, lo=0, hi=10.0, lo_open=True)
+    eps_v = phys.num("eps_v", 1e-3, **STAGE_OVERRIDES["eps_v"])
     integ = r.sub("integrator")
     integ.unknown(["h", "bdf_order", "newton_tol", "impact_substeps", "impact_window"])
     h = integ.num("h", lo=0, hi=1.0, lo_open=True)
     bdf = integ.num("bdf_order", 2, lo=1, hi=2, integer=True)
-    tol = integ.num("newton_tol", 1e-5, lo=0, lo_open=True)
-    isub = integ.num("impact_substeps", 1, lo=1, hi=100000, integer=True)
-    iwin = integ.num("impact_window", 1, lo=1, hi=1000, integer=True)
+    tol = integ.num("newton_tol", 1e-5, **STAGE_OVERRIDES["newton_tol"])
+    isub = integ.num("impact_substeps", 1, **STAGE_OVERRIDES["impact_substeps"])
+    iwin = integ.num("impact_window", 1, **STAGE_OVERRIDES["impact_window"])
     b = r.sub("bounds")
     b.unknown(["E", "nu", "rho", "alpha_min", "optimise_alpha"])
     bl = {}
@@ -300,12 +307,7 @@ def parse_scene(data: dict, path: str) -> Scene:
         stages[sname] = Stage(duration=s.num("duration", lo=0, hi=100, lo_open=True),
                               h=s.num("h", h, lo=0, hi=1.0, lo_open=True),
                               friction=s.num("friction", friction, lo=0, hi=10), bodies=inst, obstacles=obs,
-                              newton_tol=s.num("newton_tol", lo=0, lo_open=True) if "newton_tol" in s.data else None,
-                              eps_v=s.num("eps_v", lo=0, hi=10.0, lo_open=True) if "eps_v" in s.data else None,
-                              impact_substeps=s.num("impact_substeps", lo=1, hi=100000, integer=True)
-                              if "impact_substeps" in s.data else None,
-                              impact_window=s.num("impact_window", lo=1, hi=1000, integer=True)
-                              if "impact_window" in s.data else None)
+                              **{k: s.num(k, **rng) if k in s.data else None for k, rng in STAGE_OVERRIDES.items()})
     out = r.sub("outcome")
     rule = out.str("rule", choices=OUTCOME_RULES)
     outcome = dict(out.data)

@@ -586,6 +586,7 @@ def differentiable_rollout(sim_or_model, material: Material | None = None, steps
     for _ in range(steps):
         st0 = runner.state
         hist = (q_prev, v_prev) if order2 else (None, None)
+        before = None
         if n_sub > 1 and sim._continues_impact(st0):
             impact = True  # the impact's contact goes on: sub-stepped without a trial step
         else:
@@ -605,7 +606,7 @@ def differentiable_rollout(sim_or_model, material: Material | None = None, steps
             # contact began inside this step: redo it in n_sub sub-steps from a BDF restart,
             # each taped with its own h (the discarded step gets no gradient)
             sim.opts = plain
-            runner.state = sim._substep_start(st0, sub_opts.h)
+            runner.state = sim._substep_start(st0, sub_opts.h, before)
             sim.opts = sub_opts
             try:
                 sq, sv, sqp, svp = q, v, None, None

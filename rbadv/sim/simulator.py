@@ -177,14 +177,16 @@ class Simulator:
         without a trial step."""
         return 0 < st.impact_steps < self.opts.impact_window and not self._no_active_pair(st.q, st.obstacle)
 
-    def _substep_start(self, st: State, h_sub: float) -> State:
+    def _substep_start(self, st: State, h_sub: float, touching: set | None = None) -> State:
         """The first sub-step's state: BDF restarted; kappa re-initialised when nothing touches
         at st, else carried at its physical value kappa / weight (a continued impact, or a new
         contact among things already touching: re-balancing kappa with pairs inside dhat would
         inject their barrier energy). The weights: the plain step's, and the sub-steps' after
-        their BDF-1 start (the one _state_after_substeps converts back from)."""
+        their BDF-1 start (the one _state_after_substeps converts back from). ``touching``: the
+        caller's ``_touching`` at st when it has it (None: computed here if needed)."""
         kappa = None
-        if st.kappa is not None and (st.impact_steps > 0 or self._touching(st.q, st.obstacle)):
+        if st.kappa is not None and (st.impact_steps > 0 or
+                                     (self._touching(st.q, st.obstacle) if touching is None else touching)):
             order = 1 if (st.q_prev is None or self.opts.bdf_order == 1) else 2
             kappa = st.kappa * BDFStep(self.opts.bdf_order, h_sub).weight / BDFStep(order, self.opts.h).weight
         return State(st.t, st.q.copy(), st.v.copy(), None, None, kappa, st.obstacle, st.step, st.impact_steps)
@@ -211,14 +213,15 @@ class Simulator:
             if not self._contact_began(before, new, diag["min_distance_m"]):
                 diag["substeps"] = 1
                 return new, diag
-        return self._substep(dataclasses.replace(st, impact_steps=0), diag, failed)
+        return self._substep(dataclasses.replace(st, impact_steps=0), diag, failed, before)
 
-    def _substep(self, st: State, diag: dict, failed: str | None) -> tuple[State, dict]:
-        """Step h as impact_substeps sub-steps from st (``diag``: the discarded trial step's)."""
+    def _substep(self, st: State, diag: dict, failed: str | None, touching: set | None = None) -> tuple[State, dict]:
+        """Step h as impact_substeps sub-steps from st (``diag``: the discarded trial step's;
+        ``touching``: ``_touching`` at st if known)."""
         o = self.opts
         n = int(o.impact_substeps)
         sub_opts = dataclasses.replace(o, h=o.h / n, impact_substeps=1, contact_window=False)
-        sub = self._substep_start(st, sub_opts.h)
+        sub = self._substep_start(st, sub_opts.h, touching)
         diags = []
         self.opts = sub_opts
         try:
