@@ -332,7 +332,8 @@ def calibrate_knob(engine: str, target: float, rs, *, body: str, normal=None, to
     """Bisection (secant-accelerated) on :func:`knob_params` so that ``body``'s first rebound in
     the rigid scene ``rs`` has normal restitution ``target``. A run whose first impact cannot
     be measured (the body still in contact and moving at the end: a strongly damped landing)
-    counts as below any target. Returns (params, e, tangential_ratio, status, reach,
+    counts as below any target; a target of 0 (within ``tol``) is then the dissipative end
+    itself. Returns (params, e, tangential_ratio, status, reach,
     evaluations); status "ok" or "out_of_reach" (the nearest end is returned and ``reach`` is
     [e at the dissipative end or None, e at the elastic end])."""
     from rbadv.rigid.restitution import measure_restitution
@@ -360,6 +361,11 @@ def calibrate_knob(engine: str, target: float, rs, *, body: str, normal=None, to
     if m_hi is not None and target <= m_hi[0] + tol:
         st = "ok" if abs(m_hi[0] - target) <= tol else "out_of_reach"
         return knob_params(engine, hi), m_hi[0], m_hi[1], st, reach, n[0]
+    if target <= tol and m_hi is None:
+        # e = 0 asked for and the dissipative end has no rebound at all: that end, not the first
+        # knob position whose rebound rounds to 0 (PyBullet gives e = 0 at 0.1 m/s from a
+        # restitution of 0.25 down; a struck stack still bounces at 0.25)
+        return knob_params(engine, hi), 0.0, None, "ok", reach, n[0]
     best = (lo, m_lo)
     e_lo, e_hi = m_lo[0], (None if m_hi is None else m_hi[0])
     for _ in range(max_iter):
@@ -424,6 +430,8 @@ def calibrate_scene(scene, size: str = "small", *, cache_dir: str | Path | None 
     normal = calibration_normal(cscene, stage)
     g = np.zeros(3) if scene.gravity is None else np.asarray(scene.gravity, float)
     sm = build_stage(cscene, stage, size=size)
+    if scene.calibration_restitution is not None:
+        return _calibrate_to_stated(scene, cscene, sm, stage, body, normal, kept, key, size, cache)
     errors, fem = {}, None
     for which in ("stiff", "reference"):
         # the stiff baseline is the target; if its run fails, the uniform reference's FEM
@@ -459,13 +467,36 @@ def calibrate_scene(scene, size: str = "small", *, cache_dir: str | Path | None 
                target=dict(source=source, body=body, fem_steps=traj.num_samples - 1, stage_steps=sm.steps,
                            fem_wall_s=fem_wall,
                            normal_given=None if normal is None else normal.tolist(), **_impact_dict(fem)))
+    _calibrate_engines(out, fem.e_normal, rs, body, normal)
+    _write_cache(cache, out)
+    return out
+
+
+def _calibrate_engines(out: dict, target_e: float, rs, body: str, normal) -> None:
     for engine in ENGINES:
         t1 = time.perf_counter()
-        params, e, tan, status, reach, iters = calibrate_knob(engine, fem.e_normal, rs, body=body, normal=normal)
+        params, e, tan, status, reach, iters = calibrate_knob(engine, target_e, rs, body=body, normal=normal)
         knob = "damping" if engine == "mujoco" else "restitution"
         out[engine] = dict(knob=knob, value=float(getattr(params, knob)), params=dataclasses.asdict(params),
                            e_normal=float(e), tangential_ratio=None if tan is None else float(tan),
                            status=status, reach=reach, evaluations=iters, wall_s=time.perf_counter() - t1)
+
+
+def _calibrate_to_stated(scene, cscene, sm, stage: str, body: str, normal, kept, key: str, size: str,
+                         cache: Path | None) -> dict:
+    """The engines tuned to the scene's ``[calibration] restitution`` (no FEM run): the target's
+    ``source`` is "scene" and its ``reason`` the file's."""
+    from rbadv.rigid.from_scene import rigid_scene_from_stage
+
+    e = float(scene.calibration_restitution)
+    st = cscene.construct if stage == "construct" else cscene.demo
+    duration = RIGID_CALIBRATION_SPAN * st.duration if stage == "construct" else st.duration
+    rs = rigid_scene_from_stage(sm, "reference", duration=duration)
+    out = dict(key=key, version=CALIBRATION_VERSION, scene=scene.name, size=size, stage=stage, status="ok",
+               obstacles=kept, rigid_duration_s=float(rs.duration), errors={},
+               target=dict(source="scene", body=body, e_normal=e, reason=scene.calibration_reason,
+                           normal_given=None if normal is None else normal.tolist()))
+    _calibrate_engines(out, e, rs, body, normal)
     _write_cache(cache, out)
     return out
 
@@ -764,7 +795,8 @@ def _calibration_line(cal: dict) -> str:
         return f"none, {why} (engine defaults: " + ", ".join(f"{e} {cal[e]['knob']} = {cal[e]['value']:.6g}"
                                                               for e in ENGINES) + ")"
     t = cal["target"]
-    src = "FEM stiff" if t["source"] == "fem_stiff" else f"{t['source']} (stiff FEM failed: {cal['errors']})"
+    src = {"fem_stiff": "FEM stiff", "scene": "stated by the scene"}.get(
+        t["source"], f"{t['source']} (stiff FEM failed: {cal['errors']})")
     head = f"{src} e = {t['e_normal']:.4f} ({t['body']} on {', '.join(cal.get('obstacles', []))}, {cal.get('stage', 'construct')})"
     return head + "; " + "; ".join(
         f"{e}: {cal[e]['knob']} = {cal[e]['value']:.6g} -> e = {cal[e]['e_normal']:.4f}"

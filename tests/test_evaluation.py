@@ -13,8 +13,10 @@ import pytest
 
 from rbadv.evaluation import (
     RUN_NAMES,
+    _calibration_line,
     calibrate_scene,
     calibration_scene,
+    knob_params,
     max_deviation,
     resolve_material,
 )
@@ -215,6 +217,25 @@ def test_calibration_on_the_demo_stage(tmp_path):
         else:  # an energy-gaining FEM bounce off a static board: the engines' elastic end is used
             assert c["status"] == "out_of_reach" and c["reach"][1] < t["e_normal"]
             assert abs(c["e_normal"] - c["reach"][1]) < 1e-3
+
+
+def test_calibration_to_a_stated_restitution(tmp_path):
+    """[calibration] restitution: no FEM run, the engines are tuned to the stated e (the record's
+    target says the scene stated it, and why); the cubes' scene states e = 0."""
+    import dataclasses
+
+    assert load_scene("cubes").calibration_restitution == 0.0
+    ball = dataclasses.replace(load_scene("ball"), calibration_restitution=0.5, calibration_reason="a test")
+    cal = calibrate_scene(ball, "small", cache_dir=tmp_path)
+    t = cal["target"]
+    assert t["source"] == "scene" and t["e_normal"] == 0.5 and t["reason"] == "a test" and "fem_steps" not in t
+    for engine in ("mujoco", "pybullet"):
+        assert cal[engine]["status"] == "ok" and abs(cal[engine]["e_normal"] - 0.5) < 1e-3
+    assert "stated by the scene e = 0.5000" in _calibration_line(cal)
+    # e = 0: each engine's dissipative end, not the first setting whose slow rebound rounds to 0
+    # (PyBullet's 0.1 m/s drop gives e = 0 from restitution 0.25 down; the struck stack then tips)
+    cubes = calibrate_scene(load_scene("cubes"), "small", cache_dir=tmp_path)
+    assert cubes["pybullet"]["value"] == 0.0 and cubes["mujoco"]["value"] == knob_params("mujoco", 1.0).damping
 
 
 def _cli(*args, cwd):

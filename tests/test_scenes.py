@@ -66,6 +66,12 @@ def _data(name):
     (lambda d: d["demo"].__setitem__("impact_substeps", 2.5), "demo.impact_substeps", "integer"),
     (lambda d: d["integrator"].__setitem__("impact_window", 0), "integrator.impact_window", "outside"),
     (lambda d: d.__setitem__("calibration", {"stage": "both"}), "calibration.stage", "not one of construct, demo"),
+    (lambda d: d.__setitem__("calibration", {"restitution": 1.5, "reason": "x"}), "calibration.restitution",
+     "outside"),
+    (lambda d: d.__setitem__("calibration", {"restitution": 0.5}), "calibration.reason", "not a string"),
+    (lambda d: d["integrator"].__setitem__("max_newton_iterations", 0), "integrator.max_newton_iterations",
+     "outside"),
+    (lambda d: d["demo"].__setitem__("max_newton_iterations", 10.5), "demo.max_newton_iterations", "integer"),
 ])
 def test_bad_scene_names_file_key_and_range(mutate, key, words):
     """Errors name the file, the key and what is allowed; nothing is silently fixed."""
@@ -194,3 +200,14 @@ def test_contact_window_ignores_a_static_obstacle_near_a_plane():
     assert sim._rigid_step(st) is not None
     low = dataclasses.replace(st, q=st.q - [0.0, 0.0, st.q[:, 2].min() - 0.01])  # 1 cm above the ground
     assert sim._rigid_step(low) is None
+
+
+def test_newton_budget_reaches_the_stage_that_overrides_it():
+    """[integrator] max_newton_iterations is the scene's budget, a stage may override it (the
+    cubes' demo: 1000 for the stiff baseline's strike), and it reaches SimOptions."""
+    from rbadv.scenes.build import build_stage
+
+    cubes = load_scene("cubes")
+    assert cubes.max_newton_iterations == 300 and cubes.demo.max_newton_iterations == 1000
+    assert build_stage(cubes, "construct", size="small").model.options.max_newton_iterations == 300
+    assert build_stage(cubes, "demo", size="small").model.options.max_newton_iterations == 1000

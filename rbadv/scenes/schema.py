@@ -23,6 +23,7 @@ STAGE_OVERRIDES = {
     "eps_v": dict(lo=0, hi=10.0, lo_open=True),
     "impact_substeps": dict(lo=1, hi=100000, integer=True),
     "impact_window": dict(lo=1, hi=1000, integer=True),
+    "max_newton_iterations": dict(lo=1, hi=100000, integer=True),
 }
 """scene-level settings a stage may override (None on the Stage: the scene's), with their range"""
 OUTCOME_RULES = ("through_hoop", "in_bin", "stack_standing", "direction")
@@ -167,6 +168,8 @@ class Stage:
     """stage override of the friction's static-to-dynamic velocity eps_v [m/s] (None: the scene's)"""
     impact_substeps: int | None = None
     """stage override of SimOptions.impact_substeps (None: the scene's)"""
+    max_newton_iterations: int | None = None
+    """stage override of SimOptions.max_newton_iterations (None: the scene's)"""
     impact_window: int | None = None
     """stage override of SimOptions.impact_window (None: the scene's)"""
 
@@ -194,8 +197,15 @@ class Scene:
     """integrator: sub-steps for a step in which contact begins (SimOptions.impact_substeps)"""
     impact_window: int = 1
     """integrator: most consecutive steps sub-stepped per impact (SimOptions.impact_window)"""
+    max_newton_iterations: int = 300
+    """integrator: Newton budget per step (SimOptions.max_newton_iterations)"""
     calibration_stage: str = "construct"
     """stage whose first rebound the rigid engines are calibrated on ([calibration] stage)"""
+    calibration_restitution: float | None = None
+    """[calibration] restitution: the normal restitution e in [0, 1] the engines are tuned to,
+    stated by the scene instead of measured on the stiff FEM (None: measured)"""
+    calibration_reason: str | None = None
+    """why the scene states its restitution ([calibration] reason, required with it)"""
 
     def stage(self, name: str) -> Stage:
         if name not in ("construct", "demo"):
@@ -223,12 +233,13 @@ def parse_scene(data: dict, path: str) -> Scene:
     friction = phys.num("friction", 0.0, lo=0.0, hi=10.0)
     eps_v = phys.num("eps_v", 1e-3, **STAGE_OVERRIDES["eps_v"])
     integ = r.sub("integrator")
-    integ.unknown(["h", "bdf_order", "newton_tol", "impact_substeps", "impact_window"])
+    integ.unknown(["h", "bdf_order", "newton_tol", "impact_substeps", "impact_window", "max_newton_iterations"])
     h = integ.num("h", lo=0, hi=1.0, lo_open=True)
     bdf = integ.num("bdf_order", 2, lo=1, hi=2, integer=True)
     tol = integ.num("newton_tol", 1e-5, **STAGE_OVERRIDES["newton_tol"])
     isub = integ.num("impact_substeps", 1, **STAGE_OVERRIDES["impact_substeps"])
     iwin = integ.num("impact_window", 1, **STAGE_OVERRIDES["impact_window"])
+    maxit = integ.num("max_newton_iterations", 300, **STAGE_OVERRIDES["max_newton_iterations"])
     b = r.sub("bounds")
     b.unknown(["E", "nu", "rho", "alpha_min", "optimise_alpha"])
     bl = {}
@@ -272,7 +283,8 @@ def parse_scene(data: dict, path: str) -> Scene:
     stages = {}
     for sname in ("construct", "demo"):
         s = r.sub(sname)
-        s.unknown(["duration", "h", "friction", "eps_v", "newton_tol", "impact_substeps", "impact_window", "bodies",
+        s.unknown(["duration", "h", "friction", "eps_v", "newton_tol", "impact_substeps", "impact_window",
+                   "max_newton_iterations", "bodies",
                    "obstacles"])
         inst = []
         for br in s.list("bodies"):
@@ -316,17 +328,21 @@ def parse_scene(data: dict, path: str) -> Scene:
     kind = obj.str("kind", choices=OBJECTIVES)
     objective = dict(obj.data)
     cal = r.sub("calibration", required=False)
-    cal_stage = "construct"
+    cal_stage, cal_e, cal_why = "construct", None, None
     if cal is not None:
-        cal.unknown(["stage"])
+        cal.unknown(["stage", "restitution", "reason"])
         cal_stage = cal.str("stage", "construct", choices=("construct", "demo"))
+        if "restitution" in cal.data:
+            cal_e = cal.num("restitution", lo=0, hi=1)
+            cal_why = cal.str("reason")  # a stated target needs its reason in the file
     if kind == "target_x":
         obj.str("body")
         obj.num("target", 0.0)
     return Scene(name=name, path=path, description=str(data.get("description", "")), templates=templates,
                  gravity=gravity, dhat=dhat, kappa=kappa, bdf_order=bdf, newton_tol=tol, bounds=bounds,
                  construct=stages["construct"], demo=stages["demo"], outcome=outcome, objective=objective, eps_v=eps_v,
-                 impact_substeps=isub, impact_window=iwin, calibration_stage=cal_stage)
+                 impact_substeps=isub, impact_window=iwin, max_newton_iterations=maxit, calibration_stage=cal_stage,
+                 calibration_restitution=cal_e, calibration_reason=cal_why)
 
 
 def _obstacle_params(o: _Reader, typ: str) -> dict:
