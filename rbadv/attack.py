@@ -64,7 +64,8 @@ class AttackConfig:
     orientation_weight: float = 1.0
     """weight of the divergence's non-centre-of-mass part (``AttackEnv``; 0: direction of travel only)"""
     init_field: str | None = None
-    """start from this material field (.npz, ``MaterialField.save``) instead of the noisy reference"""
+    """start from this material field (.npz, ``MaterialField.save``) or structured field
+    (``rattle[:ALPHA[:SKIN]]``, ``rbadv.structured_fields``) instead of the noisy reference"""
 
     def validate(self) -> None:
         def bad(name, v, allowed):
@@ -94,7 +95,12 @@ class AttackConfig:
         if not (isinstance(w, (int, float)) and math.isfinite(w) and w >= 0):
             bad("orientation_weight", w, "a finite number >= 0")
         if self.init_field is not None and not Path(self.init_field).is_file():
-            bad("init_field", self.init_field, "an existing .npz material field")
+            from .structured_fields import parse_spec
+
+            try:
+                parse_spec(self.init_field)
+            except ValueError:
+                bad("init_field", self.init_field, "an existing .npz material field or rattle[:ALPHA[:SKIN]]")
 
 
 class Adam:
@@ -160,6 +166,11 @@ def _record(k: int, ev, wall_s: float, kind: str) -> dict:
 def initial_field(env, cfg: AttackConfig) -> np.ndarray:
     """``cfg.init_field`` normalised, or the reference's normalised field plus seeded uniform noise
     of amplitude ``init_noise``, clipped."""
+    if cfg.init_field is not None and not Path(cfg.init_field).is_file():  # a structured field
+        from .structured_fields import structured_field
+
+        fld, _ = structured_field(env.scene, cfg.size, cfg.init_field)
+        return fld.to_normalised(env.bounds)
     if cfg.init_field is not None:
         from .material_field import load_material
 

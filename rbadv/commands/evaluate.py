@@ -20,9 +20,10 @@ from pathlib import Path
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("scene", help="scene name (envs/<scene>.toml: ball, star, bunny, cubes, bat) or path")
-    parser.add_argument("--material", default="reference", metavar="PATH|reference|random:SEED",
+    parser.add_argument("--material", default="reference", metavar="PATH|reference|random:SEED|rattle[:ALPHA[:SKIN]]",
                         help="adversarial input: a MaterialField .npz on the attacked template's mesh at --size,"
-                             " 'reference', or 'random:SEED' (a random field projected onto the reference's moments)")
+                             " 'reference', 'random:SEED' (a random field projected onto the reference's moments)"
+                             " or a structured field (rbadv.structured_fields)")
     parser.add_argument("--size", choices=("full", "small"), default="full", help="mesh size (default full)")
     parser.add_argument("--json", action="store_true", help="print only the report's JSON on stdout")
     parser.add_argument("--out", metavar="DIR", help="output folder (default logs/evaluate-SCENE-SIZE-TIMESTAMP)")

@@ -1,4 +1,4 @@
-"""``rbadv simulate SCENE --stage construct|demo [--material reference|stiff|PATH]``.
+"""``rbadv simulate SCENE --stage construct|demo [--material reference|stiff|PATH|rattle[:ALPHA[:SKIN]]]``.
 
 Runs a scene stage with the FEM simulator, shows progress (stderr), prints a summary and
 writes ``logs/<run>/report.json``, a trajectory ``.npz``, rerun ``.rrd`` and ``.mcap`` logs
@@ -17,7 +17,8 @@ import numpy as np
 def add_arguments(p):
     p.add_argument("scene", help="scene name (envs/NAME.toml) or path to a scene file")
     p.add_argument("--stage", choices=("construct", "demo"), default="construct")
-    p.add_argument("--material", default="reference", help="reference | stiff | PATH to a material .npz")
+    p.add_argument("--material", default="reference", help="reference | stiff | PATH to a material .npz | rattle[:ALPHA[:SKIN]]"
+                   " (a structured field, rbadv.structured_fields)")
     p.add_argument("--size", choices=("full", "small"), default="full", help="small: the reduced-size meshes")
     p.add_argument("--out", type=Path, default=None, help="output folder (default logs/<scene>-<stage>-<time>)")
     p.add_argument("--no-logs", action="store_true", help="skip the .rrd/.mcap files")
@@ -51,8 +52,12 @@ def run_stage(scene_name: str, stage: str, material: str = "reference", *, size:
     which = material
     if material not in ("reference", "stiff"):
         from rbadv.material_field import load_material
+        from rbadv.structured_fields import STRUCTURED, structured_field
 
-        field, _ = load_material(material)
+        if material.split(":")[0] in STRUCTURED and not Path(material).exists():
+            field, _ = structured_field(scene, size, material)
+        else:
+            field, _ = load_material(material)
         which = "adversarial"
     sim = sm.simulator(which, field)
     out = out or Path("logs") / f"{scene.name}-{stage}-{material if which != 'adversarial' else 'adv'}-{time.strftime('%Y%m%d-%H%M%S')}"

@@ -1,0 +1,107 @@
+"""Structured material fields: hand-designed, moment-exact starting points for an attack.
+
+``rattle``: a stiff skin, a soft and nearly empty layer, and a dense stiff core that shares no
+vertex with the skin, so that the core hangs in the layer. At an impact the skin stops while
+the core keeps its momentum, and the body leaves the obstacle with less of it: the ball's
+first rebound in its construct stage falls from e = 0.81 (uniform reference) to 0.40 (small
+mesh, ``skin = 2``, soft occupancy 0.02), and its demo misses the hoop (README, "Attacks").
+For that the layer must be softer than the core's inertia over one step, k < m / h² (with
+h = 10 ms a layer of alpha 0.05 (E alpha³ = 3e5 Pa) still moved the core with the skin).
+
+The field: skin and core at the largest E, the layer at the smallest E and occupancy
+``alpha_soft`` (reference density), every tet at the reference's Poisson ratio; the skin's and
+the core's densities are solved for the reference's mass and trace of the second moment, and
+the result is projected onto all ten moments (``project_material_field``). A mesh too coarse
+to hold a core apart from the skin, or densities outside the bounds, raise ``ValueError``
+naming the parameter and what would be needed.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from .material_field import MaterialBounds, MaterialField
+
+STRUCTURED = ("rattle",)
+
+
+def rattle_parts(tets: np.ndarray, surface_vertices: np.ndarray, num_vertices: int, skin: int = 2):
+    """Boolean masks (skin, layer, core) over the tets: skin = tets with at least ``skin`` vertices
+    on the surface, core = tets with no vertex of a skin tet, layer = the rest."""
+    if skin not in (1, 2, 3):
+        raise ValueError(f"skin: {skin!r} is not 1, 2 or 3 (surface vertices a skin tet has at least)")
+    T = np.asarray(tets)
+    on = np.zeros(num_vertices, bool)
+    on[np.asarray(surface_vertices)] = True
+    skin_t = on[T].sum(1) >= skin
+    near = np.zeros(num_vertices, bool)
+    near[T[skin_t].ravel()] = True
+    core = ~near[T].any(1)
+    return skin_t, ~skin_t & ~core, core
+
+
+def rattle_field(mesh, bounds: MaterialBounds, reference, *, alpha_soft: float = 0.02, skin: int = 2):
+    """The rattle field on ``mesh`` (a ``TetMesh``) for the uniform ``reference`` (E, nu, rho) within
+    ``bounds``; returns (MaterialField, MomentProjection record)."""
+    from .moments import moment_matrix, project_material_field
+
+    if not bounds.optimise_alpha:
+        raise ValueError("rattle: the scene keeps alpha = 1 (bounds.optimise_alpha = false); a rattle needs a"
+                         " low-occupancy layer")
+    a_lo, a_hi = bounds.range("alpha")
+    if not (np.isfinite(alpha_soft) and a_lo <= alpha_soft <= a_hi):
+        raise ValueError(f"alpha_soft: {alpha_soft!r} outside the allowed range [{a_lo:g}, {a_hi:g}]")
+    X, T, V = mesh.vertices, mesh.tets, mesh.volumes
+    skin_t, layer, core = rattle_parts(T, mesh.surface_vertices, len(X), skin)
+    if not core.any() or not layer.any():
+        raise ValueError(f"rattle: with skin = {skin} the mesh ({len(T)} tets) has no core apart from its skin"
+                         f" (core tets {int(core.sum())}, layer tets {int(layer.sum())}); a larger skin (up to 3:"
+                         " fewer skin tets) or a finer mesh")
+    E_lo, E_hi = bounds.range("E")
+    r_lo, r_hi = bounds.range("rho")
+    n = len(T)
+    E = np.where(layer, E_lo, E_hi)
+    nu = np.full(n, float(reference.nu))
+    alpha = np.where(layer, float(alpha_soft), 1.0)
+    rho = np.full(n, float(reference.rho))
+    # skin and core densities for the reference's mass and trace of the second moment
+    ctr = X[T].mean(1)
+    c0 = (V[:, None] * ctr).sum(0) / V.sum()
+    r2 = ((ctr - c0) ** 2).sum(1)
+    w_layer = rho[layer] * alpha[layer] * V[layer]
+    A2 = np.array([[V[core].sum(), V[skin_t].sum()], [(V * r2)[core].sum(), (V * r2)[skin_t].sum()]])
+    b2 = np.array([reference.rho * V.sum() - w_layer.sum(), reference.rho * (V * r2).sum() - (w_layer * r2[layer]).sum()])
+    rho_core, rho_skin = np.linalg.solve(A2, b2)
+    for name, v in (("core", rho_core), ("skin", rho_skin)):
+        if not r_lo <= v <= r_hi:
+            raise ValueError(f"rattle: the {name} would need rho = {v:.6g} kg/m^3, outside the allowed range"
+                             f" [{r_lo:g}, {r_hi:g}] (skin = {skin}, alpha_soft = {alpha_soft:g})")
+    rho[core], rho[skin_t] = rho_core, rho_skin
+    raw = MaterialField(E, nu, rho, alpha)
+    m_ref = moment_matrix(X, T) @ (np.full(n, float(reference.rho)) * V)
+    return project_material_field(raw, X, T, bounds, m_ref, volumes=V)
+
+
+def parse_spec(spec: str) -> tuple[str, dict]:
+    """``"rattle"``, ``"rattle:ALPHA"`` or ``"rattle:ALPHA:SKIN"`` -> ("rattle", kwargs)."""
+    parts = spec.split(":")
+    if parts[0] not in STRUCTURED or len(parts) > 3:
+        raise ValueError(f"structured field: {spec!r} is not rattle[:ALPHA[:SKIN]]")
+    kw = {}
+    try:
+        if len(parts) > 1:
+            kw["alpha_soft"] = float(parts[1])
+        if len(parts) > 2:
+            kw["skin"] = int(parts[2])
+    except ValueError:
+        raise ValueError(f"structured field: {spec!r} is not rattle[:ALPHA[:SKIN]] (ALPHA a number, SKIN 1-3)") from None
+    return parts[0], kw
+
+
+def structured_field(scene, size: str, spec: str):
+    """The scene's attacked template at ``size`` with the structured field ``spec``: (field, record)."""
+    from .scenes.build import template_mesh
+
+    kind, kw = parse_spec(spec)
+    tname = scene.attacked_template
+    mesh = template_mesh(scene, tname, size)
+    return rattle_field(mesh, scene.bounds, scene.templates[tname].reference, **kw)
