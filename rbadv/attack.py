@@ -65,7 +65,7 @@ class AttackConfig:
     """weight of the divergence's non-centre-of-mass part (``AttackEnv``; 0: direction of travel only)"""
     init_field: str | None = None
     """start from this material field (.npz, ``MaterialField.save``) or structured field
-    (``rattle[:ALPHA[:SKIN]]``, ``rbadv.structured_fields``) instead of the noisy reference"""
+    (``rattle[:ALPHA[:SKIN]]``, ``porous[:E]``: ``rbadv.structured_fields``) instead of the noisy reference"""
 
     def validate(self) -> None:
         def bad(name, v, allowed):
@@ -100,7 +100,7 @@ class AttackConfig:
             try:
                 parse_spec(self.init_field)
             except ValueError:
-                bad("init_field", self.init_field, "an existing .npz material field or rattle[:ALPHA[:SKIN]]")
+                bad("init_field", self.init_field, "an existing .npz material field, rattle[:ALPHA[:SKIN]] or porous[:E]")
 
 
 class Adam:

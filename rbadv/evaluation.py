@@ -159,7 +159,7 @@ def resolve_material(scene, spec: str, size: str = "small") -> MaterialInput:
     else:
         p = Path(spec)
         if not p.exists():
-            raise ValueError(f"material: {spec!r} is neither 'reference', 'random:SEED', rattle[:ALPHA[:SKIN]]"
+            raise ValueError(f"material: {spec!r} is neither 'reference', 'random:SEED', rattle[:ALPHA[:SKIN]], porous[:E]"
                              " nor an existing file")
         fld, _ = load_material(p)
         if fld.num_tets != mesh.num_tets:

@@ -1,5 +1,8 @@
 """Structured material fields: hand-designed, moment-exact starting points for an attack.
 
+``porous``: uniform, at the largest density and the occupancy that gives the reference's mass
+per volume (``porous_field``): the softest body with the reference's mass distribution.
+
 ``rattle``: a stiff skin, a soft and nearly empty layer, and a dense stiff core that shares no
 vertex with the skin, so that the core hangs in the layer. At an impact the skin stops while
 the core keeps its momentum, and the body leaves the obstacle with less of it: the ball's
@@ -21,7 +24,7 @@ import numpy as np
 
 from .material_field import MaterialBounds, MaterialField
 
-STRUCTURED = ("rattle",)
+STRUCTURED = ("rattle", "porous")
 
 
 def rattle_parts(tets: np.ndarray, surface_vertices: np.ndarray, num_vertices: int, skin: int = 2):
@@ -81,19 +84,45 @@ def rattle_field(mesh, bounds: MaterialBounds, reference, *, alpha_soft: float =
     return project_material_field(raw, X, T, bounds, m_ref, volumes=V)
 
 
+def porous_field(num_tets: int, bounds: MaterialBounds, reference, *, E: float | None = None) -> MaterialField:
+    """The uniform porous body: the largest density with occupancy alpha = rho_ref / rho_max, so
+    rho alpha is the reference's in every tet (all ten moments equal by construction), Young's
+    modulus ``E`` (default the smallest) and the reference's Poisson ratio: stiffness E alpha³
+    (2.5e9 x 0.011 = 2.7e7 Pa for rho_ref 2500, rho_max 11300). Its contacts last several steps
+    of h = 10 ms instead of one and BDF-2 takes energy out of them: the bunny's construct
+    rebound falls from 8.3 to 4.5 m/s (E = 1e10), the cubes' stack is thrown (README)."""
+    if not bounds.optimise_alpha:
+        raise ValueError("porous: the scene keeps alpha = 1 (bounds.optimise_alpha = false)")
+    E_lo, E_hi = bounds.range("E")
+    E = E_lo if E is None else float(E)
+    if not (np.isfinite(E) and E_lo <= E <= E_hi):
+        raise ValueError(f"E: {E:g} outside the allowed range [{E_lo:g}, {E_hi:g}] Pa")
+    r_lo, r_hi = bounds.range("rho")
+    a_lo, _ = bounds.range("alpha")
+    alpha = float(reference.rho) / r_hi
+    if not a_lo <= alpha <= 1.0:
+        raise ValueError(f"porous: occupancy rho_ref / rho_max = {alpha:.6g} outside [{a_lo:g}, 1]")
+    return MaterialField.uniform(num_tets, E, float(reference.nu), r_hi, alpha)
+
+
 def parse_spec(spec: str) -> tuple[str, dict]:
-    """``"rattle"``, ``"rattle:ALPHA"`` or ``"rattle:ALPHA:SKIN"`` -> ("rattle", kwargs)."""
+    """``rattle[:ALPHA[:SKIN]]`` or ``porous[:E]`` -> (kind, kwargs)."""
     parts = spec.split(":")
-    if parts[0] not in STRUCTURED or len(parts) > 3:
-        raise ValueError(f"structured field: {spec!r} is not rattle[:ALPHA[:SKIN]]")
+    usage = "rattle[:ALPHA[:SKIN]] or porous[:E]"
+    if parts[0] not in STRUCTURED or len(parts) > (3 if parts[0] == "rattle" else 2):
+        raise ValueError(f"structured field: {spec!r} is not {usage}")
     kw = {}
     try:
-        if len(parts) > 1:
-            kw["alpha_soft"] = float(parts[1])
-        if len(parts) > 2:
-            kw["skin"] = int(parts[2])
+        if parts[0] == "porous":
+            if len(parts) > 1:
+                kw["E"] = float(parts[1])
+        else:
+            if len(parts) > 1:
+                kw["alpha_soft"] = float(parts[1])
+            if len(parts) > 2:
+                kw["skin"] = int(parts[2])
     except ValueError:
-        raise ValueError(f"structured field: {spec!r} is not rattle[:ALPHA[:SKIN]] (ALPHA a number, SKIN 1-3)") from None
+        raise ValueError(f"structured field: {spec!r} is not {usage} (ALPHA, E numbers, SKIN 1-3)") from None
     return parts[0], kw
 
 
@@ -104,4 +133,11 @@ def structured_field(scene, size: str, spec: str):
     kind, kw = parse_spec(spec)
     tname = scene.attacked_template
     mesh = template_mesh(scene, tname, size)
-    return rattle_field(mesh, scene.bounds, scene.templates[tname].reference, **kw)
+    ref = scene.templates[tname].reference
+    if kind == "porous":
+        from .moments import moment_matrix, project_material_field
+
+        fld = porous_field(mesh.num_tets, scene.bounds, ref, **kw)
+        m_ref = moment_matrix(mesh.vertices, mesh.tets) @ (np.full(mesh.num_tets, float(ref.rho)) * mesh.volumes)
+        return project_material_field(fld, mesh.vertices, mesh.tets, scene.bounds, m_ref, volumes=mesh.volumes)
+    return rattle_field(mesh, scene.bounds, ref, **kw)

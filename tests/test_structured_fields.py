@@ -1,4 +1,4 @@
-"""Structured starting fields (rbadv.structured_fields): the rattle."""
+"""Structured starting fields (rbadv.structured_fields): the rattle and the porous body."""
 from __future__ import annotations
 
 import numpy as np
@@ -9,7 +9,7 @@ from rbadv.moments import body_size, moment_matrix, moment_scales, relative_mome
 from rbadv.scenes import load_scene
 from rbadv.scenes.build import build_stage, template_mesh
 from rbadv.scenes.outcome import rigid_motion
-from rbadv.structured_fields import parse_spec, rattle_field, rattle_parts, structured_field
+from rbadv.structured_fields import parse_spec, rattle_parts, structured_field
 
 
 def test_rattle_is_moment_exact_in_bounds_and_its_core_hangs_in_the_layer():
@@ -39,6 +39,8 @@ def test_rattle_is_moment_exact_in_bounds_and_its_core_hangs_in_the_layer():
     ("ball", "small", "rattle:2", "alpha_soft"),
     ("ball", "small", "rattle:0.02:4", "skin"),
     ("cubes", "small", "rattle", "outside the allowed range [800, 11300]"),
+    ("star", "small", "porous", "alpha = 1"),
+    ("bunny", "small", "porous:1e14", "E: 1e+14 outside the allowed range [2.5e+09, 6.5e+11] Pa"),
 ])
 def test_rattle_refuses_what_it_cannot_build(scene, size, spec, words):
     with pytest.raises(ValueError, match=None) as ei:
@@ -46,10 +48,22 @@ def test_rattle_refuses_what_it_cannot_build(scene, size, spec, words):
     assert words in str(ei.value), str(ei.value)
 
 
+def test_porous_is_uniform_with_the_reference_mass_per_volume():
+    """porous: rho = rho_max, alpha = rho_ref / rho_max in every tet, so rho alpha and all ten
+    moments are the reference's; the stiffness E alpha^3 is what changes."""
+    cubes = load_scene("cubes")
+    fld, rec = structured_field(cubes, "small", "porous")
+    fld.validate(cubes.bounds)
+    assert rec.max_relative_error < 1e-12
+    assert np.allclose(fld.rho * fld.alpha, 2500.0, rtol=1e-12) and (fld.E == 2.5e9).all()
+    assert np.allclose(fld.E * fld.alpha**3, 2.5e9 * (2500.0 / 11300.0) ** 3)
+
+
 def test_rattle_specs_parse_and_reach_the_attack_config(tmp_path):
     assert parse_spec("rattle") == ("rattle", {})
     assert parse_spec("rattle:0.05:3") == ("rattle", {"alpha_soft": 0.05, "skin": 3})
-    for bad in ("rattle:x", "shell:0.1", "rattle:0.1:2:9"):
+    assert parse_spec("porous:1e10") == ("porous", {"E": 1e10})
+    for bad in ("rattle:x", "shell:0.1", "rattle:0.1:2:9", "porous:1e10:2", "porous:soft"):
         with pytest.raises(ValueError):
             parse_spec(bad)
     AttackConfig("ball", init_field="rattle:0.02").validate()

@@ -25,7 +25,7 @@ def add_arguments(p):
                    help="simulate at most this many construct steps (default: the whole stage)")
     p.add_argument("--orientation-weight", type=float, default=None,
                    help="weight of the divergence's orientation part (default 1; 0: centre-of-mass path only)")
-    p.add_argument("--init-field", default=None, help="start from this material field .npz or a structured field rattle[:ALPHA[:SKIN]]"
+    p.add_argument("--init-field", default=None, help="start from this material field .npz or a structured field rattle[:ALPHA[:SKIN]] | porous[:E]"
                    " (default: noisy reference)")
     p.add_argument("--resume", type=Path, default=None, help="continue the run in this folder")
     p.add_argument("--out", type=Path, default=None, help="run folder (default logs/attack-<scene>-<size>-<time>)")

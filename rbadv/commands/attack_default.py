@@ -1,7 +1,7 @@
 """``rbadv attack-default``: the README's main job, a small attack end to end.
 
-The ball scene at its reduced size, a handful of Adam iterations on the whole construct stage,
-then the logs and the evaluation (``rbadv.evaluation``: the 1.5 s demo in MuJoCo, PyBullet and the
+The ball scene at its reduced size, a handful of Adam iterations on the whole construct stage
+from the rattle field, then the logs and the evaluation (``rbadv.evaluation``: the 1.5 s demo in MuJoCo, PyBullet and the
 FEM). Measured on the shared 2-core machine: ~1.5 min of attack, ~10 min of evaluation (three
 150-step FEM demos); ``--no-evaluate`` stops after the attack.
 """
@@ -10,7 +10,11 @@ from __future__ import annotations
 import time
 from pathlib import Path
 
-DEFAULT = dict(scene="ball", size="small", iterations=4, lr=0.1)
+DEFAULT = dict(scene="ball", size="small", iterations=4, lr=0.003, init_field="rattle:0.02")
+"""from the rattle (``rbadv.structured_fields``): the ball whose FEM demo misses the hoop. From the
+noisy reference the same 4 iterations move the divergence 9.7e-9 -> 2e-7 m^2 and every source keeps
+the ball in the hoop; from the rattle a step of lr 0.05 in the normalised field already stiffens the
+soft layer (alpha 0.02 -> 0.045, stiffness x 8) and loses the effect, hence the small step."""
 
 
 def add_arguments(p):
@@ -26,7 +30,8 @@ def run(args) -> int:
 
     cfg = AttackConfig(**{**DEFAULT, "iterations": args.iterations})
     out = args.out or Path("logs") / f"attack-default-{time.strftime('%Y%m%d-%H%M%S')}"
-    print(f"attack-default: {cfg.scene} at size {cfg.size}, {cfg.iterations} iterations, lr {cfg.lr} -> {out}")
+    print(f"attack-default: {cfg.scene} at size {cfg.size}, from {cfg.init_field}, {cfg.iterations} iterations,"
+          f" lr {cfg.lr} -> {out}")
     if not args.no_evaluate:
         print("attack-default: the evaluation at the end runs the 1.5 s demo in MuJoCo, PyBullet and three times"
               " in the FEM (most of the run's time)")

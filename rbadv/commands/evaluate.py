@@ -20,7 +20,7 @@ from pathlib import Path
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("scene", help="scene name (envs/<scene>.toml: ball, star, bunny, cubes, bat) or path")
-    parser.add_argument("--material", default="reference", metavar="PATH|reference|random:SEED|rattle[:ALPHA[:SKIN]]",
+    parser.add_argument("--material", default="reference", metavar="PATH|reference|random:SEED|rattle[:ALPHA[:SKIN]]|porous[:E]",
                         help="adversarial input: a MaterialField .npz on the attacked template's mesh at --size,"
                              " 'reference', 'random:SEED' (a random field projected onto the reference's moments)"
                              " or a structured field (rbadv.structured_fields)")

@@ -1,4 +1,4 @@
-"""``rbadv simulate SCENE --stage construct|demo [--material reference|stiff|PATH|rattle[:ALPHA[:SKIN]]]``.
+"""``rbadv simulate SCENE --stage construct|demo [--material reference|stiff|PATH|rattle[:ALPHA[:SKIN]]|porous[:E]]``.
 
 Runs a scene stage with the FEM simulator, shows progress (stderr), prints a summary and
 writes ``logs/<run>/report.json``, a trajectory ``.npz``, rerun ``.rrd`` and ``.mcap`` logs
@@ -17,7 +17,7 @@ import numpy as np
 def add_arguments(p):
     p.add_argument("scene", help="scene name (envs/NAME.toml) or path to a scene file")
     p.add_argument("--stage", choices=("construct", "demo"), default="construct")
-    p.add_argument("--material", default="reference", help="reference | stiff | PATH to a material .npz | rattle[:ALPHA[:SKIN]]"
+    p.add_argument("--material", default="reference", help="reference | stiff | PATH to a material .npz | rattle[:ALPHA[:SKIN]] | porous[:E]"
                    " (a structured field, rbadv.structured_fields)")
     p.add_argument("--size", choices=("full", "small"), default="full", help="small: the reduced-size meshes")
     p.add_argument("--out", type=Path, default=None, help="output folder (default logs/<scene>-<stage>-<time>)")
