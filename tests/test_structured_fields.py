@@ -86,3 +86,16 @@ def test_rattle_ball_rebounds_slower_off_the_backboard_plane():
     v_in = 3.516  # the release's speed towards the board (normal -y)
     e_ref, e_rat = -out["reference"][1] / v_in, -out["rattle"][1] / v_in
     assert 0.7 < e_ref < 0.9 and e_rat < e_ref - 0.25, (e_ref, e_rat)
+
+
+def test_simulate_takes_a_structured_spec_and_logs_it(tmp_path):
+    """``rbadv simulate --material porous`` builds the field (no file to hash); the run's logs name
+    the spec, and report.json is written before the logs."""
+    from rbadv.commands.simulate import run_stage
+    from rbadv.logging.mcap_log import read_mcap
+
+    rep = run_stage("ball", "construct", "porous", size="small", out=tmp_path / "run", logs=True, progress=False)
+    assert rep["error"] is None and rep["steps"] == rep["steps_planned"]
+    assert (tmp_path / "run" / "report.json").exists() and (tmp_path / "run" / "simulation.mcap").exists()
+    md = read_mcap(tmp_path / "run" / "simulation.mcap").metadata
+    assert md["material"] == "porous" and "material_sha256" not in md

@@ -82,17 +82,19 @@ def run_stage(scene_name: str, stage: str, material: str = "reference", *, size:
         com_path={b: motions[b].com.tolist() for b in tr.body_names}, times=tr.times.tolist(), out=str(out))
     np.savez_compressed(out / "trajectory.npz", times=tr.times, positions=tr.positions, velocities=tr.velocities,
                         tets=tr.tets, faces=tr.surface_faces, **{f"diag_{k}": v for k, v in d.items()})
+    (out / "report.json").write_text(json.dumps(_jsonable(report), indent=1))
     if logs:
         from rbadv.logging import run_metadata
         from rbadv.logging.mcap_log import write_mcap
         from rbadv.logging.rrd import write_rrd
 
-        meta = run_metadata(scene=scene.name, material_file=None if field is None else material, stage=stage)
+        from_file = field is not None and Path(material).is_file()  # else reference, stiff or a structured spec
+        meta = run_metadata(scene=scene.name, material_file=material if from_file else None, material=material,
+                            stage=stage)
         colors = None if field is None else np.log10(sim.material.E.numpy())
         write_rrd(out / "simulation.rrd", tr, None, material_colors=colors, metadata=meta)
         write_mcap(out / "simulation.mcap", tr, None, metadata=meta, material_colors=colors)
     _plot(report, out / "com_path.png")
-    (out / "report.json").write_text(json.dumps(_jsonable(report), indent=1))
     return report
 
 
