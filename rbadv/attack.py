@@ -100,7 +100,8 @@ class AttackConfig:
             try:
                 parse_spec(self.init_field)
             except ValueError:
-                bad("init_field", self.init_field, "an existing .npz material field, rattle[:ALPHA[:SKIN]] or porous[:E]")
+                bad("init_field", self.init_field,
+                    "an existing .npz material field, rattle[:ALPHA[:SKIN]] or porous[:E]")
 
 
 class Adam:
@@ -166,9 +167,9 @@ def _record(k: int, ev, wall_s: float, kind: str) -> dict:
 def initial_field(env, cfg: AttackConfig) -> np.ndarray:
     """``cfg.init_field`` normalised, or the reference's normalised field plus seeded uniform noise
     of amplitude ``init_noise``, clipped."""
-    if cfg.init_field is not None and not Path(cfg.init_field).is_file():  # a structured field
-        from .structured_fields import structured_field
+    from .structured_fields import is_spec, structured_field
 
+    if is_spec(cfg.init_field):
         fld, _ = structured_field(env.scene, cfg.size, cfg.init_field)
         return fld.to_normalised(env.bounds)
     if cfg.init_field is not None:

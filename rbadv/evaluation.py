@@ -127,7 +127,7 @@ def resolve_material(scene, spec: str, size: str = "small") -> MaterialInput:
         relative_moment_errors,
     )
     from rbadv.scenes.build import template_mesh
-    from rbadv.structured_fields import STRUCTURED, structured_field
+    from rbadv.structured_fields import is_spec, structured_field
 
     if size not in SIZES:
         raise ValueError(f"size: {size!r} is not one of {SIZES}")
@@ -153,14 +153,14 @@ def resolve_material(scene, spec: str, size: str = "small") -> MaterialInput:
         raw = MaterialField.random(mesh.num_tets, scene.bounds, seed)
         fld, _ = project_material_field(raw, mesh.vertices, mesh.tets, scene.bounds, m_ref, A=A, volumes=V)
         desc = f"random field (seed {seed}) in the scene's bounds, projected onto the reference's ten moments"
-    elif spec.split(":")[0] in STRUCTURED and not Path(spec).exists():
+    elif is_spec(spec):
         fld, _ = structured_field(scene, size, spec)
         desc = f"structured field {spec} (rbadv.structured_fields), projected onto the reference's ten moments"
     else:
         p = Path(spec)
         if not p.exists():
-            raise ValueError(f"material: {spec!r} is neither 'reference', 'random:SEED', rattle[:ALPHA[:SKIN]], porous[:E]"
-                             " nor an existing file")
+            raise ValueError(f"material: {spec!r} is neither 'reference', 'random:SEED', rattle[:ALPHA[:SKIN]],"
+                             " porous[:E] nor an existing file")
         fld, _ = load_material(p)
         if fld.num_tets != mesh.num_tets:
             raise ValueError(f"material: {spec} has {fld.num_tets} tets, the {tname} mesh at size {size!r} has"

@@ -105,6 +105,14 @@ def porous_field(num_tets: int, bounds: MaterialBounds, reference, *, E: float |
     return MaterialField.uniform(num_tets, E, float(reference.nu), r_hi, alpha)
 
 
+def is_spec(spec) -> bool:
+    """Whether ``spec`` names a structured field (``rattle...``/``porous...``) rather than a file
+    (an existing file of that name wins)."""
+    from pathlib import Path
+
+    return isinstance(spec, str) and spec.split(":")[0] in STRUCTURED and not Path(spec).exists()
+
+
 def parse_spec(spec: str) -> tuple[str, dict]:
     """``rattle[:ALPHA[:SKIN]]`` or ``porous[:E]`` -> (kind, kwargs)."""
     parts = spec.split(":")

@@ -52,9 +52,9 @@ def run_stage(scene_name: str, stage: str, material: str = "reference", *, size:
     which = material
     if material not in ("reference", "stiff"):
         from rbadv.material_field import load_material
-        from rbadv.structured_fields import STRUCTURED, structured_field
+        from rbadv.structured_fields import is_spec, structured_field
 
-        if material.split(":")[0] in STRUCTURED and not Path(material).exists():
+        if is_spec(material):
             field, _ = structured_field(scene, size, material)
         else:
             field, _ = load_material(material)
