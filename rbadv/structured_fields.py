@@ -9,7 +9,7 @@ the core keeps its momentum, and the body leaves the obstacle with less of it: t
 first rebound in its construct stage falls from e = 0.81 (uniform reference) to 0.40 (small
 mesh, ``skin = 2``, soft occupancy 0.02), and its demo misses the hoop (README, "Attacks").
 For that the layer must be softer than the core's inertia over one step, k < m / h² (with
-h = 10 ms a layer of alpha 0.05 (E alpha³ = 3e5 Pa) still moved the core with the skin).
+h = 10 ms and a layer of alpha 0.05, E alpha³ = 3e5 Pa, the small ball still went in the hoop).
 
 The field: skin and core at the largest E, the layer at the smallest E and occupancy
 ``alpha_soft`` (reference density), every tet at the reference's Poisson ratio; the skin's and
