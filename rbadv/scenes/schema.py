@@ -26,6 +26,8 @@ STAGE_OVERRIDES = {
     "max_newton_iterations": dict(lo=1, hi=100000, integer=True),
 }
 """scene-level settings a stage may override (None on the Stage: the scene's), with their range"""
+INTEGRATOR_DEFAULTS = {"newton_tol": 1e-5, "impact_substeps": 1, "impact_window": 1, "max_newton_iterations": 300}
+"""the overridable settings read from [integrator] (eps_v is read from [physics]), with their defaults"""
 OUTCOME_RULES = ("through_hoop", "in_bin", "stack_standing", "direction")
 OBJECTIVES = ("divergence", "target_x")
 
@@ -233,13 +235,10 @@ def parse_scene(data: dict, path: str) -> Scene:
     friction = phys.num("friction", 0.0, lo=0.0, hi=10.0)
     eps_v = phys.num("eps_v", 1e-3, **STAGE_OVERRIDES["eps_v"])
     integ = r.sub("integrator")
-    integ.unknown(["h", "bdf_order", "newton_tol", "impact_substeps", "impact_window", "max_newton_iterations"])
+    integ.unknown(["h", "bdf_order", *INTEGRATOR_DEFAULTS])
     h = integ.num("h", lo=0, hi=1.0, lo_open=True)
     bdf = integ.num("bdf_order", 2, lo=1, hi=2, integer=True)
-    tol = integ.num("newton_tol", 1e-5, **STAGE_OVERRIDES["newton_tol"])
-    isub = integ.num("impact_substeps", 1, **STAGE_OVERRIDES["impact_substeps"])
-    iwin = integ.num("impact_window", 1, **STAGE_OVERRIDES["impact_window"])
-    maxit = integ.num("max_newton_iterations", 300, **STAGE_OVERRIDES["max_newton_iterations"])
+    integrator = {k: integ.num(k, d, **STAGE_OVERRIDES[k]) for k, d in INTEGRATOR_DEFAULTS.items()}
     b = r.sub("bounds")
     b.unknown(["E", "nu", "rho", "alpha_min", "optimise_alpha"])
     bl = {}
@@ -283,9 +282,7 @@ def parse_scene(data: dict, path: str) -> Scene:
     stages = {}
     for sname in ("construct", "demo"):
         s = r.sub(sname)
-        s.unknown(["duration", "h", "friction", "eps_v", "newton_tol", "impact_substeps", "impact_window",
-                   "max_newton_iterations", "bodies",
-                   "obstacles"])
+        s.unknown(["duration", "h", "friction", *STAGE_OVERRIDES, "bodies", "obstacles"])
         inst = []
         for br in s.list("bodies"):
             br.unknown(["name", "body", "position", "rotation_deg", "velocity", "angular_velocity", "preroll_clearance",
@@ -339,10 +336,9 @@ def parse_scene(data: dict, path: str) -> Scene:
         obj.str("body")
         obj.num("target", 0.0)
     return Scene(name=name, path=path, description=str(data.get("description", "")), templates=templates,
-                 gravity=gravity, dhat=dhat, kappa=kappa, bdf_order=bdf, newton_tol=tol, bounds=bounds,
+                 gravity=gravity, dhat=dhat, kappa=kappa, bdf_order=bdf, bounds=bounds,
                  construct=stages["construct"], demo=stages["demo"], outcome=outcome, objective=objective, eps_v=eps_v,
-                 impact_substeps=isub, impact_window=iwin, max_newton_iterations=maxit, calibration_stage=cal_stage,
-                 calibration_restitution=cal_e, calibration_reason=cal_why)
+                 **integrator, calibration_stage=cal_stage, calibration_restitution=cal_e, calibration_reason=cal_why)
 
 
 def _obstacle_params(o: _Reader, typ: str) -> dict:

@@ -597,9 +597,8 @@ def differentiable_rollout(sim_or_model, material: Material | None = None, steps
                 impact = n_sub > 1 and sim._contact_began(before, runner.state,
                                                           runner.forward_stats[-1]["min_distance_m"])
             except SimulationError as exc:
-                # as Simulator.step: from a contact-free start an unsolvable plain step with a
-                # pair within dhat is taken for an impact (runner.state is still st0)
-                if n_sub == 1 or before or not exc.diagnostics.get("min_distance_m", np.inf) < opts.dhat:
+                # as Simulator.step (runner.state is still st0)
+                if n_sub == 1 or not sim._failed_step_is_impact(before, exc):
                     raise
                 impact = True
         if impact:

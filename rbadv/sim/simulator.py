@@ -171,6 +171,13 @@ class Simulator:
             return False
         return bool(self._touching(new.q, new.obstacle) - touching_before)
 
+    def _failed_step_is_impact(self, touching_before: set, exc: SimulationError) -> bool:
+        """Whether a plain step that raised ``exc`` is taken for an impact (and sub-stepped):
+        it started contact-free (``touching_before`` empty) and its last iterate had a pair
+        within dhat (seen: a heterogeneous bunny's 10 ms impact step, 300 Newton iterations).
+        Any other failure is the caller's to raise."""
+        return not touching_before and exc.diagnostics.get("min_distance_m", np.inf) < self.opts.dhat
+
     def _continues_impact(self, st: State) -> bool:
         """True when ``st`` ends a sub-stepped impact step with a pair still within dhat and the
         impact window (``SimOptions.impact_window``) has steps left: the next step is sub-stepped
@@ -199,12 +206,9 @@ class Simulator:
         try:
             new, diag = self._step(st)
         except SimulationError as exc:
-            # from a contact-free start a plain step that cannot be solved with a pair within
-            # dhat at its last iterate is taken for an impact (seen: a heterogeneous bunny's
-            # 10 ms impact step, 300 Newton iterations); any other failure is raised
-            failed, dx = str(exc), exc.diagnostics
-            if before or not dx.get("min_distance_m", np.inf) < o.dhat:
+            if not self._failed_step_is_impact(before, exc):
                 raise
+            failed, dx = str(exc), exc.diagnostics
             diag = dict(newton_iterations=int(dx.get("newton_iterations", dx.get("iteration", 0))),
                         wall_s=float(dx.get("wall_s", 0.0)),
                         time_split=dx.get("time_split") or {k: 0.0 for k in PHASES})
@@ -564,8 +568,12 @@ class Simulator:
         return g.numpy()
 
     def _friction_U(self, q, ctx):
+        """The step's displacements on the collision mesh (velocity x h; kinematic obstacle
+        vertices do not slide against themselves: zero), what the lagged friction is a function of."""
         bdf = ctx["bdf"]
-        return bdf.velocity(q, ctx["q_n"], ctx["q_prev"]) * bdf.h
+        obs = ctx["obstacle"]
+        return self.model.contact.collision_vertices(bdf.velocity(q, ctx["q_n"], ctx["q_prev"]) * bdf.h,
+                                                     None if obs is None else np.zeros_like(obs))
 
     def _grad_hess(self, q, ctx, col, V, timer):
         mdl = self.model
@@ -590,7 +598,7 @@ class Simulator:
             if ctx["fric"] is not None:
                 fp, tcol = ctx["fric"]
                 cv = ctx["bdf"].velocity_gain
-                U = c.collision_vertices(self._friction_U(q, ctx), np.zeros_like(ctx["obstacle"]) if ctx["obstacle"] is not None else None)
+                U = self._friction_U(q, ctx)
                 grad = grad + c.to_full_grad(fp.gradient(tcol, c.mesh, U))
                 Hf = cv * c.to_full_hess(fp.hessian(tcol, c.mesh, U, c.ipctk.PSDProjectionMethod.CLAMP))
                 Hc = Hf if Hc is None else Hc + Hf
@@ -607,7 +615,7 @@ class Simulator:
             grad = grad + c.barrier_grad(ctx["pot"], col, V)
         if c is not None and ctx["fric"] is not None:
             fp, tcol = ctx["fric"]
-            U = c.collision_vertices(self._friction_U(q, ctx), np.zeros_like(ctx["obstacle"]) if ctx["obstacle"] is not None else None)
+            U = self._friction_U(q, ctx)
             grad = grad + c.to_full_grad(fp.gradient(tcol, c.mesh, U))
         return grad
 
@@ -633,7 +641,7 @@ class Simulator:
         if c is not None:
             if ctx["fric"] is not None:
                 fp, tcol = ctx["fric"]
-                U = c.collision_vertices(self._friction_U(q, ctx), np.zeros_like(ctx["obstacle"]) if ctx["obstacle"] is not None else None)
+                U = self._friction_U(q, ctx)
                 e += float(fp(tcol, c.mesh, U)) / bdf.velocity_gain
         return e
 
