@@ -129,7 +129,7 @@ def explicit_peer(base_tets: int, dt: float, *, k_penalty: float = 1e9, duration
     as the implicit runs' output samples give it)."""
     import torch
 
-    from rbadv.materials import stable_neo_hookean_params
+    from rbadv.sim.material import stable_neo_hookean_params
     from rbadv.sim.drop import sphere_mesh
     from rbadv.sim.energies import neo_hookean as nh
 

@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from rbadv.errors import SimulationError
-from rbadv.materials import stable_neo_hookean_params
+from rbadv.sim.material import stable_neo_hookean_params
 from rbadv.sim.energies import neo_hookean as nh
 from rbadv.sim.model import BodySpec, Handle, MeshObstacle, Plane, SimOptions, build_model
 from rbadv.sim.simulator import Material, Simulator

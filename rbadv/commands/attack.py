@@ -9,11 +9,13 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+from rbadv.scenes import SIZES
+
 
 def add_arguments(p):
     p.add_argument("scene", nargs="?", default=None,
                    help="scene name (envs/NAME.toml) or path (optional with --resume: the run's own)")
-    p.add_argument("--size", choices=("full", "small"), default=None, help="mesh size (default full)")
+    p.add_argument("--size", choices=SIZES, default=None, help="mesh size (default full)")
     p.add_argument("--iterations", type=int, default=None, help="Adam updates in total (default 20)")
     p.add_argument("--lr", type=float, default=None, help="Adam step in normalised units (default 0.05)")
     p.add_argument("--seed", type=int, default=None, help="seed of the initial field's noise (default 0)")

@@ -17,6 +17,8 @@ import os
 import sys
 from pathlib import Path
 
+from rbadv.scenes import SIZES
+
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("scene", help="scene name (envs/<scene>.toml: ball, star, bunny, cubes, bat) or path")
@@ -24,7 +26,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="adversarial input: a MaterialField .npz on the attacked template's mesh at --size,"
                              " 'reference', 'random:SEED' (a random field projected onto the reference's moments)"
                              " or a structured field (rbadv.structured_fields)")
-    parser.add_argument("--size", choices=("full", "small"), default="full", help="mesh size (default full)")
+    parser.add_argument("--size", choices=SIZES, default="full", help="mesh size (default full)")
     parser.add_argument("--json", action="store_true", help="print only the report's JSON on stdout")
     parser.add_argument("--out", metavar="DIR", help="output folder, new or empty (default"
                         " logs/evaluate-SCENE-SIZE-TIMESTAMP, made unique)")

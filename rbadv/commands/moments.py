@@ -26,6 +26,7 @@ from rbadv.moments import (
     project_material_field,
     relative_moment_errors,
 )
+from rbadv.scenes import SIZES
 
 COLUMNS = ("m0", "m1_x", "m1_y", "m1_z", "I_xx", "I_yy", "I_zz", "I_xy", "I_xz", "I_yz")
 """Table 1's columns: mass [kg], first moment [kg m], inertia tensor about the origin [kg m^2]"""
@@ -38,7 +39,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     src.add_argument("--random", metavar="SEED", type=int,
                      help="draw a random field inside the scene's bounds and project it onto the reference's moments")
     parser.add_argument("--json", action="store_true", help="print only JSON on stdout")
-    parser.add_argument("--size", choices=("full", "small"), default="full", help="mesh size (small: reduced)")
+    parser.add_argument("--size", choices=SIZES, default="full", help="mesh size (small: reduced)")
 
 
 def _load_scene_body(scene_name: str, size: str = "full") -> tuple[TetMesh, MaterialField, MaterialBounds]:

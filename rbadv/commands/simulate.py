@@ -15,13 +15,15 @@ from pathlib import Path
 
 import numpy as np
 
+from rbadv.scenes import SIZES
+
 
 def add_arguments(p):
     p.add_argument("scene", help="scene name (envs/NAME.toml) or path to a scene file")
     p.add_argument("--stage", choices=("construct", "demo"), default="construct")
     p.add_argument("--material", default="reference", help="reference | stiff | PATH to a material .npz | rattle[:ALPHA[:SKIN]] | porous[:E]"
                    " (a structured field, rbadv.structured_fields)")
-    p.add_argument("--size", choices=("full", "small"), default="full", help="small: the reduced-size meshes")
+    p.add_argument("--size", choices=SIZES, default="full", help="small: the reduced-size meshes")
     p.add_argument("--out", type=Path, default=None,
                    help="output folder, new or empty (default logs/<scene>-<stage>-<material>-<time>, made unique)")
     p.add_argument("--force", action="store_true", help="--out holds an earlier run: move it aside (DIR.old-<time>)")

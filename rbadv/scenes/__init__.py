@@ -3,7 +3,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from .schema import Scene, SceneError, parse_scene, read_toml
+from .schema import SIZES, Scene, SceneError, check_size, parse_scene, read_toml
 
 ENVS_DIR = Path(__file__).resolve().parents[2] / "envs"
 PAPER_SCENES = ("ball", "star", "bunny", "cubes", "bat")

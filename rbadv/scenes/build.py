@@ -15,17 +15,14 @@ from ..mesh import TetMesh
 from ..sim.model import BodySpec, Handle, MeshObstacle, Plane, SimOptions, build_model
 from ..sim.simulator import Material, Simulator
 from .geometry import bin_mesh, box_mesh, torus_mesh
-from .schema import BodyInstance, Scene, Stage
-
-SIZES = ("full", "small")
+from .schema import SIZES, BodyInstance, Scene, Stage, check_size  # noqa: F401  (SIZES: re-exported)
 
 
 def template_mesh(scene: Scene, template: str, size: str = "full") -> TetMesh:
     """The body template's tet mesh in its own frame (cached by rbadv.meshgen)."""
     from ..meshgen import generate
 
-    if size not in SIZES:
-        raise ValueError(f"size: {size!r} is not one of {SIZES}")
+    check_size(size)
     t = scene.templates[template]
     params = dict(t.mesh)
     if size == "small" and t.small_mesh:

@@ -18,6 +18,9 @@ import numpy as np
 from ..material_field import MaterialBounds
 
 OBSTACLE_TYPES = ("plane", "box", "torus", "bin", "mesh")
+SIZES = ("full", "small")
+"""the sizes a scene's meshes are built at: as the file gives them, or with its ``small_mesh``
+overrides (``--size small``)"""
 STAGE_OVERRIDES = {
     "newton_tol": dict(lo=0, lo_open=True),
     "eps_v": dict(lo=0, hi=10.0, lo_open=True),
@@ -111,10 +114,16 @@ class _Reader:
 
 
 @dataclass
-class ReferenceMaterial:
+class UniformMaterial:
+    """One material for a whole body, as a scene file gives it: a template's ``reference``
+    (what the attack's field keeps the moments of) and the ``stiff`` baseline."""
+
     E: float
+    """Young's modulus [Pa]"""
     nu: float
+    """Poisson ratio [-]"""
     rho: float
+    """density [kg/m^3]"""
 
 
 @dataclass
@@ -123,7 +132,7 @@ class BodyTemplate:
     mesh: dict
     """generator name and parameters for rbadv.meshgen.generate (``generator``, ...), or
     ``{generator = "file", path = ..., target_tets = ...}``"""
-    reference: ReferenceMaterial
+    reference: UniformMaterial
     attacked: bool
     """whether the attack's material field applies to this body"""
     small_mesh: dict | None = None
@@ -198,7 +207,7 @@ class Scene:
     demo: Stage
     outcome: dict
     objective: dict
-    stiff: ReferenceMaterial = field(default_factory=lambda: ReferenceMaterial(1e13, 0.28, 2500.0))
+    stiff: UniformMaterial = field(default_factory=lambda: UniformMaterial(1e13, 0.28, 2500.0))
     eps_v: float = 1e-3
     """friction: tangential speed [m/s] below which friction is static-like (IPC's eps_v)"""
     adaptive: bool = True
@@ -223,6 +232,13 @@ class Scene:
     @property
     def attacked_template(self) -> str:
         return next(n for n, t in self.templates.items() if t.attacked)
+
+
+def check_size(size) -> str:
+    """``size`` if it is one of :data:`SIZES`, else ValueError."""
+    if size not in SIZES:
+        raise ValueError(f"size: {size!r} is not one of {SIZES}")
+    return size
 
 
 def parse_scene(data: dict, path: str) -> Scene:
@@ -273,7 +289,7 @@ def parse_scene(data: dict, path: str) -> Scene:
             t.err("mesh", "expected a table with a 'generator' key (sphere, box, star, bunny, bat, baseball, file)")
         ref = t.sub("reference")
         ref.unknown(["E", "nu", "rho"])
-        refm = ReferenceMaterial(ref.num("E", lo=0, lo_open=True), ref.num("nu", lo=-1, hi=0.5, lo_open=True),
+        refm = UniformMaterial(ref.num("E", lo=0, lo_open=True), ref.num("nu", lo=-1, hi=0.5, lo_open=True),
                                  ref.num("rho", lo=0, lo_open=True))
         if refm.nu >= 0.5:
             ref.err("nu", f"{refm.nu} outside (-1, 0.5)")

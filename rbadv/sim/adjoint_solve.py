@@ -20,7 +20,7 @@ import scipy.sparse as sp
 import torch
 
 from ..errors import SimulationError
-from ..materials import stable_neo_hookean_params
+from .material import stable_neo_hookean_params
 from .energies import gravity as grav
 from .energies import inertia, neo_hookean
 from .integrator import BDFStep

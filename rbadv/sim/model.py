@@ -16,6 +16,7 @@ import numpy as np
 import torch
 
 from ..mesh import TetMesh, validate_mesh
+from ..plane import Plane  # the one Plane, shared with rbadv.rigid (re-exported here)
 from .assembly import Pattern
 from .contact import ContactGeometry, ContactSystem
 from .energies import neo_hookean
@@ -34,15 +35,6 @@ class BodySpec:
     """initial centre-of-mass velocity [m/s], (3,)"""
     angular_velocity: np.ndarray = field(default_factory=lambda: np.zeros(3))
     """initial angular velocity [rad/s] about the volume centroid, world frame, (3,)"""
-
-
-@dataclass
-class Plane:
-    """Analytic half-space boundary {x : n . (x - p) = 0}; bodies stay on the n side."""
-
-    normal: np.ndarray
-    point: np.ndarray
-    name: str = "plane"
 
 
 @dataclass

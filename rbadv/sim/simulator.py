@@ -22,7 +22,7 @@ import numpy as np
 import torch
 
 from ..errors import SimulationError
-from ..materials import stable_neo_hookean_params, validate_material_arrays
+from .material import stable_neo_hookean_params, validate_material_arrays
 from ..trajectory import Trajectory
 from .energies import inertia, nh_kernels
 from .integrator import BDFStep

@@ -2,7 +2,7 @@
 
 Psi(F) = mu/2 (I2 - 3) - mu (J - 1) + lam/2 (J - 1)^2, with F = D_s D_m^-1,
 J = det F, I2 = ||F||_F^2. Energy per tet: V * alpha^3 * Psi (SIMP stiffness scaling).
-(mu, lam) come from (E, nu) through the Lamé remap of rbadv.materials.
+(mu, lam) come from (E, nu) through the Lamé remap of rbadv.sim.material.
 """
 from __future__ import annotations
 

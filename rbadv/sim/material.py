@@ -1,8 +1,15 @@
-"""Per-tet material arrays and their physical validation.
+"""The simulator's material: validation of its per-tet arrays and the elastic law's parameters.
 
-The simulator takes four per-tet arrays: Young's modulus E [Pa], Poisson ratio nu [-],
-density rho [kg/m^3] and occupancy alpha in (0, 1] (SIMP: stiffness x alpha^3, density x alpha).
-The attack's bounded, normalised parameterisation lives in ``rbadv.material_field``.
+The simulator takes a ``Material`` (``rbadv.sim.simulator``) of four per-tet arrays: Young's
+modulus E [Pa], Poisson ratio nu [-], density rho [kg/m^3] and occupancy alpha in (0, 1]
+(SIMP: stiffness x alpha^3, density x alpha). This module checks them against their physical
+ranges and turns (E, nu) into stable Neo-Hookean's (mu, lambda).
+
+The vocabulary: ``Material`` is this per-tet input of the simulator; ``MaterialField``
+(``rbadv.material_field``) is the attack's field inside a scene's ``MaterialBounds``, in a
+normalised parameterisation; ``UniformMaterial`` (``rbadv.scenes.schema``) is a scene file's
+one (E, nu, rho) of a body (its reference, the stiff baseline); ``MaterialInput``
+(``rbadv.evaluation``) is the evaluation's resolved ``--material`` choice.
 """
 from __future__ import annotations
 
