@@ -2,8 +2,11 @@
 
 - :mod:`rbadv.rigid.spec`: :class:`RigidScene`, :class:`RigidBody`, obstacles
   (:class:`Plane`, :class:`Box`, :class:`Torus`, :class:`StaticMesh`), kinematic bodies
-  (:class:`KinematicBody` with :class:`ConstantSpin` or :class:`PrescribedMotion`) and the
-  per-engine contact parameters (:class:`MujocoContactParams`, :class:`PybulletContactParams`);
+  (:class:`KinematicBody` with :class:`ConstantSpin` or :class:`PrescribedMotion`);
+- :mod:`rbadv.rigid.engines`: the registry, engine name -> :class:`Engine` (its contact
+  parameters, :class:`MujocoContactParams` in :mod:`rbadv.rigid.mujoco_params` and
+  :class:`PybulletContactParams` in :mod:`rbadv.rigid.pybullet_params`; the calibration's knob;
+  the runner);
 - :func:`simulate_mujoco`, :func:`simulate_pybullet`, :func:`simulate` (by engine name):
   scene -> ``{body name: RigidTrajectory}`` sampled at ``scene.sample_times``;
 - :mod:`rbadv.rigid.restitution`: :func:`first_impact`, :func:`measure_restitution`,
@@ -18,6 +21,9 @@ Importing this package imports neither engine; each is imported when first run.
 """
 from rbadv.rigid.kinematics import principal_frame, rigid_from_moments
 from rbadv.rigid.energy import ENERGY_GAIN_TOL, first_contact_energy
+from rbadv.rigid.engines import ENGINES, Engine, get_engine
+from rbadv.rigid.mujoco_params import MujocoContactParams
+from rbadv.rigid.pybullet_params import PybulletContactParams
 from rbadv.rigid.restitution import (
     Calibration,
     ImpactMeasure,
@@ -32,10 +38,8 @@ from rbadv.rigid.spec import (
     Box,
     ConstantSpin,
     KinematicBody,
-    MujocoContactParams,
     Plane,
     PrescribedMotion,
-    PybulletContactParams,
     RigidBody,
     RigidContactParams,
     RigidScene,
@@ -60,9 +64,11 @@ def simulate_pybullet(scene, params=None):
 
 __all__ = [
     "ENERGY_GAIN_TOL",
+    "ENGINES",
     "Box",
     "Calibration",
     "ConstantSpin",
+    "Engine",
     "ImpactMeasure",
     "KinematicBody",
     "MujocoContactParams",
@@ -78,6 +84,7 @@ __all__ = [
     "calibrate_restitution",
     "first_contact_energy",
     "first_impact",
+    "get_engine",
     "knob_params",
     "measure_restitution",
     "principal_frame",

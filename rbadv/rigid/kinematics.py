@@ -120,6 +120,16 @@ def quat_from_axis_angle(axis, angle: float) -> np.ndarray:
     return np.concatenate([[np.cos(0.5 * angle)], np.sin(0.5 * angle) * axis / n])
 
 
+def quat_z_to(n) -> np.ndarray:
+    """Quaternion (w, x, y, z) rotating +z onto the unit vector ``n`` (3,) (about x when n = -z)."""
+    z = np.array([0.0, 0.0, 1.0])
+    c = float(np.dot(z, n))
+    if c < -1 + 1e-12:
+        return np.array([0.0, 1.0, 0.0, 0.0])
+    q = np.concatenate([[1.0 + c], np.cross(z, n)])
+    return q / np.linalg.norm(q)
+
+
 def quat_angle(a, b) -> np.ndarray:
     """Rotation angle [rad] in [0, π] between orientations a and b (..., 4) (sign-invariant)."""
     # 2·atan2(|vec(a* ⊗ b)|, |w|) is accurate for small angles, unlike 2·acos(|a·b|).

@@ -27,16 +27,10 @@ from __future__ import annotations
 import numpy as np
 
 from rbadv.errors import SimulationError
-from rbadv.rigid.kinematics import quat_continuous, quat_from_matrix, quat_to_matrix
-from rbadv.rigid.spec import (
-    Box,
-    KinematicBody,
-    MujocoContactParams,
-    Plane,
-    RigidScene,
-    StaticMesh,
-    Torus,
-)
+from rbadv.rigid.kinematics import quat_continuous, quat_from_matrix, quat_to_matrix, quat_z_to
+from rbadv.rigid.engines import params_or_default
+from rbadv.rigid.mujoco_params import MujocoContactParams
+from rbadv.rigid.spec import Box, KinematicBody, Plane, RigidScene, StaticMesh, Torus
 from rbadv.trajectory import RigidTrajectory
 
 # Contacts come only from explicit <pair> elements (every geom has contype = conaffinity
@@ -46,17 +40,6 @@ from rbadv.trajectory import RigidTrajectory
 
 def _f(x) -> str:
     return " ".join(repr(float(v)) for v in np.ravel(x))
-
-
-def _quat_z_to(n: np.ndarray) -> np.ndarray:
-    """Quaternion rotating +z onto unit vector n."""
-    z = np.array([0.0, 0.0, 1.0])
-    c = float(np.dot(z, n))
-    if c < -1 + 1e-12:
-        return np.array([0.0, 1.0, 0.0, 0.0])
-    v = np.cross(z, n)
-    q = np.concatenate([[1.0 + c], v])
-    return q / np.linalg.norm(q)
 
 
 def _prism(a, b, c, thickness: float) -> np.ndarray | None:
@@ -116,7 +99,7 @@ def build_mjcf(scene: RigidScene, params: MujocoContactParams) -> str:
     for oi, ob in enumerate(scene.obstacles):
         if isinstance(ob, Plane):
             static(f"obs{oi}", f'type="plane" size="0 0 1" pos="{_f(ob.point)}" '
-                   f'quat="{_f(_quat_z_to(ob.normal))}"')
+                   f'quat="{_f(quat_z_to(ob.normal))}"')
         elif isinstance(ob, Box):
             static(f"obs{oi}", f'type="box" size="{_f(ob.half_extents)}" pos="{_f(ob.center)}" '
                    f'quat="{_f(ob.quat)}"')
@@ -237,9 +220,7 @@ def simulate_mujoco(
     exactly at ``scene.sample_times`` (engine step dt/substeps)."""
     import mujoco
 
-    params = params or MujocoContactParams()
-    if not isinstance(params, MujocoContactParams):
-        raise ValueError(f"params: expected MujocoContactParams, got {type(params).__name__}")
+    params = params_or_default(MujocoContactParams, params)
     model, data = build_model(scene, params)
     slots = _kinematic_slots(model, scene)
     adr = []

@@ -46,16 +46,11 @@ from rbadv.rigid.kinematics import (
     quat_from_matrix,
     quat_multiply,
     quat_to_matrix,
+    quat_z_to,
 )
-from rbadv.rigid.spec import (
-    Box,
-    KinematicBody,
-    Plane,
-    PybulletContactParams,
-    RigidScene,
-    StaticMesh,
-    Torus,
-)
+from rbadv.rigid.engines import params_or_default
+from rbadv.rigid.pybullet_params import PybulletContactParams
+from rbadv.rigid.spec import Box, KinematicBody, Plane, RigidScene, StaticMesh, Torus
 from rbadv.trajectory import RigidTrajectory
 
 _GROUP_DYN, _GROUP_STATIC = 1, 2
@@ -72,15 +67,6 @@ def _xyzw(q_wxyz) -> list[float]:
 
 def _wxyz(q_xyzw) -> np.ndarray:
     return np.array([q_xyzw[3], q_xyzw[0], q_xyzw[1], q_xyzw[2]], dtype=np.float64)
-
-
-def _quat_z_to(n: np.ndarray) -> np.ndarray:
-    z = np.array([0.0, 0.0, 1.0])
-    c = float(np.dot(z, n))
-    if c < -1 + 1e-12:
-        return np.array([0.0, 1.0, 0.0, 0.0])
-    q = np.concatenate([[1.0 + c], np.cross(z, n)])
-    return q / np.linalg.norm(q)
 
 
 class _Session:
@@ -233,7 +219,7 @@ def _build(sess: _Session, scene: RigidScene, params: PybulletContactParams):
                         radii.append(ob.minor_radius)
                         lengths.append(float(np.linalg.norm(d)))
                         fpos.append((0.5 * (a + b)).tolist())
-                        forn.append(_xyzw(_quat_z_to(d / np.linalg.norm(d))))
+                        forn.append(_xyzw(quat_z_to(d / np.linalg.norm(d))))
                     sid = p.createCollisionShapeArray(
                         shapeTypes=types,
                         radii=radii,
@@ -290,9 +276,7 @@ def simulate_pybullet(
 ) -> dict[str, RigidTrajectory]:
     """Simulate ``scene`` in PyBullet; one :class:`RigidTrajectory` per dynamic body, sampled
     exactly at ``scene.sample_times`` (engine step dt/substeps)."""
-    params = params or PybulletContactParams()
-    if not isinstance(params, PybulletContactParams):
-        raise ValueError(f"params: expected PybulletContactParams, got {type(params).__name__}")
+    params = params_or_default(PybulletContactParams, params)
     sess = _Session()
     try:
         p, cid = sess.p, sess.cid

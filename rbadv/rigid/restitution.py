@@ -29,7 +29,8 @@ from typing import Callable
 import numpy as np
 
 from rbadv.errors import check_finite
-from rbadv.rigid.spec import MujocoContactParams, Plane, PybulletContactParams, RigidScene
+from rbadv.rigid.engines import ENGINES, get_engine
+from rbadv.rigid.spec import Plane, RigidScene
 from rbadv.trajectory import RigidTrajectory
 
 
@@ -153,16 +154,8 @@ def first_impact(
 
 
 def simulate(engine: str, scene: RigidScene, params=None) -> dict[str, RigidTrajectory]:
-    """Run ``scene`` in ``engine`` ("mujoco" or "pybullet")."""
-    if engine == "mujoco":
-        from rbadv.rigid.mujoco_engine import simulate_mujoco
-
-        return simulate_mujoco(scene, params)
-    if engine == "pybullet":
-        from rbadv.rigid.pybullet_engine import simulate_pybullet
-
-        return simulate_pybullet(scene, params)
-    raise ValueError(f"engine: 'mujoco' or 'pybullet', got {engine!r}")
+    """Run ``scene`` in ``engine`` ("mujoco" or "pybullet"; ``rbadv.rigid.engines``)."""
+    return get_engine(engine).simulate(scene, params)
 
 
 def measure_restitution(
@@ -191,31 +184,19 @@ def measure_restitution(
     return m.e_normal, m.tangential_ratio
 
 
-KNOBS = {"mujoco": "damping", "pybullet": "restitution"}
-"""the contact parameter each engine's calibration varies"""
+KNOBS = {name: e.knob for name, e in ENGINES.items()}
+"""the contact parameter each engine's calibration varies (``Engine.knob``)"""
 
 
 def knob_params(engine: str, x: float, base=None):
     """Contact parameters at knob position x in [0, 1] (e falls as x grows), others as in
     ``base`` (default: the engine's defaults): MuJoCo damping = 2x · 2√stiffness (damping ratio
     ζ from 0 to 2; larger ζ stops being monotone, damping·h too large for the step), PyBullet
-    restitution = 1 − x."""
-    import dataclasses
-
+    restitution = 1 − x (each engine's ``at_knob``)."""
     x = float(x)
     if not 0.0 <= x <= 1.0:
         raise ValueError(f"x: knob position must lie in [0, 1], got {x}")
-    if engine == "mujoco":
-        base = base or MujocoContactParams()
-        if not isinstance(base, MujocoContactParams):
-            raise ValueError("base_params: expected MujocoContactParams for engine 'mujoco'")
-        return dataclasses.replace(base, damping=2.0 * x * 2.0 * float(np.sqrt(base.stiffness)))
-    if engine == "pybullet":
-        base = base or PybulletContactParams()
-        if not isinstance(base, PybulletContactParams):
-            raise ValueError("base_params: expected PybulletContactParams for engine 'pybullet'")
-        return dataclasses.replace(base, restitution=1.0 - x)
-    raise ValueError(f"engine: 'mujoco' or 'pybullet', got {engine!r}")
+    return get_engine(engine).knob_params(x, base)
 
 
 @dataclass
@@ -261,8 +242,7 @@ def calibrate_contact(engine: str, target: float, rs: RigidScene, *, body: str |
     """
     from rbadv.rigid.energy import ENERGY_GAIN_TOL, energy_summary, first_contact_energy
 
-    if engine not in KNOBS:
-        raise ValueError(f"engine: 'mujoco' or 'pybullet', got {engine!r}")
+    knob = get_engine(engine).knob
     target = float(target)
     check_finite("target_e", target)
     energy_tol = ENERGY_GAIN_TOL if energy_tol is None else float(energy_tol)
@@ -328,7 +308,6 @@ def calibrate_contact(engine: str, target: float, rs: RigidScene, *, body: str |
                 hi, e_hi = xn, None if mn is None else mn[0]
         x, m = best
         status = "ok" if abs(m[0] - target) <= 10 * tol else "not_converged"
-    knob = KNOBS[engine]
     value = lambda x_: float(getattr(knob_params(engine, x_, base), knob))  # noqa: E731
     note = None
     reach_words = (f"target e = {target:.4f} is out of reach here (e = {_fmt(reach[0])} to {reach[1]:.4f} at the"

@@ -4,8 +4,10 @@ A :class:`RigidScene` holds dynamic :class:`RigidBody` objects (surface mesh + t
 centre of mass and inertia from the ten moments, given explicitly, never recomputed by an
 engine), static obstacles (:class:`Plane`, :class:`Box`, :class:`Torus`, :class:`StaticMesh`)
 and :class:`KinematicBody` objects that follow a prescribed motion (the bat's swing).
-Every engine maps the same description; engine-specific contact modelling lives in
-:class:`MujocoContactParams` and :class:`PybulletContactParams`.
+Every engine maps the same description; engine-specific contact modelling lives in each
+engine's parameters module (``rbadv.rigid.mujoco_params``, ``rbadv.rigid.pybullet_params``,
+both named in the registry ``rbadv.rigid.engines``; re-exported here). The :class:`Plane`
+is the one of ``rbadv.plane``, which the simulator's model uses too.
 
 Frames: each body's surface is given in its *mesh frame* (its rest frame). The body's
 pose is that frame's world position and orientation (w, x, y, z); trajectories report the
@@ -20,7 +22,9 @@ from typing import Callable, Protocol, Sequence, Union
 
 import numpy as np
 
+from rbadv.checks import direction, positive, quaternion, surface_mesh, vector
 from rbadv.errors import check_finite
+from rbadv.plane import Plane
 from rbadv.rigid.kinematics import (
     quat_from_axis_angle,
     quat_multiply,
@@ -29,85 +33,39 @@ from rbadv.rigid.kinematics import (
     rigid_from_moments,
     validate_inertia,
 )
-
-
-# ----------------------------------------------------------------------------- helpers
-def _vec(name: str, value, shape: tuple[int, ...]) -> np.ndarray:
-    arr = np.array(value, dtype=np.float64, copy=True)
-    if arr.shape != shape:
-        raise ValueError(f"{name}: expected shape {shape}, got {arr.shape}")
-    check_finite(name, arr)
-    arr.setflags(write=False)
-    return arr
-
-
-def _unit(name: str, value) -> np.ndarray:
-    arr = np.array(value, dtype=np.float64, copy=True)
-    if arr.shape != (3,):
-        raise ValueError(f"{name}: expected shape (3,), got {arr.shape}")
-    check_finite(name, arr)
-    n = np.linalg.norm(arr)
-    if n < 1e-12:
-        raise ValueError(f"{name}: must be a nonzero direction vector")
-    arr = arr / n
-    arr.setflags(write=False)
-    return arr
-
-
-def _quat(name: str, value) -> np.ndarray:
-    arr = np.array(value, dtype=np.float64, copy=True)
-    if arr.shape != (4,):
-        raise ValueError(f"{name}: expected shape (4,) (w, x, y, z), got {arr.shape}")
-    check_finite(name, arr)
-    n = np.linalg.norm(arr)
-    if abs(n - 1.0) > 1e-6:
-        raise ValueError(f"{name}: quaternion must have unit norm (got norm {n})")
-    arr = arr / n
-    arr.setflags(write=False)
-    return arr
-
-
-def _positive(name: str, value) -> float:
-    v = float(value)
-    check_finite(name, v)
-    if not v > 0:
-        raise ValueError(f"{name}: must be > 0, got {v}")
-    return v
-
-
-def _mesh(name: str, vertices, faces) -> tuple[np.ndarray, np.ndarray]:
-    v = np.array(vertices, dtype=np.float64, copy=True)
-    if v.ndim != 2 or v.shape[1] != 3 or v.shape[0] < 4:
-        raise ValueError(f"{name}.vertices: expected shape (n >= 4, 3), got {v.shape}")
-    check_finite(f"{name}.vertices", v)
-    f = np.array(faces, copy=True)
-    if f.ndim != 2 or f.shape[1] != 3 or f.shape[0] < 4:
-        raise ValueError(f"{name}.faces: expected shape (m >= 4, 3), got {f.shape}")
-    if not np.issubdtype(f.dtype, np.integer):
-        raise ValueError(f"{name}.faces: must be integers, got dtype {f.dtype}")
-    f = f.astype(np.int64)
-    if f.min() < 0 or f.max() >= v.shape[0]:
-        raise ValueError(f"{name}.faces: indices must lie in [0, {v.shape[0] - 1}]")
-    extent = np.ptp(v, axis=0)
-    if np.sort(extent)[0] <= 0:
-        raise ValueError(f"{name}.vertices: flat point set (extent {extent}); a solid is needed")
-    v.setflags(write=False)
-    f.setflags(write=False)
-    return v, f
+from rbadv.rigid.mujoco_params import MujocoContactParams  # noqa: F401  (re-exported)
+from rbadv.rigid.pybullet_params import PybulletContactParams  # noqa: F401  (re-exported)
 
 
 def _parts(name: str, parts) -> tuple[tuple[np.ndarray, np.ndarray], ...] | None:
     if parts is None:
         return None
-    out = tuple(_mesh(f"{name}.convex_parts[{i}]", pv, pf) for i, (pv, pf) in enumerate(parts))
+    out = tuple(surface_mesh(f"{name}.convex_parts[{i}]", pv, pf) for i, (pv, pf) in enumerate(parts))
     if not out:
         raise ValueError(f"{name}.convex_parts: empty list (pass None to use the convex hull)")
     return out
 
 
+class _Surface:
+    """What a named body with a surface mesh shares (RigidBody, KinematicBody)."""
+
+    def _check_surface(self) -> None:
+        if not isinstance(self.name, str) or not self.name:
+            raise ValueError("name: must be a non-empty string")
+        v, f = surface_mesh(self.name, self.vertices, self.faces)
+        object.__setattr__(self, "vertices", v)
+        object.__setattr__(self, "faces", f)
+
+    def collision_parts(self) -> tuple[np.ndarray, ...]:
+        """Vertex sets (k, 3) in the mesh frame whose convex hulls form the collision shape."""
+        if self.convex_parts is None:
+            return (self.vertices,)
+        return tuple(pv for pv, _ in self.convex_parts)
+
+
 # ----------------------------------------------------------------------------- bodies
 @dataclass(frozen=True, eq=False)
-class RigidBody:
+class RigidBody(_Surface):
     """A dynamic rigid body: its surface and its ten moments, with an initial state."""
 
     name: str
@@ -135,20 +93,16 @@ class RigidBody:
     frame; each part collides as its convex hull. None: the whole surface's convex hull."""
 
     def __post_init__(self):
-        if not isinstance(self.name, str) or not self.name:
-            raise ValueError("name: must be a non-empty string")
-        v, f = _mesh(self.name, self.vertices, self.faces)
-        object.__setattr__(self, "vertices", v)
-        object.__setattr__(self, "faces", f)
-        object.__setattr__(self, "mass", _positive(f"{self.name}.mass", self.mass))
-        object.__setattr__(self, "com", _vec(f"{self.name}.com", self.com, (3,)))
+        self._check_surface()
+        object.__setattr__(self, "mass", positive(f"{self.name}.mass", self.mass))
+        object.__setattr__(self, "com", vector(f"{self.name}.com", self.com, (3,)))
         inertia = validate_inertia(self.inertia, f"{self.name}.inertia").copy()
         inertia.setflags(write=False)
         object.__setattr__(self, "inertia", inertia)
-        object.__setattr__(self, "position", _vec(f"{self.name}.position", self.position, (3,)))
-        object.__setattr__(self, "quat", _quat(f"{self.name}.quat", self.quat))
-        object.__setattr__(self, "lin_vel", _vec(f"{self.name}.lin_vel", self.lin_vel, (3,)))
-        object.__setattr__(self, "ang_vel", _vec(f"{self.name}.ang_vel", self.ang_vel, (3,)))
+        object.__setattr__(self, "position", vector(f"{self.name}.position", self.position, (3,)))
+        object.__setattr__(self, "quat", quaternion(f"{self.name}.quat", self.quat))
+        object.__setattr__(self, "lin_vel", vector(f"{self.name}.lin_vel", self.lin_vel, (3,)))
+        object.__setattr__(self, "ang_vel", vector(f"{self.name}.ang_vel", self.ang_vel, (3,)))
         object.__setattr__(self, "convex_parts", _parts(self.name, self.convex_parts))
 
     @classmethod
@@ -164,29 +118,8 @@ class RigidBody:
         """World position of the centre of mass at t = 0 [m], shape (3,)."""
         return self.position + quat_to_matrix(self.quat) @ self.com
 
-    def collision_parts(self) -> tuple[np.ndarray, ...]:
-        """Vertex sets (k, 3) in the mesh frame whose convex hulls form the collision shape."""
-        if self.convex_parts is None:
-            return (self.vertices,)
-        return tuple(pv for pv, _ in self.convex_parts)
-
 
 # ----------------------------------------------------------------------------- obstacles
-@dataclass(frozen=True, eq=False)
-class Plane:
-    """A static infinite plane (half-space below it is solid)."""
-
-    normal: np.ndarray
-    """outward unit normal, shape (3,) (normalised here)"""
-    point: np.ndarray
-    """a point on the plane [m], shape (3,)"""
-    name: str = "plane"
-
-    def __post_init__(self):
-        object.__setattr__(self, "normal", _unit(f"{self.name}.normal", self.normal))
-        object.__setattr__(self, "point", _vec(f"{self.name}.point", self.point, (3,)))
-
-
 @dataclass(frozen=True, eq=False)
 class Box:
     """A static box."""
@@ -200,12 +133,12 @@ class Box:
     name: str = "box"
 
     def __post_init__(self):
-        object.__setattr__(self, "center", _vec(f"{self.name}.center", self.center, (3,)))
-        he = _vec(f"{self.name}.half_extents", self.half_extents, (3,))
+        object.__setattr__(self, "center", vector(f"{self.name}.center", self.center, (3,)))
+        he = vector(f"{self.name}.half_extents", self.half_extents, (3,))
         if np.any(he <= 0):
             raise ValueError(f"{self.name}.half_extents: each must be > 0 m, got {he}")
         object.__setattr__(self, "half_extents", he)
-        object.__setattr__(self, "quat", _quat(f"{self.name}.quat", self.quat))
+        object.__setattr__(self, "quat", quaternion(f"{self.name}.quat", self.quat))
 
 
 @dataclass(frozen=True, eq=False)
@@ -224,10 +157,10 @@ class Torus:
     name: str = "torus"
 
     def __post_init__(self):
-        object.__setattr__(self, "center", _vec(f"{self.name}.center", self.center, (3,)))
-        object.__setattr__(self, "axis", _unit(f"{self.name}.axis", self.axis))
-        r2 = _positive(f"{self.name}.minor_radius", self.minor_radius)
-        r1 = _positive(f"{self.name}.major_radius", self.major_radius)
+        object.__setattr__(self, "center", vector(f"{self.name}.center", self.center, (3,)))
+        object.__setattr__(self, "axis", direction(f"{self.name}.axis", self.axis))
+        r2 = positive(f"{self.name}.minor_radius", self.minor_radius)
+        r1 = positive(f"{self.name}.major_radius", self.major_radius)
         if r1 <= r2:
             raise ValueError(
                 f"{self.name}.major_radius: must exceed minor_radius {r2} m, got {r1} m"
@@ -298,7 +231,7 @@ class StaticMesh:
     name: str = "mesh"
 
     def __post_init__(self):
-        v, f = _mesh(self.name, self.vertices, self.faces)
+        v, f = surface_mesh(self.name, self.vertices, self.faces)
         object.__setattr__(self, "vertices", v)
         object.__setattr__(self, "faces", f)
 
@@ -336,13 +269,13 @@ class ConstantSpin:
     """orientation of the mesh frame at t = 0, (w, x, y, z), shape (4,)"""
 
     def __post_init__(self):
-        object.__setattr__(self, "pivot", _vec("motion.pivot", self.pivot, (3,)))
-        object.__setattr__(self, "axis", _unit("motion.axis", self.axis))
+        object.__setattr__(self, "pivot", vector("motion.pivot", self.pivot, (3,)))
+        object.__setattr__(self, "axis", direction("motion.axis", self.axis))
         om = float(self.omega)
         check_finite("motion.omega", om)
         object.__setattr__(self, "omega", om)
-        object.__setattr__(self, "position", _vec("motion.position", self.position, (3,)))
-        object.__setattr__(self, "quat", _quat("motion.quat", self.quat))
+        object.__setattr__(self, "position", vector("motion.position", self.position, (3,)))
+        object.__setattr__(self, "quat", quaternion("motion.quat", self.quat))
         offset = quat_to_matrix(self.quat).T @ (self.position - self.pivot)
         offset.setflags(write=False)
         object.__setattr__(self, "mesh_offset", offset)
@@ -364,15 +297,15 @@ class PrescribedMotion:
     def frame_state(self, t: float):
         p, q, v, w = self.fn(t)
         return (
-            _vec("motion.position", p, (3,)),
-            quat_normalize(_vec("motion.quat", q, (4,))),
-            _vec("motion.lin_vel", v, (3,)),
-            _vec("motion.ang_vel", w, (3,)),
+            vector("motion.position", p, (3,)),
+            quat_normalize(vector("motion.quat", q, (4,))),
+            vector("motion.lin_vel", v, (3,)),
+            vector("motion.ang_vel", w, (3,)),
         )
 
 
 @dataclass(frozen=True, eq=False)
-class KinematicBody:
+class KinematicBody(_Surface):
     """A body following a prescribed motion, unaffected by contact (infinite mass).
 
     Collides with dynamic bodies only (not with static obstacles or other kinematic ones).
@@ -389,22 +322,13 @@ class KinematicBody:
     """optional convex decomposition, as for :class:`RigidBody`"""
 
     def __post_init__(self):
-        if not isinstance(self.name, str) or not self.name:
-            raise ValueError("name: must be a non-empty string")
-        v, f = _mesh(self.name, self.vertices, self.faces)
-        object.__setattr__(self, "vertices", v)
-        object.__setattr__(self, "faces", f)
+        self._check_surface()
         if not hasattr(self.motion, "frame_state") or not hasattr(self.motion, "mesh_offset"):
             raise ValueError(
                 f"{self.name}.motion: needs frame_state(t) and mesh_offset "
                 "(use ConstantSpin or PrescribedMotion)"
             )
         object.__setattr__(self, "convex_parts", _parts(self.name, self.convex_parts))
-
-    def collision_parts(self) -> tuple[np.ndarray, ...]:
-        if self.convex_parts is None:
-            return (self.vertices,)
-        return tuple(pv for pv, _ in self.convex_parts)
 
     def mesh_pose(self, t: float) -> tuple[np.ndarray, np.ndarray]:
         """World position (3,) of the mesh-frame origin and its orientation (4,) at t [s]."""
@@ -458,13 +382,13 @@ class RigidScene:
             raise ValueError(f"names: bodies and kinematic bodies need unique names, repeated: {sorted(dup)}")
         object.__setattr__(self, "bodies", bodies)
         object.__setattr__(self, "obstacles", obstacles)
-        object.__setattr__(self, "gravity", _vec("gravity", self.gravity, (3,)))
-        dt = _positive("dt", self.dt)
+        object.__setattr__(self, "gravity", vector("gravity", self.gravity, (3,)))
+        dt = positive("dt", self.dt)
         object.__setattr__(self, "dt", dt)
         if int(self.substeps) != self.substeps or int(self.substeps) < 1:
             raise ValueError(f"substeps: must be an integer >= 1, got {self.substeps}")
         object.__setattr__(self, "substeps", int(self.substeps))
-        duration = _positive("duration", self.duration)
+        duration = positive("duration", self.duration)
         object.__setattr__(self, "duration", duration)
         mu = float(self.friction)
         check_finite("friction", mu)
@@ -505,123 +429,5 @@ class RigidScene:
         return tuple(o for o in self.obstacles if isinstance(o, KinematicBody))
 
 
-# ----------------------------------------------------------------------------- engine parameters
-@dataclass(frozen=True)
-class MujocoContactParams:
-    """MuJoCo contact model and integrator settings (MuJoCo has no restitution coefficient).
-
-    Defaults: a direct-format spring–damper contact, ``solref = (-stiffness, -damping)``
-    with a constant impedance, so a contact behaves as r'' + damping r' + stiffness r = 0
-    in constraint space and e ≈ exp(−ζπ/√(1−ζ²)), ζ = damping / (2√stiffness).
-    """
-
-    stiffness: float = 1.0e7
-    """contact stiffness per unit effective mass [1/s²] (solref[0] = −stiffness)"""
-    damping: float = 220.0
-    """contact damping per unit effective mass [1/s] (solref[1] = −damping), >= 0; the
-    restitution calibration varies this. 220 is ζ ≈ 0.035 at the default stiffness, a lightly
-    damped contact (e ≈ 0.9; measurements in docs/reliability.md §5)."""
-    friction_damping: float | None = None
-    """damping of the friction rows [1/s] (pair ``solreffriction``): slip decays at about
-    this rate while inside the cone. None: 1 / (engine step). MuJoCo would otherwise use
-    ``damping`` for them, which makes a bouncy contact's friction far too weak."""
-    impedance: float = 0.99
-    """constant constraint impedance d in (0, 1) (solimp = (d, d, 0.001, 0.5, 2))"""
-    integrator: str = "RK4"
-    """"RK4", "implicitfast", "Euler" (MuJoCo's names)"""
-    cone: str = "elliptic"
-    """friction cone: "elliptic" or "pyramidal" """
-    torus_mode: str = "capsules"
-    """"capsules": the rim as a ring of capsules (same geometry in both engines);
-    "sdf": MuJoCo's mujoco.sdf.torus plugin"""
-    torus_segments: int = 128
-    """number of capsules in the ring"""
-    static_mesh_mode: str = "triangles"
-    """"triangles": each triangle a thin convex prism (keeps concavity); "hull": one convex
-    hull (what MuJoCo does to any mesh geom)"""
-    prism_thickness: float = 0.002
-    """inward thickness of each triangle prism [m]"""
-    kinematic_mass: float = 1.0e8
-    """mass [kg] (and inertia 1e8 kg m²) of the driven body standing in for a kinematic one"""
-    solver_iterations: int = 200
-    solver_tolerance: float = 1e-12
-
-    def __post_init__(self):
-        _positive("stiffness", self.stiffness)
-        if not (np.isfinite(self.damping) and self.damping >= 0):
-            raise ValueError(f"damping: must be >= 0 1/s, got {self.damping}")
-        if self.friction_damping is not None:
-            _positive("friction_damping", self.friction_damping)
-        if not 0.0001 <= self.impedance <= 0.9999:
-            raise ValueError(f"impedance: must lie in [0.0001, 0.9999], got {self.impedance}")
-        if self.integrator not in ("RK4", "implicitfast", "implicit", "Euler"):
-            raise ValueError(f"integrator: one of RK4, implicitfast, implicit, Euler; got {self.integrator!r}")
-        if self.cone not in ("elliptic", "pyramidal"):
-            raise ValueError(f"cone: 'elliptic' or 'pyramidal', got {self.cone!r}")
-        if self.torus_mode not in ("capsules", "sdf"):
-            raise ValueError(f"torus_mode: 'capsules' or 'sdf', got {self.torus_mode!r}")
-        if self.torus_segments < 8:
-            raise ValueError(f"torus_segments: need >= 8, got {self.torus_segments}")
-        if self.static_mesh_mode not in ("triangles", "hull"):
-            raise ValueError(f"static_mesh_mode: 'triangles' or 'hull', got {self.static_mesh_mode!r}")
-        _positive("prism_thickness", self.prism_thickness)
-        _positive("kinematic_mass", self.kinematic_mass)
-
-
-@dataclass(frozen=True)
-class PybulletContactParams:
-    """PyBullet contact settings. Restitution combines as the product of both objects'
-    coefficients; every object gets √restitution so that every pair's product is
-    ``restitution`` (likewise friction)."""
-
-    restitution: float = 0.9
-    """restitution coefficient of every contact pair, in [0, 1]; the calibration varies this"""
-    contact_stiffness: float | None = None
-    """optional contact stiffness [N/m] (with contact_damping; None: rigid LCP contact with ERP)"""
-    contact_damping: float | None = None
-    """optional contact damping [N s/m]"""
-    erp: float = 0.0
-    """contactERP: fraction of the penetration removed per step, in [0, 1]. Bullet's
-    multibody solver turns that correction into velocity (its split impulse is disabled),
-    which adds ≈ erp·depth/h to every rebound (+0.025 in e at 3.9 m/s for erp = 0.2). With
-    0 a penetration (≈ v·h after an impact) stays as it is instead. (Maximal coordinates,
-    whose split impulse works, mishandled the inertial frame: not offered.)"""
-    restitution_velocity_threshold: float = 1e-3
-    """normal speed [m/s] under which no restitution is applied"""
-    contact_breaking_threshold: float = 1e-7
-    """distance [m] under which Bullet keeps (speculative) contact points; it is a
-    process-wide global in Bullet, so every call sets it. A speculative contact at distance
-    d rebounds with e·v − d/h instead of e·v, so it must be small: Bullet's default 0.02 m
-    stopped a falling body at the surface with no bounce at all. Exactly 0 lost contacts
-    between a rotated convex hull and a plane (the body fell through)."""
-    solver_iterations: int = 200
-    torus_mode: str = "capsules"
-    """"capsules": the rim as a ring of capsules; "mesh": a static concave triangle mesh"""
-    torus_segments: int = 128
-    torus_tube_segments: int = 24
-    kinematic_mass: float = 1.0e8
-    """mass [kg] of the driven body standing in for a kinematic one"""
-
-    def __post_init__(self):
-        if not (np.isfinite(self.restitution) and 0.0 <= self.restitution <= 1.0):
-            raise ValueError(f"restitution: must lie in [0, 1], got {self.restitution}")
-        if (self.contact_stiffness is None) != (self.contact_damping is None):
-            raise ValueError("contact_stiffness, contact_damping: give both or neither")
-        if self.contact_stiffness is not None:
-            _positive("contact_stiffness", self.contact_stiffness)
-            if not self.contact_damping >= 0:
-                raise ValueError(f"contact_damping: must be >= 0, got {self.contact_damping}")
-        if not 0.0 <= self.erp <= 1.0:
-            raise ValueError(f"erp: must lie in [0, 1], got {self.erp}")
-        if not self.contact_breaking_threshold >= 0:
-            raise ValueError("contact_breaking_threshold: must be >= 0 m")
-        if not self.restitution_velocity_threshold >= 0:
-            raise ValueError("restitution_velocity_threshold: must be >= 0 m/s")
-        if self.torus_mode not in ("capsules", "mesh"):
-            raise ValueError(f"torus_mode: 'capsules' or 'mesh', got {self.torus_mode!r}")
-        if self.torus_segments < 8 or self.torus_tube_segments < 6:
-            raise ValueError("torus_segments >= 8 and torus_tube_segments >= 6 are needed")
-        _positive("kinematic_mass", self.kinematic_mass)
-
-
 RigidContactParams = Union[MujocoContactParams, PybulletContactParams]
+"""either engine's contact parameters (``rbadv.rigid.engines``)"""
