@@ -1,0 +1,105 @@
+"""The evaluation's adversarial input: ``--material`` resolved to a field on the attacked mesh.
+
+``reference``; ``random:SEED`` (a field drawn in the scene's bounds and projected exactly onto
+the reference's ten moments); a structured field (``rattle[:ALPHA[:SKIN]]``, ``porous[:E]``:
+``rbadv.structured_fields``); or a ``.npz`` path (``MaterialField.save``) on the attacked
+template's mesh at the chosen size.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from rbadv.material_field import MaterialField, load_material
+from rbadv.scenes import check_size
+
+
+@dataclass
+class MaterialInput:
+    """The adversarial input of an evaluation."""
+
+    field: MaterialField
+    """per-tet material on the attacked template's mesh (shape (T,) arrays)"""
+    spec: str
+    """what was asked: "reference", "random:SEED" or a path"""
+    description: str
+    moments_reference: np.ndarray
+    """ten moments of the uniform reference on the template mesh, (10,)"""
+    moments_field: np.ndarray
+    """ten moments of ``field`` on the template mesh, (10,)"""
+    max_relative_moment_error: float
+    """max |m_field - m_ref| / scale (scales m0, m0 L, m0 L²)"""
+    path: str | None = None
+
+
+def reference_field(scene, size: str) -> MaterialField:
+    """The attacked template's uniform reference material on its mesh at ``size``."""
+    from rbadv.scenes.build import template_mesh
+
+    tname = scene.attacked_template
+    mesh = template_mesh(scene, tname, size)
+    r = scene.templates[tname].reference
+    return MaterialField.uniform(mesh.num_tets, r.E, r.nu, r.rho, 1.0)
+
+
+def _random_field(scene, spec: str, mesh, m_ref, A, V):
+    from rbadv.moments import project_material_field
+
+    seed_s = spec.split(":", 1)[1]
+    try:
+        seed = int(seed_s)
+    except ValueError:
+        raise ValueError(f"material: random seed {seed_s!r} is not an integer (allowed: random:SEED, SEED >= 0)") from None
+    if seed < 0:
+        raise ValueError(f"material: random seed {seed} (allowed: integers >= 0)")
+    raw = MaterialField.random(mesh.num_tets, scene.bounds, seed)
+    fld, _ = project_material_field(raw, mesh.vertices, mesh.tets, scene.bounds, m_ref, A=A, volumes=V)
+    return fld, f"random field (seed {seed}) in the scene's bounds, projected onto the reference's ten moments"
+
+
+def _field_file(scene, spec: str, size: str, tname: str, mesh) -> MaterialField:
+    p = Path(spec)
+    if not p.exists():
+        raise ValueError(f"material: {spec!r} is neither 'reference', 'random:SEED', rattle[:ALPHA[:SKIN]],"
+                         " porous[:E] nor an existing file")
+    fld, _ = load_material(p)
+    if fld.num_tets != mesh.num_tets:
+        raise ValueError(f"material: {spec} has {fld.num_tets} tets, the {tname} mesh at size {size!r} has"
+                         f" {mesh.num_tets} (was it made for another size?)")
+    fld.validate(scene.bounds, name=str(spec))
+    return fld
+
+
+def resolve_material(scene, spec: str, size: str = "small") -> MaterialInput:
+    """Turn ``--material`` (``reference``, ``random:SEED``, a structured field or a ``.npz`` path)
+    into a field on the attacked template's mesh; ValueError for a bad spec, seed, tet count or
+    bound."""
+    from rbadv.moments import body_size, moment_matrix, moment_scales, relative_moment_errors
+    from rbadv.scenes.build import template_mesh
+    from rbadv.structured_fields import is_spec, structured_field
+
+    check_size(size)
+    if not isinstance(spec, str) or not spec:
+        raise ValueError("material: expected 'reference', 'random:SEED' or a path to a .npz field")
+    tname = scene.attacked_template
+    mesh = template_mesh(scene, tname, size)
+    A = moment_matrix(mesh.vertices, mesh.tets)
+    V = mesh.volumes
+    ref = reference_field(scene, size)
+    m_ref = A @ ref.per_tet_mass(V)
+    path = None
+    if spec == "reference":
+        fld, desc = ref, f"reference (uniform {tname})"
+    elif spec.startswith("random:"):
+        fld, desc = _random_field(scene, spec, mesh, m_ref, A, V)
+    elif is_spec(spec):
+        fld, _ = structured_field(scene, size, spec)
+        desc = f"structured field {spec} (rbadv.structured_fields), projected onto the reference's ten moments"
+    else:
+        fld = _field_file(scene, spec, size, tname, mesh)
+        desc, path = f"material file {spec}", str(Path(spec))
+    m_f = A @ fld.per_tet_mass(V)
+    err = float(relative_moment_errors(m_f, m_ref, moment_scales(m_ref[0], body_size(mesh.vertices))).max())
+    return MaterialInput(fld, spec, desc, m_ref, m_f, err, path)
