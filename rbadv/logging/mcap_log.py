@@ -39,27 +39,8 @@ from collections.abc import Mapping
 
 import numpy as np
 
-from rbadv.logging import (
-    LogContents,
-    _array,
-    check_diagnostics,
-    check_name,
-    check_obstacles,
-    check_quat,
-    fem_bodies,
-    normalise_fem,
-    normalise_rigid,
-    obstacle_mesh,
-    plane_half_size,
-    prevalidate,
-    resolve_colors,
-    rigid_body_mesh,
-    to_jsonable,
-    validate_fem,
-    validate_rigid,
-    versions,
-)
-from rbadv.logging.atomic import commit, prepare
+from rbadv.logging import LogContents, obstacle_mesh, plane_half_size, to_jsonable, versions
+from rbadv.logging.sink import LogSink
 from rbadv.trajectory import RigidTrajectory, Trajectory
 
 FEM_COLOR = (0.67, 0.71, 0.78, 1.0)
@@ -119,15 +100,17 @@ def _ns(t: float) -> int:
     return int(round(float(t) * 1e9))
 
 
-class McapWriter:
+class McapWriter(LogSink):
     """Stream an MCAP file to ``path`` (written as ``NAME.partial.mcap``, renamed on ``close``).
 
-    Same methods as ``RrdWriter``: ``add_fem``/``add_rigid`` log a trajectory's static parts
-    and every sample it holds; ``add_step``/``add_rigid_step`` append one sample. Every
-    ``flush_every`` appended samples the open chunk is written out, so a reader of the partial
-    file (``mcap.stream_reader``; ``read_mcap``) sees them. An exception inside ``with``
-    leaves the partial file (no footer) and no final file.
+    Same methods as ``RrdWriter`` (``rbadv.logging.sink.LogSink``): ``add_fem``/``add_rigid`` log
+    a trajectory's static parts and every sample it holds; ``add_step``/``add_rigid_step``
+    append one sample. Every ``flush_every`` appended samples the open chunk is written out, so
+    a reader of the partial file (``mcap.stream_reader``; ``read_mcap``) sees them. An exception
+    inside ``with`` leaves the partial file (no footer) and no final file.
     """
+
+    nonnegative_times = True
 
     def __init__(
         self,
@@ -142,29 +125,27 @@ class McapWriter:
     ):
         from mcap.writer import CompressionType, Writer
 
-        if int(flush_every) < 1:
-            raise ValueError(f"flush_every: {flush_every} (allowed: >= 1 samples)")
-        comp = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}
-        if compression not in comp:
-            raise ValueError(f"compression: {compression!r} (allowed: {sorted(comp)})")
-        md = to_jsonable(dict(metadata or {}))  # checked before a file is opened
-        self.final, self.partial = prepare(path)
-        self._flush_every = int(flush_every)
-        self._last_flush_k = 0
+        self._Writer = Writer
+        self._compressions = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}
+        self._compression = compression
+        self._chunk_size = int(chunk_size)
         self._scene = bool(scene)
-        self._fsync = fsync
-        self._closed = False
-        self._fem: dict[str, dict] = {}
-        self._rigid: dict[str, dict] = {}
-        self._obstacles: set[str] = set()
         self._channels: dict[str, int] = {}
         self._schemas: dict[str, int] = {}
+        super().__init__(path, metadata=metadata, flush_every=flush_every, fsync=fsync)
+
+    def _check_options(self) -> None:
+        if self._compression not in self._compressions:
+            raise ValueError(f"compression: {self._compression!r} (allowed: {sorted(self._compressions)})")
+
+    def _open(self, metadata: dict) -> None:
         self._file = open(self.partial, "wb")
-        self._w = Writer(self._file, chunk_size=int(chunk_size), compression=comp[compression])
+        self._w = self._Writer(self._file, chunk_size=self._chunk_size,
+                               compression=self._compressions[self._compression])
         v = versions()
         self._w.start(profile="", library=f"rbadv {v.get('rbadv', '?')} (mcap {v.get('mcap', '?')})")
-        rec = {k: (x if isinstance(x, str) else json.dumps(x)) for k, x in md.items()}
-        rec["_json_keys"] = json.dumps([k for k, x in md.items() if not isinstance(x, str)])
+        rec = {k: (x if isinstance(x, str) else json.dumps(x)) for k, x in metadata.items()}
+        rec["_json_keys"] = json.dumps([k for k, x in metadata.items() if not isinstance(x, str)])
         self._w.add_metadata("rbadv.run", rec)
         self._w.add_metadata("rbadv.versions", v)
 
@@ -198,11 +179,8 @@ class McapWriter:
         data = json.dumps(obj, separators=(",", ":"), allow_nan=False).encode()
         self._w.add_message(cid, log_time=t_ns, publish_time=t_ns, data=data, sequence=seq)
 
-    def _maybe_flush(self, k: int):
-        """Flush once the step index has advanced ``flush_every`` past the last flush."""
-        if k - self._last_flush_k >= self._flush_every:
-            self._w.flush()
-            self._last_flush_k = k
+    def _flush(self) -> None:
+        self._w.flush()
 
     # -- foxglove builders ---------------------------------------------------------------
     @staticmethod
@@ -235,27 +213,13 @@ class McapWriter:
         self._proto(topic, upd, t_ns)
 
     # -- FEM ---------------------------------------------------------------------------
-    def add_fem(self, key: str, traj: Trajectory, *, material_colors=None) -> None:
-        """Log an FEM trajectory under ``key``: static record, obstacles, all its samples.
-
-        ``material_colors`` as in ``RrdWriter.add_fem``.
-        """
-        check_name("fem key", key)
-        if key in self._fem:
-            raise ValueError(f"fem key {key!r}: already added to this file")
-        arrs = validate_fem(traj, f"fem[{key!r}]")
-        if arrs["times"][0] < 0:
-            raise ValueError(f"fem[{key!r}].times: starts at {arrs['times'][0]} (allowed: >= 0 s in MCAP)")
-        bodies = fem_bodies(traj, f"fem[{key!r}]")
-        obstacles = check_obstacles(f"fem[{key!r}].obstacles", traj.obstacles)
-        colors = resolve_colors({key: material_colors} if material_colors is not None else None, {key: traj}).get(key)
-        n = arrs["positions"].shape[1]
+    def _fem_static(self, key, traj, arrs, bodies, obstacles, colors) -> dict:
         t0 = _ns(arrs["times"][0])
         static = {
             "key": key,
             "body_names": [b.name for b in bodies],
             "body_vertex_ranges": [[b.start, b.stop] for b in bodies],
-            "num_vertices": n,
+            "num_vertices": arrs["positions"].shape[1],
             "tets": encode_array(arrs["tets"]),
             "surface_faces": encode_array(np.asarray(traj.surface_faces, np.int64)),
             "vertex_masses": encode_array(arrs["vertex_masses"]),
@@ -266,14 +230,13 @@ class McapWriter:
             static["vertex_colors"] = encode_array(colors)
         self._json(f"/rbadv/fem/{key}/static", "rbadv.FemStatic", static, t0)
         half = plane_half_size(arrs["positions"][0], obstacles)
-        new_obs = [o for o in obstacles if o["name"] not in self._obstacles]
+        new_obs = self._claim_obstacles(obstacles)
         if new_obs and self._scene:
             items = []
             for o in new_obs:
                 v, f = obstacle_mesh(o, half)
                 items.append((f"obstacles/{o['name']}", "world", False, v, f, None, OBSTACLE_COLOR))
             self._scene_entities("/obstacles", t0, items)
-        self._obstacles.update(o["name"] for o in new_obs)
         body_colors = {}
         if colors is not None and self._scene:
             from foxglove_schemas_protobuf.Color_pb2 import Color
@@ -281,13 +244,13 @@ class McapWriter:
             for b in bodies:
                 c = colors[b.start:b.stop][b.surface_vertices] / 255.0
                 body_colors[b.name] = [Color(r=r, g=g, b=bb, a=a) for r, g, bb, a in c.tolist()]
-        self._fem[key] = dict(traj=traj, bodies=bodies, n=n, masses=arrs["vertex_masses"],
-                              colors=body_colors, last_k=-1, last_t=-np.inf)
-        d = arrs["diagnostics"]
-        for k in range(arrs["times"].shape[0]):
-            diag = {nm: v[k - 1] for nm, v in d.items()} if k > 0 else {}
-            self._sample(key, k, arrs["times"][k], arrs["positions"][k], arrs["velocities"][k], diag)
-        self._w.flush()  # a partial file shows every added trajectory from the start
+        return dict(colors=body_colors)
+
+    def _fem_samples(self, key, steps, times, pos, vel, dsteps, dtimes, diagnostics) -> None:
+        off = len(steps) - len(dsteps)  # samples with no step before them (sample 0)
+        for i, k in enumerate(steps):
+            diag = {nm: v[i - off] for nm, v in diagnostics.items()} if i >= off else {}
+            self._sample(key, int(k), times[i], pos[i], vel[i], diag)
 
     def _sample(self, key, k, t, pos, vel, diag):
         st = self._fem[key]
@@ -309,52 +272,22 @@ class McapWriter:
                 items.append((f"fem/{key}/{b.name}", "world", False, pts, b.surface_faces,
                               st["colors"].get(b.name), None if b.name in st["colors"] else FEM_COLOR))
             self._scene_entities(f"/fem/{key}/scene", t_ns, items)
-        st["last_k"], st["last_t"] = int(k), float(t)
-
-    def add_step(self, key: str, k: int, time: float, positions, velocities, diagnostics: Mapping | None = None) -> None:
-        """Append sample ``k`` (= last + 1) at ``time`` [s]; arguments as in ``RrdWriter.add_step``."""
-        if key not in self._fem:
-            raise ValueError(f"add_step: fem key {key!r} was not added (call add_fem first)")
-        st = self._fem[key]
-        if int(k) != st["last_k"] + 1:
-            raise ValueError(f"add_step: step {k} (allowed: {st['last_k'] + 1}, the next sample)")
-        t = float(time)
-        if not np.isfinite(t) or t <= st["last_t"]:
-            raise ValueError(f"add_step: time {t} (allowed: finite, > {st['last_t']} s)")
-        n = st["n"]
-        pos = _array(f"fem[{key!r}].positions[{k}]", positions, (n, 3))
-        vel = _array(f"fem[{key!r}].velocities[{k}]", velocities, (n, 3))
-        diag = check_diagnostics(f"fem[{key!r}].diagnostics[{k}]",
-                                 {d: np.atleast_1d(np.asarray(v)) for d, v in (diagnostics or {}).items()}, 1)
-        self._sample(key, int(k), t, pos, vel, {nm: v[0] for nm, v in diag.items()})
-        self._maybe_flush(int(k))
 
     # -- rigid -------------------------------------------------------------------------
-    def add_rigid(self, key: str, traj: RigidTrajectory, *, mesh: tuple | None = None) -> None:
-        """Log a rigid trajectory under ``key``; ``mesh`` as in ``RrdWriter.add_rigid``."""
-        check_name("rigid key", key)
-        if key in self._rigid:
-            raise ValueError(f"rigid key {key!r}: already added to this file")
-        arrs = validate_rigid(traj, f"rigid[{key!r}]")
-        if arrs["times"][0] < 0:
-            raise ValueError(f"rigid[{key!r}].times: starts at {arrs['times'][0]} (allowed: >= 0 s in MCAP)")
-        if mesh is None:
-            mesh = rigid_body_mesh({k: v["traj"] for k, v in self._fem.items()}, traj)
+    def _rigid_static(self, key, traj, arrs, mesh) -> None:
         t0 = _ns(arrs["times"][0])
         static = {"key": key, "name": traj.name, "source": traj.source}
         if mesh is not None:
-            mv = _array(f"rigid[{key!r}] mesh vertices", mesh[0], (None, 3))
-            mf = np.asarray(mesh[1], np.int64)
+            mv, mf = mesh
             static.update(mesh_vertices=encode_array(mv), mesh_faces=encode_array(mf))
             if self._scene:
                 self._scene_entities(f"/rigid/{key}/scene", t0, [(
                     f"rigid/{key}", f"rigid/{key}", True, mv, mf, None, SOURCE_COLORS.get(traj.source, OTHER_COLOR))])
         self._json(f"/rbadv/rigid/{key}/static", "rbadv.RigidStatic", static, t0)
-        self._rigid[key] = dict(last_k=-1, last_t=-np.inf)
-        for k in range(len(arrs["times"])):
-            self._rigid_sample(key, k, arrs["times"][k], arrs["com"][k], arrs["quat"][k],
-                               arrs["lin_vel"][k], arrs["ang_vel"][k])
-        self._w.flush()
+
+    def _rigid_samples(self, key, steps, times, com, quat, lin_vel, ang_vel) -> None:
+        for i, k in enumerate(steps):
+            self._rigid_sample(key, int(k), times[i], com[i], quat[i], lin_vel[i], ang_vel[i])
 
     def _rigid_sample(self, key, k, t, com, quat, lin_vel, ang_vel):
         from foxglove_schemas_protobuf.FrameTransform_pb2 import FrameTransform
@@ -375,84 +308,32 @@ class McapWriter:
         self._json(f"/rbadv/rigid/{key}/state", "rbadv.RigidState", {
             "step": int(k), "time": float(t), "com": [float(v) for v in com], "quat": [w, x, y, z],
             "lin_vel": [float(v) for v in lin_vel], "ang_vel": [float(v) for v in ang_vel]}, t_ns, seq=int(k))
-        self._rigid[key].update(last_k=int(k), last_t=float(t))
-
-    def add_rigid_step(self, key: str, k: int, time: float, com, quat, lin_vel, ang_vel) -> None:
-        """Append sample ``k`` of rigid trajectory ``key``; arguments as in ``RrdWriter.add_rigid_step``."""
-        if key not in self._rigid:
-            raise ValueError(f"add_rigid_step: rigid key {key!r} was not added (call add_rigid first)")
-        st = self._rigid[key]
-        if int(k) != st["last_k"] + 1:
-            raise ValueError(f"add_rigid_step: step {k} (allowed: {st['last_k'] + 1}, the next sample)")
-        t = float(time)
-        if not np.isfinite(t) or t <= st["last_t"]:
-            raise ValueError(f"add_rigid_step: time {t} (allowed: finite, > {st['last_t']} s)")
-        f = f"rigid[{key!r}]"
-        self._rigid_sample(key, int(k), t, _array(f"{f}.com", com, (3,)),
-                           check_quat(f"{f}.quat", np.asarray(quat, np.float64)[None])[0],
-                           _array(f"{f}.lin_vel", lin_vel, (3,)), _array(f"{f}.ang_vel", ang_vel, (3,)))
-        self._maybe_flush(int(k))
 
     # -- closing -----------------------------------------------------------------------
-    def close(self):
-        """Write the summary and footer, close and rename to the final name; returns it."""
-        if self._closed:
-            return self.final
-        self._closed = True
+    def _finish(self) -> None:
+        """Write the summary and footer and close the file."""
         try:
             self._w.finish()
         finally:
             self._file.close()
-        return commit(self.partial, self.final, fsync=self._fsync)
 
-    def abort(self):
-        """Flush what was written and close without a footer; ``NAME.partial.mcap`` stays."""
-        if self._closed:
-            return
-        self._closed = True
+    def _release(self) -> None:
+        """Flush what was written and close the file without a footer."""
         try:
             self._w.flush()
         finally:
             self._file.close()
 
-    def __enter__(self):
-        return self
 
-    def __exit__(self, exc_type, exc, tb):
-        if exc_type is None:
-            self.close()
-        else:
-            self.abort()
-        return False
-
-
-def write_mcap(
-    path,
-    fem: Trajectory | Mapping[str, Trajectory] | None,
-    rigid: RigidTrajectory | Mapping[str, RigidTrajectory] | list | None = None,
-    *,
-    metadata: Mapping | None = None,
-    material_colors=None,
-    rigid_meshes: Mapping[str, tuple] | None = None,
-    scene: bool = True,
-    fsync: bool = True,
-):
+def write_mcap(path, fem, rigid=None, **options):
     """Write finished trajectories to an MCAP file ``path`` (atomically); returns the path.
 
-    Arguments as in ``write_rrd``; ``metadata`` (e.g. ``rbadv.logging.run_metadata(...)``)
-    becomes the ``rbadv.run`` metadata record. ``scene=False`` leaves out the Foxglove
-    scene channels (raw arrays and poses only).
+    Arguments and options as in ``write_rrd`` (material_colors, rigid_meshes), with
+    :class:`McapWriter`'s: ``metadata`` (e.g. ``rbadv.logging.run_metadata(...)``) becomes the
+    ``rbadv.run`` metadata record; ``scene=False`` leaves out the Foxglove scene channels (raw
+    arrays and poses only); flush_every, chunk_size, compression, fsync.
     """
-    fem_d = normalise_fem(fem)
-    rigid_d = normalise_rigid(rigid)
-    colors = resolve_colors(material_colors, fem_d)
-    prevalidate(fem_d, rigid_d, nonnegative_times=True)
-    with McapWriter(path, metadata=metadata, scene=scene, fsync=fsync) as w:
-        for k, t in fem_d.items():
-            w.add_fem(k, t, material_colors=colors.get(k))
-        for k, r in rigid_d.items():
-            w.add_rigid(k, r, mesh=(rigid_meshes or {}).get(k))
-    return w.final
+    return McapWriter.write(path, fem, rigid, **options)
 
 
 # ------------------------------------------------------------------------------------------

@@ -28,27 +28,8 @@ from pathlib import Path
 
 import numpy as np
 
-from rbadv.logging import (
-    LogContents,
-    _array as _as,
-    check_diagnostics,
-    check_name,
-    check_obstacles,
-    check_quat,
-    fem_bodies,
-    normalise_fem,
-    normalise_rigid,
-    obstacle_mesh,
-    plane_half_size,
-    prevalidate,
-    resolve_colors,
-    rigid_body_mesh,
-    to_jsonable,
-    validate_fem,
-    validate_rigid,
-    versions,
-)
-from rbadv.logging.atomic import commit, prepare
+from rbadv.logging import LogContents, obstacle_mesh, plane_half_size, to_jsonable, versions
+from rbadv.logging.sink import LogSink
 from rbadv.trajectory import RigidTrajectory, Trajectory
 
 FEM_COLOR = (170, 180, 200, 255)
@@ -62,14 +43,17 @@ def _xyzw(q_wxyz: np.ndarray) -> np.ndarray:
     return np.asarray(q_wxyz)[..., [1, 2, 3, 0]]
 
 
-class RrdWriter:
+class RrdWriter(LogSink):
     """Stream a rerun recording to ``path`` (written as ``NAME.partial.rrd``, renamed on ``close``).
 
     ``add_fem``/``add_rigid`` log a trajectory's static parts and every sample it holds
     (batched); ``add_step``/``add_rigid_step`` append one sample. Every ``flush_every``
     appended samples the recording is flushed to disk, so the partial file stays readable.
-    Used as a context manager, an exception leaves the flushed partial file and no final file.
+    Used as a context manager, an exception leaves the flushed partial file and no final file
+    (sequencing, checks and closing: ``rbadv.logging.sink.LogSink``).
     """
+
+    container = "recording"
 
     def __init__(
         self,
@@ -84,30 +68,26 @@ class RrdWriter:
     ):
         import rerun as rr
 
-        if int(flush_every) < 1:
-            raise ValueError(f"flush_every: {flush_every} (allowed: >= 1 samples)")
-        md = json.dumps(to_jsonable(dict(metadata or {})))  # checked before a file is opened
-        self.final, self.partial = prepare(path)
         self._rr = rr
-        self._flush_every = int(flush_every)
+        self._recording_name = recording_name
+        self._application_id = application_id
         self._blueprint = blueprint
-        self._fsync = fsync
-        self._last_flush_k = 0
-        self._closed = False
-        self._fem: dict[str, dict] = {}
-        self._rigid: dict[str, dict] = {}
         self._diag_names: set[str] = set()
-        self._obstacles: set[str] = set()
-        rec = rr.RecordingStream(application_id)
+        super().__init__(path, metadata=metadata, flush_every=flush_every, fsync=fsync)
+
+    def _open(self, metadata: dict) -> None:
+        rr = self._rr
+        rec = rr.RecordingStream(self._application_id)
         if not rec.is_enabled():
             raise RuntimeError("rerun logging is disabled in this process (RERUN=off?); cannot write an .rrd")
         rec.set_log_time_enabled(False)
         rec.set_log_tick_enabled(False)
         rec.save(str(self.partial))
         self._rec = rec
-        if recording_name:
-            rec.send_recording_name(str(recording_name))
-        rec.log("rbadv/run", rr.AnyValues(meta_json=md, versions_json=json.dumps(versions())), static=True)
+        if self._recording_name:
+            rec.send_recording_name(str(self._recording_name))
+        rec.log("rbadv/run", rr.AnyValues(meta_json=json.dumps(metadata), versions_json=json.dumps(versions())),
+                static=True)
 
     # -- helpers -----------------------------------------------------------------------
     def _index(self, steps, times):
@@ -125,37 +105,12 @@ class RrdWriter:
         # a pyarrow array skips AnyValues' per-element Python conversion of numpy input
         return self._rr.AnyValues.columns(**{name: pa.array(a.reshape(-1))}).partition(np.full(rows, width))
 
-    def _log_obstacles(self, obstacles: list[dict], half: float):
-        rr = self._rr
-        for ob in obstacles:
-            if ob["name"] in self._obstacles:
-                continue
-            self._obstacles.add(ob["name"])
-            v, f = obstacle_mesh(ob, half)
-            self._rec.log(f"obstacles/{ob['name']}", rr.Mesh3D(
-                vertex_positions=v, triangle_indices=f, albedo_factor=OBSTACLE_COLOR), static=True)
-
-    def _maybe_flush(self, k: int):
-        """Flush once the step index has advanced ``flush_every`` past the last flush."""
-        if k - self._last_flush_k >= self._flush_every:
-            self._rec.flush()
-            self._last_flush_k = k
+    def _flush(self) -> None:
+        self._rec.flush()
 
     # -- FEM ---------------------------------------------------------------------------
-    def add_fem(self, key: str, traj: Trajectory, *, material_colors=None) -> None:
-        """Log an FEM trajectory under ``key``: topology, obstacles, colours, all its samples.
-
-        ``material_colors``: RGBA (N, 3|4) uint8 per vertex, or a per-tet scalar (T,) such
-        as log10 E (see ``rbadv.logging.vertex_colors_from_tet_field``), or None.
-        """
+    def _fem_static(self, key, traj, arrs, bodies, obstacles, colors) -> None:
         rr = self._rr
-        check_name("fem key", key)
-        if key in self._fem:
-            raise ValueError(f"fem key {key!r}: already added to this recording")
-        arrs = validate_fem(traj, f"fem[{key!r}]")
-        bodies = fem_bodies(traj, f"fem[{key!r}]")
-        obstacles = check_obstacles(f"fem[{key!r}].obstacles", traj.obstacles)
-        colors = resolve_colors({key: material_colors} if material_colors is not None else None, {key: traj}).get(key)
         n = arrs["positions"].shape[1]
         meta = {
             "key": key,
@@ -174,7 +129,11 @@ class RrdWriter:
         if colors is not None:
             static["vertex_colors"] = colors.reshape(-1).astype(np.int64)
         self._rec.log(f"rbadv/fem/{key}", rr.AnyValues(**static), static=True)
-        self._log_obstacles(obstacles, plane_half_size(arrs["positions"][0], obstacles))
+        half = plane_half_size(arrs["positions"][0], obstacles)
+        for ob in self._claim_obstacles(obstacles):
+            v, f = obstacle_mesh(ob, half)
+            self._rec.log(f"obstacles/{ob['name']}", rr.Mesh3D(
+                vertex_positions=v, triangle_indices=f, albedo_factor=OBSTACLE_COLOR), static=True)
         for b in bodies:
             kw = dict(triangle_indices=b.faces)
             if colors is not None:
@@ -182,21 +141,14 @@ class RrdWriter:
             else:
                 kw["albedo_factor"] = FEM_COLOR
             self._rec.log(f"fem/{key}/{b.name}", rr.Mesh3D.from_fields(**kw), static=True)
-        self._fem[key] = dict(traj=traj, bodies=bodies, n=n, last_k=-1, last_t=-np.inf)
-        s = arrs["times"].shape[0]
-        steps = np.arange(s)
-        self._log_fem_samples(key, steps, arrs["times"], arrs["positions"], arrs["velocities"],
-                              steps[1:], arrs["times"][1:], arrs["diagnostics"])
-        self._rec.flush()  # a partial file shows every added trajectory from the start
 
-    def _log_fem_samples(self, key, steps, times, pos, vel, dsteps, dtimes, diagnostics):
+    def _fem_samples(self, key, steps, times, pos, vel, dsteps, dtimes, diagnostics) -> None:
         rr = self._rr
         st = self._fem[key]
-        traj = st["traj"]
         s = len(steps)
         idx = self._index(steps, times)
         self._rec.send_columns(f"rbadv/fem/{key}", indexes=idx, columns=self._any("time_s", times))
-        masses = np.asarray(traj.vertex_masses, np.float64)
+        masses = st["masses"]
         for b in st["bodies"]:
             p = pos[:, b.start:b.stop]
             nb = b.stop - b.start
@@ -214,51 +166,14 @@ class RrdWriter:
             if len(vals):
                 self._rec.send_columns(f"diagnostics/{name}/{key}", indexes=self._index(dsteps, dtimes),
                                        columns=rr.Scalars.columns(scalars=vals))
-        st["last_k"] = int(steps[-1])
-        st["last_t"] = float(times[-1])
-
-    def add_step(self, key: str, k: int, time: float, positions, velocities, diagnostics: Mapping | None = None) -> None:
-        """Append sample ``k`` (= last + 1) at ``time`` [s] to FEM trajectory ``key``.
-
-        positions, velocities: (N, 3) [m], [m/s]; diagnostics: name -> value of the step that
-        produced this sample (energy_J, newton_iterations, min_distance_m, ...).
-        """
-        if key not in self._fem:
-            raise ValueError(f"add_step: fem key {key!r} was not added (call add_fem first)")
-        st = self._fem[key]
-        if int(k) != st["last_k"] + 1:
-            raise ValueError(f"add_step: step {k} (allowed: {st['last_k'] + 1}, the next sample)")
-        t = float(time)
-        if not np.isfinite(t) or t <= st["last_t"]:
-            raise ValueError(f"add_step: time {t} (allowed: finite, > {st['last_t']} s)")
-        n = st["n"]
-        pos = _as(f"fem[{key!r}].positions[{k}]", positions, (n, 3))
-        vel = _as(f"fem[{key!r}].velocities[{k}]", velocities, (n, 3))
-        diag = check_diagnostics(f"fem[{key!r}].diagnostics[{k}]",
-                                 {d: np.atleast_1d(np.asarray(v)) for d, v in (diagnostics or {}).items()}, 1)
-        ks, ts = np.array([int(k)]), np.array([t])
-        self._log_fem_samples(key, ks, ts, pos[None], vel[None], ks, ts, diag)
-        self._maybe_flush(int(k))
 
     # -- rigid -------------------------------------------------------------------------
-    def add_rigid(self, key: str, traj: RigidTrajectory, *, mesh: tuple | None = None) -> None:
-        """Log a rigid trajectory under ``key`` ("mujoco/ball"): its mesh and all its samples.
-
-        ``mesh``: (vertices (n, 3) in the body frame [m], faces (m, 3)); by default the surface
-        of the FEM body of the same name already added (``rigid_body_mesh``), else none.
-        """
+    def _rigid_static(self, key, traj, arrs, mesh) -> None:
         rr = self._rr
-        check_name("rigid key", key)
-        if key in self._rigid:
-            raise ValueError(f"rigid key {key!r}: already added to this recording")
-        arrs = validate_rigid(traj, f"rigid[{key!r}]")
-        if mesh is None:
-            mesh = rigid_body_mesh({k: v["traj"] for k, v in self._fem.items()}, traj)
         meta = {"key": key, "name": traj.name, "source": traj.source, "has_mesh": mesh is not None}
         static = dict(meta_json=json.dumps(meta))
         if mesh is not None:
-            mv = _as(f"rigid[{key!r}] mesh vertices", mesh[0], (None, 3))
-            mf = np.asarray(mesh[1], np.int64)
+            mv, mf = mesh
             static.update(mesh_vertices=mv.reshape(-1), mesh_faces=mf.reshape(-1))
             color = SOURCE_COLORS.get(traj.source, OTHER_COLOR)
             self._rec.log(f"rigid/{key}/mesh", rr.Mesh3D(vertex_positions=mv, triangle_indices=mf,
@@ -266,11 +181,8 @@ class RrdWriter:
         else:
             self._rec.log(f"rigid/{key}", rr.TransformAxes3D(0.1), static=True)
         self._rec.log(f"rbadv/rigid/{key}", rr.AnyValues(**static), static=True)
-        self._rigid[key] = dict(last_k=-1, last_t=-np.inf)
-        self._log_rigid_samples(key, np.arange(len(arrs["times"])), **arrs)
-        self._rec.flush()
 
-    def _log_rigid_samples(self, key, steps, times, com, quat, lin_vel, ang_vel):
+    def _rigid_samples(self, key, steps, times, com, quat, lin_vel, ang_vel) -> None:
         rr = self._rr
         idx = self._index(steps, times)
         self._rec.send_columns(f"rigid/{key}", indexes=idx,
@@ -281,25 +193,6 @@ class RrdWriter:
         for a in range(3):
             self._rec.send_columns(f"plots/com_{_AXES[a]}/rigid/{key}", indexes=idx,
                                    columns=rr.Scalars.columns(scalars=com[:, a]))
-        self._rigid[key].update(last_k=int(steps[-1]), last_t=float(times[-1]))
-
-    def add_rigid_step(self, key: str, k: int, time: float, com, quat, lin_vel, ang_vel) -> None:
-        """Append sample ``k`` of rigid trajectory ``key``: com (3,) [m], quat (w, x, y, z),
-        lin_vel (3,) [m/s], ang_vel (3,) [rad/s] (world frame)."""
-        if key not in self._rigid:
-            raise ValueError(f"add_rigid_step: rigid key {key!r} was not added (call add_rigid first)")
-        st = self._rigid[key]
-        if int(k) != st["last_k"] + 1:
-            raise ValueError(f"add_rigid_step: step {k} (allowed: {st['last_k'] + 1}, the next sample)")
-        t = float(time)
-        if not np.isfinite(t) or t <= st["last_t"]:
-            raise ValueError(f"add_rigid_step: time {t} (allowed: finite, > {st['last_t']} s)")
-        f = f"rigid[{key!r}]"
-        self._log_rigid_samples(
-            key, np.array([int(k)]), np.array([t]), _as(f"{f}.com", com, (3,))[None],
-            check_quat(f"{f}.quat", np.asarray(quat, np.float64)[None]),
-            _as(f"{f}.lin_vel", lin_vel, (3,))[None], _as(f"{f}.ang_vel", ang_vel, (3,))[None])
-        self._maybe_flush(int(k))
 
     # -- closing -----------------------------------------------------------------------
     def _send_blueprint(self):
@@ -319,72 +212,33 @@ class RrdWriter:
                                         rrb.Horizontal(*lower), row_shares=[3, 2]), collapse_panels=True)
         self._rec.send_blueprint(bp, make_active=True, make_default=True)
 
-    def _shutdown(self):
-        if self._closed:
-            return
-        self._closed = True
+    def _finish(self) -> None:
+        """Send the blueprint (when anything was logged), flush and close the recording."""
+        try:
+            if self._blueprint and (self._fem or self._rigid):
+                self._send_blueprint()
+        finally:
+            self._release()
+
+    def _release(self) -> None:
         try:
             self._rec.flush()
         finally:
             self._rec.disconnect()
 
-    def close(self):
-        """Send the blueprint, flush, close and rename the file to its final name; returns it."""
-        if self._closed:
-            return self.final
-        if self._blueprint and (self._fem or self._rigid):
-            self._send_blueprint()
-        self._shutdown()
-        return commit(self.partial, self.final, fsync=self._fsync)
 
-    def abort(self):
-        """Close the recording without renaming: ``NAME.partial.rrd`` keeps what was logged."""
-        self._shutdown()
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, exc_type, exc, tb):
-        if exc_type is None:
-            self.close()
-        else:
-            self.abort()
-        return False
-
-
-def write_rrd(
-    path,
-    fem: Trajectory | Mapping[str, Trajectory] | None,
-    rigid: RigidTrajectory | Mapping[str, RigidTrajectory] | list | None = None,
-    *,
-    material_colors=None,
-    rigid_meshes: Mapping[str, tuple] | None = None,
-    metadata: Mapping | None = None,
-    recording_name: str | None = None,
-    application_id: str = "rbadv",
-    flush_every: int = 25,
-    fsync: bool = True,
-):
+def write_rrd(path, fem, rigid=None, **options):
     """Write finished trajectories to a rerun recording ``path`` (atomically); returns the path.
 
-    fem: a Trajectory (key "fem") or key -> Trajectory ("final", "best", ...).
+    fem: a Trajectory (key "fem"), a dict key -> Trajectory ("final", "best", ...) or None.
     rigid: key -> RigidTrajectory ("mujoco/ball"), or a list keyed "<source>/<name>".
-    material_colors: per FEM key (or one value for a single one): (N, 3|4) uint8 colours or
-    a per-tet scalar (T,) (e.g. log10 E [log Pa]) shown through a colormap.
-    rigid_meshes: key -> (vertices in body frame (n, 3), faces (m, 3)); default: the FEM
-    body of the same name. metadata: run metadata (scene, material hash, versions).
+    Options (keywords): material_colors, per FEM key (or one value for a single one): (N, 3|4)
+    uint8 colours or a per-tet scalar (T,) (e.g. log10 E [log Pa]) shown through a colormap;
+    rigid_meshes, key -> (vertices in body frame (n, 3), faces (m, 3)) (default: the FEM body of
+    the same name); and :class:`RrdWriter`'s: metadata (run metadata: scene, material hash,
+    versions), recording_name, application_id, flush_every, fsync.
     """
-    fem_d = normalise_fem(fem)
-    rigid_d = normalise_rigid(rigid)
-    colors = resolve_colors(material_colors, fem_d)
-    prevalidate(fem_d, rigid_d)
-    with RrdWriter(path, recording_name=recording_name, application_id=application_id, metadata=metadata,
-                   flush_every=flush_every, fsync=fsync) as w:
-        for k, t in fem_d.items():
-            w.add_fem(k, t, material_colors=colors.get(k))
-        for k, r in rigid_d.items():
-            w.add_rigid(k, r, mesh=(rigid_meshes or {}).get(k))
-    return w.final
+    return RrdWriter.write(path, fem, rigid, **options)
 
 
 # ------------------------------------------------------------------------------------------
@@ -507,34 +361,29 @@ def _prefix(d: dict, start: int = 0) -> int:
     return k - start
 
 
-def read_rrd(path) -> LogContents:
-    """Read a recording written by ``write_rrd``/``RrdWriter`` back into trajectories.
+def _rbadv_streams(ents: dict, kind: str):
+    """(static, metadata, temporal) of each ``/rbadv/<kind>/<key>`` entity that has its metadata."""
+    for ep, e in ents.items():
+        if ep.startswith(f"/rbadv/{kind}/") and "meta_json" in e["static"]:
+            yield e["static"], json.loads(str(e["static"]["meta_json"][0])), e["temporal"]
 
-    Positions and velocities come back as float64 copies of the float32 values logged;
-    times, diagnostics and rigid states exactly. A partial file (no footer) is read as far
-    as every stream of a trajectory is complete (``truncated`` is then True).
-    """
-    ents, footerless = _collect(path)
-    if "/rbadv/run" not in ents:
-        if footerless:  # a partial file before its first flush
-            return LogContents(path=str(path), format="rrd", fem={}, rigid={}, metadata={},
-                               material_colors={}, rigid_meshes={}, truncated=True)
-        raise ValueError(f"{path}: not an rbadv recording (no /rbadv/run entity)")
-    run_static = ents["/rbadv/run"]["static"]
-    run_meta = json.loads(str(run_static["meta_json"][0]))
-    if "versions_json" in run_static and "versions" not in run_meta:
-        run_meta["versions"] = json.loads(str(run_static["versions_json"][0]))
-    truncated = footerless  # a recording that was never closed (a partial file)
+
+def _complete(streams) -> tuple[int, bool]:
+    """(samples that every stream holds from sample 0 on, whether some stream holds more)."""
+    full = max((max(d) + 1 for d in streams if d), default=0)
+    s_eff = min(_prefix(d) for d in streams)
+    return s_eff, s_eff < full
+
+
+def _read_fem(ents: dict) -> tuple[dict, dict, bool]:
+    """FEM trajectories, their vertex colours and whether any was cut short."""
     fem: dict[str, Trajectory] = {}
     colors: dict[str, np.ndarray] = {}
-    for ep, e in ents.items():
-        if not ep.startswith("/rbadv/fem/") or "meta_json" not in e["static"]:
-            continue
-        st = e["static"]
-        meta = json.loads(str(st["meta_json"][0]))
+    truncated = False
+    for st, meta, temporal in _rbadv_streams(ents, "fem"):
         key = meta["key"]
         n = int(meta["num_vertices"])
-        times_d = e["temporal"].get("time_s", {})
+        times_d = temporal.get("time_s", {})
         streams = [times_d]
         bodies = []
         for name, (s, t) in zip(meta["body_names"], meta["body_vertex_ranges"]):
@@ -546,11 +395,9 @@ def read_rrd(path) -> LogContents:
             parts = dep.split("/")
             if len(parts) >= 4 and parts[1] == "diagnostics" and "/".join(parts[3:]) == key:
                 diag_d[parts[2]] = de["temporal"].get("Scalars:scalars", {})
-        full = max((max(d) + 1 for d in streams if d), default=0)
-        s_eff = min(_prefix(d) for d in streams)
-        for d in diag_d.values():
-            s_eff = min(s_eff, 1 + _prefix(d, 1))
-        truncated |= s_eff < full
+        s_all, cut = _complete(streams)
+        s_eff = min([s_all] + [1 + _prefix(d, 1) for d in diag_d.values()])  # diagnostics start at step 1
+        truncated |= cut or s_eff < s_all
         if s_eff == 0:
             continue
         times = np.array([times_d[k][0] for k in range(s_eff)], np.float64)
@@ -570,20 +417,20 @@ def read_rrd(path) -> LogContents:
             diagnostics=diagnostics, obstacles=meta["obstacles"], metadata=meta["metadata"])
         if "vertex_colors" in st:
             colors[key] = np.asarray(st["vertex_colors"]).astype(np.uint8).reshape(n, 4)
+    return fem, colors, truncated
+
+
+def _read_rigid(ents: dict) -> tuple[dict, dict, bool]:
+    """Rigid trajectories, their body-frame meshes and whether any was cut short."""
     rigid: dict[str, RigidTrajectory] = {}
     meshes: dict[str, tuple] = {}
-    for ep, e in ents.items():
-        if not ep.startswith("/rbadv/rigid/") or "meta_json" not in e["static"]:
-            continue
-        st = e["static"]
-        meta = json.loads(str(st["meta_json"][0]))
+    truncated = False
+    fields = ("time_s", "com", "quat", "lin_vel", "ang_vel")
+    for st, meta, temporal in _rbadv_streams(ents, "rigid"):
         key = meta["key"]
-        tm = e["temporal"]
-        fields = ("time_s", "com", "quat", "lin_vel", "ang_vel")
-        ds = [tm.get(f, {}) for f in fields]
-        full = max((max(d) + 1 for d in ds if d), default=0)
-        s_eff = min(_prefix(d) for d in ds)
-        truncated |= s_eff < full
+        ds = [temporal.get(f, {}) for f in fields]
+        s_eff, cut = _complete(ds)
+        truncated |= cut
         if s_eff == 0:
             continue
         arr = {f: np.stack([d[k] for k in range(s_eff)]).astype(np.float64) for f, d in zip(fields, ds)}
@@ -593,5 +440,28 @@ def read_rrd(path) -> LogContents:
         if meta.get("has_mesh"):
             meshes[key] = (np.asarray(st["mesh_vertices"], np.float64).reshape(-1, 3),
                            np.asarray(st["mesh_faces"], np.int64).reshape(-1, 3))
+    return rigid, meshes, truncated
+
+
+def read_rrd(path) -> LogContents:
+    """Read a recording written by ``write_rrd``/``RrdWriter`` back into trajectories.
+
+    Positions and velocities come back as float64 copies of the float32 values logged;
+    times, diagnostics and rigid states exactly. A partial file (no footer) is read as far
+    as every stream of a trajectory is complete (``truncated`` is then True).
+    """
+    ents, footerless = _collect(path)
+    if "/rbadv/run" not in ents:
+        if footerless:  # a partial file before its first flush
+            return LogContents(path=str(path), format="rrd", fem={}, rigid={}, metadata={},
+                               material_colors={}, rigid_meshes={}, truncated=True)
+        raise ValueError(f"{path}: not an rbadv recording (no /rbadv/run entity)")
+    run_static = ents["/rbadv/run"]["static"]
+    run_meta = json.loads(str(run_static["meta_json"][0]))
+    if "versions_json" in run_static and "versions" not in run_meta:
+        run_meta["versions"] = json.loads(str(run_static["versions_json"][0]))
+    fem, colors, fem_cut = _read_fem(ents)
+    rigid, meshes, rigid_cut = _read_rigid(ents)
+    truncated = footerless or fem_cut or rigid_cut  # footerless: a recording never closed (a partial file)
     return LogContents(path=str(path), format="rrd", fem=fem, rigid=rigid, metadata=run_meta,
                        material_colors=colors, rigid_meshes=meshes, truncated=truncated)
