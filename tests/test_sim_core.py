@@ -319,7 +319,7 @@ def test_line_search_checks_the_slope_within_round_off():
     slope (+|e'(0)|) shows the overshoot, so the line search goes on to a = 1/4 (the line
     minimum). Without a slope the slack trial is taken as before; no passing trial: None;
     NaN energies are skipped."""
-    from rbadv.sim.simulator import backtracking_line_search
+    from rbadv.sim.newton import backtracking_line_search
 
     c = 2.7e-9
     slope = -0.5 * c  # e'(0)

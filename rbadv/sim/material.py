@@ -13,7 +13,10 @@ one (E, nu, rho) of a body (its reference, the stiff baseline); ``MaterialInput`
 """
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
+import torch
 
 # physical ranges (a scene's attack bounds are narrower: see rbadv.material_field)
 PHYSICAL_RANGES = {
@@ -58,3 +61,25 @@ def stable_neo_hookean_params(E, nu):
     mu = mu_L, lambda = lambda_L + mu_L (DESIGN §3)."""
     mu_l, lam_l = lame(E, nu)
     return mu_l, lam_l + mu_l
+
+
+@dataclass
+class Material:
+    """Per-tet material tensors (float64, shape (T,)); may require grad (the adjoint)."""
+
+    E: torch.Tensor
+    """Young's modulus [Pa]"""
+    nu: torch.Tensor
+    """Poisson ratio"""
+    rho: torch.Tensor
+    """density [kg/m^3]"""
+    alpha: torch.Tensor
+    """occupancy in (0, 1]: stiffness x alpha^3, density x alpha"""
+
+    @staticmethod
+    def uniform(num_tets: int, E: float, nu: float, rho: float, alpha: float = 1.0) -> "Material":
+        f = lambda x: torch.full((num_tets,), float(x), dtype=torch.float64)  # noqa: E731
+        return Material(f(E), f(nu), f(rho), f(alpha))
+
+    def validate(self, num_tets: int) -> None:
+        validate_material_arrays(self.E, self.nu, self.rho, self.alpha, num_tets)

@@ -130,7 +130,7 @@ class StepPlan:
         ``Interval`` steps) without error control, approach limit or retries."""
         if schedule is not None:
             return self._replay(st, schedule, record, keep_factor)
-        from .simulator import StepTooLarge
+        from .initial_guess import StepTooLarge
 
         sim, o = self.sim, self.sim.opts
         mdl = sim.model
