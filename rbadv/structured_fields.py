@@ -43,7 +43,8 @@ def rattle_parts(tets: np.ndarray, surface_vertices: np.ndarray, num_vertices: i
 def rattle_field(mesh, bounds: MaterialBounds, reference, *, alpha_soft: float = 0.02, skin: int = 2):
     """The rattle field on ``mesh`` (a ``TetMesh``) for the uniform ``reference`` (E, nu, rho) within
     ``bounds``; returns (MaterialField, MomentProjection record)."""
-    from .moments import moment_matrix, project_material_field
+    from .moments import moment_matrix
+    from .projection import project_material_field
 
     if not bounds.optimise_alpha:
         raise ValueError("rattle: the scene keeps alpha = 1 (bounds.optimise_alpha = false); a rattle needs a"
@@ -140,7 +141,8 @@ def structured_field(scene, size: str, spec: str):
     mesh = template_mesh(scene, tname, size)
     ref = scene.templates[tname].reference
     if kind == "porous":
-        from .moments import moment_matrix, project_material_field
+        from .moments import moment_matrix
+        from .projection import project_material_field
 
         fld = porous_field(mesh.num_tets, scene.bounds, ref, **kw)
         m_ref = moment_matrix(mesh.vertices, mesh.tets) @ (np.full(mesh.num_tets, float(ref.rho)) * mesh.volumes)

@@ -74,7 +74,8 @@ def _run(case: str, knobs: dict, base_tets: int, seed: int = 0) -> dict:
         sims["reference"] = obj
     else:
         from rbadv.material_field import MaterialField
-        from rbadv.moments import moments, project_material_field
+        from rbadv.moments import moments
+        from rbadv.projection import project_material_field
 
         sims["reference"] = obj.simulator("reference")
         body = obj.bodies[0]

@@ -19,16 +19,13 @@ from rbadv.moments import (
     centre_of_mass,
     inertia_about_com,
     inertia_about_origin,
-    mass_bounds,
     moment_matrix,
     moment_penalty,
     moment_scales,
     moments,
     principal_axes,
-    project_material_field,
-    project_moments,
-    split_mass,
 )
+from rbadv.projection import mass_bounds, project_material_field, project_moments, split_mass
 
 RHO = 2500.0  # reference density [kg/m^3]
 

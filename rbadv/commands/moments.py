@@ -23,9 +23,9 @@ from rbadv.moments import (
     inertia_about_origin,
     moment_matrix,
     moment_scales,
-    project_material_field,
     relative_moment_errors,
 )
+from rbadv.projection import project_material_field
 from rbadv.scenes import SIZES
 
 COLUMNS = ("m0", "m1_x", "m1_y", "m1_z", "I_xx", "I_yy", "I_zz", "I_xy", "I_xz", "I_yz")

@@ -45,7 +45,7 @@ def reference_field(scene, size: str) -> MaterialField:
 
 
 def _random_field(scene, spec: str, mesh, m_ref, A, V):
-    from rbadv.moments import project_material_field
+    from rbadv.projection import project_material_field
 
     seed_s = spec.split(":", 1)[1]
     try:

@@ -7,27 +7,17 @@ instance of that template in the stage takes the field, other bodies keep their 
 
 Moments (``moment_mode``):
 - ``"project"`` (default): the field is made moment-exact before it is simulated
-  (``project_material_field``: the per-tet mass w = rho alpha V closest to the action's inside the
-  mass bounds with the reference's ten moments). Gradients are differentiated *through* the
-  projection: its Jacobian where the set of tets on a mass bound does not change is the orthogonal
-  projector onto the null space of the moment rows of the free tets, and zero for tets the
-  projection clipped to a bound (KKT of the box-constrained least squares); tets that lie on a
-  bound untouched by the projection count as free (the one-sided derivative into the box). The
-  split of w back into (rho, alpha) is differentiated as written (``split_mass``'s branches).
+  (``rbadv.projection.project_material_field``), and gradients are differentiated through the
+  projection (``rbadv.differentiable_projection``).
 - ``"penalty"``: the field is simulated as given; reward = objective - c * moment_penalty.
 - ``"none"``: simulated as given, no moment term.
 
-Reward (the attack's objective, ``scene.objective.kind``):
-- ``divergence`` (undirected) [m^2]: with the reference's lumped vertex masses m_a (M their sum)
-  of the tracked body, D = (1/S) sum_{k=1..S} sum_a (m_a/M) |x_a^adv(k) - x_a^ref(k)|^2
-  + tau^2 sum_a (m_a/M) |v_a^adv(S) - v_a^ref(S)|^2. The first term equals the mean squared
-  distance of the centres of mass plus a mass-weighted orientation (and deformation) term (parallel
-  axis theorem); the second extrapolates the final velocity difference over ``horizon`` tau [s]
-  (default: the demo's duration beyond the construct stage's, the divergence the demo would show
-  if the bodies flew on ballistically). ``orientation_weight`` w (default 1) scales the part of
-  both terms that is not the centre of mass's (sum_a (m_a/M) |d_a - d_c|^2, d_c = sum_a (m_a/M) d_a):
-  w = 1 is D as written, w = 0 the centre of mass's path and velocity alone (the direction of
-  travel, e.g. the star's angular separation).
+Reward (the attack's objective, ``scene.objective.kind``; the terms are ``rbadv.objective``'s):
+- ``divergence`` (undirected) [m^2]: D, the mass-weighted mean squared distance of the tracked
+  body's vertices from the reference run's over the construct stage, plus their final velocity
+  difference extrapolated over ``horizon`` tau [s] (default: the demo's duration beyond the
+  construct stage's); ``orientation_weight`` w scales its non-centre-of-mass part (w = 0: the
+  centre of mass's path and velocity alone, the direction of travel).
 - ``target_x`` (directed) [m^2]: -(x_c(S) - target)^2, x_c the tracked body's final centre of mass x.
 The tracked body is the objective's ``body`` when the scene names one, else the attacked body.
 
@@ -57,15 +47,10 @@ import torch
 
 from ..errors import SimulationError
 from ..material_field import MaterialField, from_normalised_torch
-from ..moments import (
-    MOMENT_MODES,
-    body_size,
-    mass_bounds,
-    moment_matrix,
-    moment_penalty,
-    moment_scales,
-    project_material_field,
-)
+from ..differentiable_projection import projected_parts, value_with_gradient
+from ..moments import MOMENT_MODES, body_size, moment_matrix, moment_penalty, moment_scales
+from ..objective import Objective
+from ..projection import mass_bounds, project_material_field
 from ..scenes import load_scene
 from ..scenes.build import build_stage, template_mesh
 from ..scenes.outcome import rigid_motion
@@ -163,52 +148,11 @@ class Evaluation:
         return out
 
 
-class _ValueWithGradient(torch.autograd.Function):
-    """Returns ``value`` exactly, with the gradient of ``expr`` (whose value equals it up to rounding)."""
-
-    @staticmethod
-    def forward(ctx, expr, value):
-        return value.clone()
-
-    @staticmethod
-    def backward(ctx, g):
-        return g, None
-
-
-class _ProjectionJacobian(torch.autograd.Function):
-    """w0 -> w*, the moment projection's value, with its Jacobian-transpose product: on the free
-    tets g - Q Q^T g (Q an orthonormal basis of the free tets' moment rows), zero elsewhere."""
-
-    @staticmethod
-    def forward(ctx, w0, w_star, free, Q):
-        ctx.free, ctx.Q = free, Q
-        return w_star.clone()
-
-    @staticmethod
-    def backward(ctx, g):
-        free, Q = ctx.free, ctx.Q
-        out = torch.zeros_like(g)
-        gf = g.detach().numpy()[free]
-        out[torch.from_numpy(free)] = torch.from_numpy(gf - Q @ (Q.T @ gf))
-        return out, None, None, None
-
-
 def _finite_min(a) -> float:
     """Smallest finite entry (inf when there is none, e.g. no contact pair within dhat)."""
     a = np.asarray(a, dtype=np.float64)
     a = a[np.isfinite(a)]
     return float(a.min()) if a.size else math.inf
-
-
-def _null_basis(A: np.ndarray, free: np.ndarray) -> np.ndarray:
-    """Orthonormal basis (n_free, r) of the span of the free tets' moment rows."""
-    Af = A[:, free]
-    Af = Af / np.maximum(np.linalg.norm(Af, axis=1, keepdims=True), 1e-300)  # row scaling leaves the span
-    if Af.shape[1] == 0:
-        return np.zeros((0, 0))
-    _, s, Vt = np.linalg.svd(Af, full_matrices=False)
-    r = int((s > s[0] * 1e-12).sum()) if s.size and s[0] > 0 else 0
-    return Vt[:r].T.copy()
 
 
 class AttackEnv(gym.Env):
@@ -324,9 +268,9 @@ class AttackEnv(gym.Env):
             self._ref = _REFERENCE_CACHE[key]
             s, e = self.stage.model.body_vertex_ranges[self.tracked]
             m = self._ref.vertex_masses[s:e]
-            self._weights = torch.from_numpy(m / m.sum())
-            self._ref_q = torch.from_numpy(self._ref.positions[:, s:e])
-            self._ref_v = torch.from_numpy(self._ref.velocities[:, s:e])
+            self.objective = Objective(self.objective_kind, s, e, torch.from_numpy(self._ref.positions[:, s:e]),
+                                       torch.from_numpy(self._ref.velocities[:, s:e]), torch.from_numpy(m / m.sum()),
+                                       self.horizon, self.orientation_weight, self.target)
             self._ref_motion = rigid_motion(self._ref, self.tracked)
         return self._ref
 
@@ -429,19 +373,9 @@ class AttackEnv(gym.Env):
                           trajectory=e0.trajectory, schedule=[e.schedule for e in evs])
 
     def _objective_terms(self, qs: torch.Tensor, vs: torch.Tensor):
-        """(divergence [m^2], target cost [m^2]) as torch scalars; qs, vs (S+1, N, 3) of all vertices."""
-        s, e = self.stage.model.body_vertex_ranges[self.tracked]
-        w = self._weights
-        dq = qs[1:, s:e] - self._ref_q[1:]
-        dv = vs[-1, s:e] - self._ref_v[-1]
-        wo = self.orientation_weight
-        dqc = torch.einsum("n,snk->sk", w, dq)  # centre-of-mass differences (S, 3)
-        dvc = torch.einsum("n,nk->k", w, dv)
-        dqr, dvr = dq - dqc[:, None], dv - dvc  # the rest (orientation, deformation)
-        pos = ((dqc * dqc).sum(1) + wo * torch.einsum("n,snk,snk->s", w, dqr, dqr)).mean()
-        div = pos + self.horizon**2 * ((dvc * dvc).sum() + wo * torch.einsum("n,nk,nk->", w, dvr, dvr))
-        xc = torch.einsum("n,n->", w, qs[-1, s:e, 0])
-        return div, (xc - self.target) ** 2
+        """(divergence [m^2], target cost [m^2]) as torch scalars; qs, vs (S+1, N, 3) of all vertices
+        (``rbadv.objective``)."""
+        return self.objective.terms(qs, vs)
 
     def _material(self, parts: dict) -> Material:
         """All bodies' per-tet tensors: the attacked template's bodies take ``parts`` (T,) tensors."""
@@ -488,9 +422,9 @@ class AttackEnv(gym.Env):
         xt = torch.from_numpy(x.copy()).requires_grad_(True)
         f0 = from_normalised_torch(xt, self.bounds)
         V = torch.from_numpy(self.volumes)
-        parts = {k: _ValueWithGradient.apply(f0[k], torch.from_numpy(getattr(field0, k))) for k in FIELDS}
+        parts = {k: value_with_gradient(f0[k], torch.from_numpy(getattr(field0, k))) for k in FIELDS}
         if self.moment_mode == "project":
-            parts = self._projected_parts(parts, field0, fld, proj, V)
+            parts = projected_parts(parts, field0, fld, proj, self.A, self.volumes, self.bounds)
         penalty_t = torch.zeros((), dtype=torch.float64)
         if self.moment_mode == "penalty":
             penalty_t = moment_penalty(parts["rho"] * parts["alpha"] * V, self.A, self.m_ref, self.scales,
@@ -521,37 +455,6 @@ class AttackEnv(gym.Env):
                     cg_iterations=int(sum(max(d.get("cg_iterations", 0), 0) for d in bw)),
                     min_det_F=self._min_det_F(qn), internal_steps=len(fw), schedule=rec["schedule"])
         return qn, vn, float(penalty_t.detach()), grad, diag, None
-
-    def _projected_parts(self, parts: dict, field0: MaterialField, fld: MaterialField, proj, V: torch.Tensor):
-        """(rho, alpha) after the moment projection, as differentiable functions of the action's."""
-        w0_np = field0.per_tet_mass(self.volumes)
-        w_np = proj.w
-        lo, hi = self.mass_lo, self.mass_hi
-        untouched = w_np == w0_np
-        free = ((w_np > lo) & (w_np < hi)) | untouched
-        Q = _null_basis(self.A, free)
-        w0 = parts["rho"] * parts["alpha"] * V
-        w = _ProjectionJacobian.apply(w0, torch.from_numpy(w_np), free, Q)
-        b = self.bounds
-        if not b.optimise_alpha:
-            rho, alpha = w / V, parts["alpha"]
-        else:
-            a0 = parts["alpha"]
-            r_np = w_np / (field0.alpha * self.volumes)
-            over = torch.from_numpy(r_np > b.rho_max)
-            under = torch.from_numpy(r_np < b.rho_min)
-            r = w / (a0 * V)
-            rho = torch.where(over, torch.full_like(r, b.rho_max), torch.where(under, torch.full_like(r, b.rho_min), r))
-            alpha = torch.where(over, w / (b.rho_max * V), torch.where(under, w / (b.rho_min * V), a0))
-        for name, t in (("rho", rho), ("alpha", alpha)):
-            ref = getattr(fld, name)
-            dev = float(np.max(np.abs(t.detach().numpy() - ref) / np.abs(ref)))
-            if not dev <= 1e-9:  # the torch split must be split_mass's (a bug guard, not a tolerance)
-                raise SimulationError(f"evaluate: differentiable {name} split differs from split_mass by {dev:.3g}")
-        out = dict(parts)
-        out["rho"] = _ValueWithGradient.apply(rho, torch.from_numpy(fld.rho))
-        out["alpha"] = _ValueWithGradient.apply(alpha, torch.from_numpy(fld.alpha))
-        return out
 
     def _rigid_differences(self, qs: np.ndarray, vs: np.ndarray, fld: MaterialField):
         from scipy.spatial.transform import Rotation

@@ -1,0 +1,84 @@
+"""The attack's objective terms as pure torch functions of the tracked body's vertex motion.
+
+Given the reference's lumped vertex masses m_a of the tracked body as weights w_a = m_a / M (M
+their sum), its positions q (S+1, n, 3) [m] and velocities v (S+1, n, 3) [m/s] over the S
+construct steps, and the reference run's q_ref, v_ref of the same shape:
+
+- :func:`divergence` (undirected) [m^2]:
+  D = (1/S) sum_{k=1..S} sum_a w_a |q_a(k) - q_a^ref(k)|^2 + tau^2 sum_a w_a |v_a(S) - v_a^ref(S)|^2.
+  The first term is the mean squared distance of the centres of mass plus a mass-weighted
+  orientation (and deformation) term (parallel axis theorem); the second extrapolates the final
+  velocity difference over the horizon tau [s]. ``orientation_weight`` w scales the part of both
+  terms that is not the centre of mass's (sum_a w_a |d_a - d_c|^2, d_c = sum_a w_a d_a): w = 1 is
+  D as written, w = 0 the centre of mass's path and velocity alone.
+- :func:`target_cost` (directed) [m^2]: (x_c(S) - target)^2, x_c the final centre of mass's x.
+
+They are what the Gym environment (``rbadv.gym.env``) rewards and what the attack
+(``rbadv.attack``) differentiates through the adjoint; :class:`Objective` binds them to one
+scene's tracked body and reference run.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+OBJECTIVE_KINDS = ("divergence", "target_x")
+"""``scene.objective.kind``: undirected divergence, or a directed target of the final com x"""
+
+
+def divergence(q: torch.Tensor, v: torch.Tensor, q_ref: torch.Tensor, v_ref: torch.Tensor, weights: torch.Tensor,
+               horizon: float, orientation_weight: float = 1.0) -> torch.Tensor:
+    """D [m^2] of the module docstring, a torch scalar; q, v, q_ref, v_ref (S+1, n, 3), weights (n,)."""
+    w = weights
+    dq = q[1:] - q_ref[1:]
+    dv = v[-1] - v_ref[-1]
+    dqc = torch.einsum("n,snk->sk", w, dq)  # centre-of-mass differences (S, 3)
+    dvc = torch.einsum("n,nk->k", w, dv)
+    dqr, dvr = dq - dqc[:, None], dv - dvc  # the rest (orientation, deformation)
+    wo = orientation_weight
+    pos = ((dqc * dqc).sum(1) + wo * torch.einsum("n,snk,snk->s", w, dqr, dqr)).mean()
+    return pos + horizon**2 * ((dvc * dvc).sum() + wo * torch.einsum("n,nk,nk->", w, dvr, dvr))
+
+
+def target_cost(q: torch.Tensor, weights: torch.Tensor, target: float) -> torch.Tensor:
+    """(x_c(S) - target)^2 [m^2], a torch scalar; q (S+1, n, 3), weights (n,)."""
+    xc = torch.einsum("n,n->", weights, q[-1, :, 0])
+    return (xc - target) ** 2
+
+
+@dataclass
+class Objective:
+    """One scene's objective on its tracked body: vertices ``start:stop`` of the model, the
+    reference run's positions and velocities of them and its mass weights."""
+
+    kind: str
+    """one of :data:`OBJECTIVE_KINDS`"""
+    start: int
+    stop: int
+    q_ref: torch.Tensor
+    """(S+1, n, 3) [m]"""
+    v_ref: torch.Tensor
+    """(S+1, n, 3) [m/s]"""
+    weights: torch.Tensor
+    """(n,) the reference's lumped masses over their sum"""
+    horizon: float
+    """tau [s]"""
+    orientation_weight: float = 1.0
+    target: float = 0.0
+    """[m] (``target_x``)"""
+
+    def __post_init__(self):
+        if self.kind not in OBJECTIVE_KINDS:
+            raise ValueError(f"objective kind: {self.kind!r} (allowed: {OBJECTIVE_KINDS})")
+
+    def terms(self, qs: torch.Tensor, vs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(divergence [m^2], target cost [m^2]) as torch scalars; qs, vs (S+1, N, 3) of all vertices."""
+        q, v = qs[:, self.start:self.stop], vs[:, self.start:self.stop]
+        div = divergence(q, v, self.q_ref, self.v_ref, self.weights, self.horizon, self.orientation_weight)
+        return div, target_cost(q, self.weights, self.target)
+
+    def value(self, qs: torch.Tensor, vs: torch.Tensor) -> torch.Tensor:
+        """The objective the attack maximises: D, or -(x_c - target)^2."""
+        div, tc = self.terms(qs, vs)
+        return div if self.kind == "divergence" else -tc
