@@ -15,7 +15,7 @@ from ..mesh import TetMesh
 from ..sim.model import BodySpec, Handle, MeshObstacle, Plane, SimOptions, build_model
 from ..sim.simulator import Material, Simulator
 from .geometry import bin_mesh, box_mesh, torus_mesh
-from .schema import SIZES, BodyInstance, Scene, Stage, check_size  # noqa: F401  (SIZES: re-exported)
+from .schema import BodyInstance, Scene, Stage, check_size
 
 
 def template_mesh(scene: Scene, template: str, size: str = "full") -> TetMesh:
