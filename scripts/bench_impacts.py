@@ -32,14 +32,27 @@ MEASURED = dict(bat="ball")
 """the body whose bounce a scene's outcome hinges on (default: the attacked one)"""
 
 
-def restitution(rm, g) -> float:
-    """Normal restitution of a stage's first impact from the com velocity at its start and end:
-    gravity's share removed from the end velocity, the normal taken along the velocity change."""
-    v0 = rm.lin_vel[0]
-    v1 = rm.lin_vel[-1] - (0.0 if g is None else np.asarray(g) * (rm.times[-1] - rm.times[0]))
-    dv = v1 - v0
-    n = dv / np.linalg.norm(dv)
-    return float(-(v1 @ n) / (v0 @ n))
+def restitution(rm, g, threshold: float = 0.5) -> float:
+    """Normal restitution of the stage's first impact, from the com samples around it: the first
+    output step whose mean acceleration departs from gravity by more than ``threshold`` [m/s^2]
+    holds the impact; the normal is along the velocity change; the contact instant is where the
+    ballistic parabolas before and after meet (a short contact), and the normal speeds out and in
+    are taken there."""
+    g = np.zeros(3) if g is None else np.asarray(g, float)
+    t, c, v = rm.times, rm.com, rm.lin_vel
+    a = np.diff(v, axis=0) / np.diff(t)[:, None] - g
+    hit = np.flatnonzero(np.linalg.norm(a, axis=1) > threshold)
+    if not hit.size:
+        return float("nan")
+    k = int(hit[0])
+    h = t[k + 1] - t[k]
+    n = (v[k + 1] - v[k]) / np.linalg.norm(v[k + 1] - v[k])
+    p0, p1, u0, u1, gn = c[k] @ n, c[k + 1] @ n, v[k] @ n, v[k + 1] @ n, g @ n
+    # p0 + u0 tau + gn tau^2 / 2 = p1 - u1 (h - tau) + gn (h - tau)^2 / 2, for tau in [0, h]
+    A, B, C = 0.0, u0 - u1 + gn * h, p0 - p1 + u1 * h - 0.5 * gn * h * h
+    tau = -C / B if B != 0 else 0.5 * h
+    tau = min(max(tau, 0.0), h)
+    return float(-(u1 - gn * (h - tau)) / (u0 + gn * tau))
 
 
 def _angle_deg(qa, qb) -> float:
