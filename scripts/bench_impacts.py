@@ -33,23 +33,32 @@ MEASURED = dict(bat="ball")
 
 
 def restitution(rm, g, threshold: float = 0.5) -> float:
-    """Normal restitution of the stage's first impact, from the com samples around it: the first
-    output step whose mean acceleration departs from gravity by more than ``threshold`` [m/s^2]
-    holds the impact; the normal is along the velocity change; the contact instant is where the
-    ballistic parabolas before and after meet (a short contact), and the normal speeds out and in
-    are taken there."""
+    """Normal restitution of the stage's first impact, from the com samples around it. The
+    impact is the first run of output steps whose mean acceleration departs from gravity by more
+    than ``threshold`` [m/s^2]; its normal is along that acceleration (gravity removed). In one
+    output step: the contact instant is where the ballistic parabolas before and after meet, and
+    the normal speeds in and out are taken there. Over several steps (a contact the output step
+    does not separate): the speeds at the run's ends, gravity's share over the run split evenly."""
     g = np.zeros(3) if g is None else np.asarray(g, float)
     t, c, v = rm.times, rm.com, rm.lin_vel
     a = np.diff(v, axis=0) / np.diff(t)[:, None] - g
-    hit = np.flatnonzero(np.linalg.norm(a, axis=1) > threshold)
-    if not hit.size:
+    hit = np.linalg.norm(a, axis=1) > threshold
+    if not hit.any():
         return float("nan")
-    k = int(hit[0])
-    h = t[k + 1] - t[k]
-    n = (v[k + 1] - v[k]) / np.linalg.norm(v[k + 1] - v[k])
-    p0, p1, u0, u1, gn = c[k] @ n, c[k + 1] @ n, v[k] @ n, v[k + 1] @ n, g @ n
+    k0 = int(np.argmax(hit))
+    k1 = k0
+    while k1 + 1 < len(hit) and hit[k1 + 1]:
+        k1 += 1
+    dv = v[k1 + 1] - v[k0] - g * (t[k1 + 1] - t[k0])
+    n = dv / np.linalg.norm(dv)
+    gn = g @ n
+    u0, u1 = v[k0] @ n, v[k1 + 1] @ n
+    h = t[k1 + 1] - t[k0]
+    if k1 > k0:
+        return float(-(u1 - gn * h / 2) / (u0 + gn * h / 2))
+    p0, p1 = c[k0] @ n, c[k1 + 1] @ n
     # p0 + u0 tau + gn tau^2 / 2 = p1 - u1 (h - tau) + gn (h - tau)^2 / 2, for tau in [0, h]
-    A, B, C = 0.0, u0 - u1 + gn * h, p0 - p1 + u1 * h - 0.5 * gn * h * h
+    B, C = u0 - u1 + gn * h, p0 - p1 + u1 * h - 0.5 * gn * h * h
     tau = -C / B if B != 0 else 0.5 * h
     tau = min(max(tau, 0.0), h)
     return float(-(u1 - gn * (h - tau)) / (u0 + gn * tau))
