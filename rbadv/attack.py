@@ -36,6 +36,7 @@ from pathlib import Path
 import numpy as np
 
 from .errors import SimulationError
+from .plausibility import field_plausibility
 
 CHECKPOINT = "checkpoint.npz"
 CONFIG = "config.json"
@@ -415,6 +416,8 @@ def _finish(cfg, out: Path, env, ev_best, ev_final, history, opt_wall: float, *,
         final=dict(objective=ev_final.objective, max_moment_residual=ev_final.max_moment_residual,
                    rotation_deg=ev_final.rotation_deg, direction_deg=ev_final.direction_deg),
         out=str(out))
+    summary["plausibility"] = dict(field_plausibility(ev_best.field, env.bounds),
+                                   construct_min_det_F=ev_best.diagnostics.get("min_det_F"))
     _plot_history(history, env, out / "objective.png")
     _plot_field(env, ev_best.field, out / "material.png")
     _write_logs(env, ev_best, ev_final, out)
