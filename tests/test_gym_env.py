@@ -276,3 +276,80 @@ def test_bad_arguments_raise(scenes):
                      (dict(orientation_weight=-1.0), "orientation_weight")):
         with pytest.raises(ValueError, match=name):
             _env(scenes["alpha"], **kw)
+
+
+# ----------------------------------------------------------------------------- failures (issue 18)
+def _failing_env(path, **kw):
+    """An env on ``path`` whose reference run is done and whose later simulations all fail: Newton
+    is capped at one iteration per internal step after the reference (a real simulator failure,
+    after its halved-step retries down to min_step)."""
+    env = _env(path, **kw)
+    env.reset(seed=0)
+    env.stage.model.options.max_newton_iterations = 1
+    return env
+
+
+@pytest.mark.parametrize("gradients", [False, True])
+def test_failed_simulation_ends_the_episode_without_raising(tmp_path, gradients):
+    """An action inside the Box whose simulation fails: step does not raise; it returns a finite
+    observation inside the space (zeros but the field's moment residuals), the reference's reward
+    (0 in a divergence scene), terminated=True, and info["simulation_failed"] with the error's
+    message and cause; evaluate (what the attack loop calls) still raises SimulationError."""
+    from rbadv.errors import SimulationError
+
+    env = _failing_env(write_tiny_scene(tmp_path), gradients=gradients)
+    a = _random_action(env, seed=7).astype(np.float32)
+    obs, rew, term, trunc, info = env.step(a)
+    assert obs.dtype == np.float32 and env.observation_space.contains(obs) and np.isfinite(obs).all()
+    assert (term, trunc) == (True, False)
+    assert rew == 0.0 == env.reference_reward()
+    f = info["simulation_failed"]
+    assert f["cause"] == "newton" and "Newton did not converge" in f["message"] and f["retries"] > 0
+    assert f["failures"] and set(f["failures"]) == {"newton"}
+    assert np.all(obs[:12] == 0) and obs[22] == 0
+    assert np.allclose(obs[12:22], info["moment_residuals"].astype(np.float32)) and info["max_moment_residual"] < 1e-10
+    assert "gradient" not in info and "objective" not in info
+    if not gradients:
+        assert f["completed_steps"] == 0 and info["diagnostics"]["completed_steps"] == 0
+    with pytest.raises(SimulationError, match="Newton did not converge"):
+        env.evaluate(a)
+
+
+def test_failure_reward_directed_and_penalty(tmp_path):
+    """The failure reward is the reference's reward minus the action's moment penalty: in a
+    directed scene -(x_ref - target)^2; in penalty mode minus c * penalty of the field as given;
+    failure_reward overrides it with a fixed value."""
+    from rbadv.moments import moment_penalty
+
+    d = _failing_env(write_tiny_scene(tmp_path, directed=True))
+    ref = d.reference()
+    m = ref.vertex_masses
+    x_ref = float(m @ ref.positions[-1, :, 0] / m.sum())
+    rew = d.step(_random_action(d, seed=8))[1]
+    assert rew == pytest.approx(-x_ref**2, rel=1e-12) and rew < 0
+    p = _failing_env(write_tiny_scene(tmp_path), moment_mode="penalty", penalty_coefficient=3.0)
+    a = _random_action(p, seed=9)
+    _, rew, term, _, info = p.step(a)
+    import torch
+
+    fld = MaterialField.from_normalised(a, p.bounds)
+    pen = float(moment_penalty(torch.from_numpy(fld.per_tet_mass(p.volumes)), p.A, p.m_ref, p.scales, 3.0))
+    assert term and pen > 0 and info["penalty"] == pytest.approx(pen, rel=1e-12) and rew == pytest.approx(-pen, rel=1e-12)
+    fixed = _failing_env(write_tiny_scene(tmp_path), failure_reward=-5.0)
+    assert fixed.step(_random_action(fixed, seed=9))[1] == -5.0
+    with pytest.raises(ValueError, match="failure_reward"):
+        _env(write_tiny_scene(tmp_path), failure_reward=float("nan"))
+
+
+def test_check_env_with_failing_simulations(tmp_path):
+    """gymnasium's checker passes on an env whose every attempt fails (terminated steps): the
+    failure path is deterministic, returns fresh objects and valid spaces."""
+    from gymnasium.utils.env_checker import check_env
+
+    env = _failing_env(write_tiny_scene(tmp_path))
+    env.action_space.seed(0)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        check_env(env, skip_render_check=True, skip_close_check=True)
+    assert [str(w.message) for w in caught if "WARN" in str(w.message)] == []
+    assert env.step(env.action_space.sample())[2] is True

@@ -34,22 +34,42 @@ The tracked body is the objective's ``body`` when the scene names one, else the 
 Observation (float32, ``OBS_NAMES``): the tracked body's final centre of mass, orientation (rotation
 vector of R_adv R_ref^T), linear and angular velocity relative to the reference run's, the ten
 signed relative moment residuals (m - m_ref) / scale of the simulated field, and the divergence.
-``reset`` returns the reference against itself (zeros). Episodes never terminate; truncation comes
-from ``max_episode_steps`` at registration.
+``reset`` returns the reference against itself (zeros). An episode terminates only when a
+simulation fails (below); truncation comes from ``max_episode_steps`` at registration.
 
 ``info`` of ``step``: objective, divergence, target_cost (directed scenes), penalty, moments,
 moment_residuals, max_moment_residual, rotation_deg, direction_deg (angle between the final
-centre-of-mass velocity directions), diagnostics (steps, newton_iterations, min_det_F, ...; wall
-times are in ``env.last_timings``, as ``info`` must be deterministic) and, with
-``gradients=True``, ``gradient``: d reward / d action, float32 (T, F), from the adjoint.
-Simulation failures raise ``rbadv.errors.SimulationError`` (nothing non-finite is returned).
+centre-of-mass velocity directions), diagnostics (steps, newton_iterations, min_det_F, internal_steps,
+retries and rejected_steps (the forward's halved-step retries and error-control rejections;
+gradient-free steps only), ...; wall times are in ``env.last_timings``, as ``info`` must be
+deterministic) and, with ``gradients=True``, ``gradient``: d reward / d action, float32 (T, F),
+from the adjoint.
+
+Failures. ``step`` never raises for an action inside the action space (one outside it, or not
+finite, raises ValueError). A simulation that still fails after the simulator's own retries
+(``SimOptions.min_step``), or whose reward, observation or gradient would not be finite, ends the
+episode: ``step`` returns
+- observation: zeros (the reset observation: nothing was measured) except the moment residuals
+  of the field, which are known without simulating it;
+- reward: ``failure_reward`` when given, else the reward of the reference field (no attack: 0 for
+  ``divergence`` scenes, -(x_c^ref - target)^2 for ``target_x`` ones) minus the action's moment
+  penalty in ``penalty`` mode. So a failure is never worth more than not attacking in a divergence
+  scene, depends on the action alone (deterministic, Markov), and is on the scene's own scale; in
+  a directed scene an attack can score below the reference, so give ``failure_reward`` below the
+  rewards you expect (e.g. -(scene size)^2) if failures must never pay;
+- terminated=True, truncated=False: the attempt has no outcome to build on;
+- ``info``: ``simulation_failed`` (``failure_record``: the error's message and cause, completed
+  steps, retries, ...), penalty, moments, moment_residuals, max_moment_residual, diagnostics
+  (steps, completed_steps, retries); no objective, divergence or gradient (none was computed).
+``evaluate`` (the attack loop's entry, which halves its own Adam step on a failure) still raises
+``rbadv.errors.SimulationError``; so do ``reset`` and ``step`` when the reference field itself
+cannot be simulated (a problem of the scene, not of an action). Nothing non-finite is returned.
 """
 from __future__ import annotations
 
 import math
 import os
 import time
-from dataclasses import dataclass, field
 
 import gymnasium as gym
 import numpy as np
@@ -72,6 +92,7 @@ from ..scenes.outcome import rigid_motion
 from ..sim.energies import inertia, neo_hookean
 from ..sim.simulator import Material
 from ..trajectory import Trajectory
+from .results import Evaluation, failure_record
 
 OBS_NAMES = (
     ("com_x", "com_y", "com_z")
@@ -107,60 +128,6 @@ if hasattr(os, "register_at_fork"):
 OBS_LIMIT = float(np.finfo(np.float32).max)
 """bound of the observation box (finite float32: an observation that overflows it raises)"""
 _REFERENCE_CACHE: dict = {}
-
-
-@dataclass
-class Evaluation:
-    """One material field simulated and scored (``AttackEnv.evaluate``)."""
-
-    reward: float
-    """what ``step`` returns: objective - penalty"""
-    objective: float
-    """divergence [m^2] (undirected) or -target_cost (directed)"""
-    divergence: float
-    """D of the module docstring [m^2] (computed for every scene)"""
-    target_cost: float | None
-    """(x_c - target)^2 [m^2] for directed scenes, else None"""
-    penalty: float
-    """moment penalty subtracted from the objective (``moment_mode="penalty"``), else 0"""
-    field: MaterialField
-    """the simulated field (moment-projected in ``project`` mode), on the template mesh"""
-    normalised: np.ndarray
-    """``field`` in normalised form, (T, F) float64"""
-    moments: np.ndarray
-    """(10,) moments of ``field`` [kg, kg m, kg m^2]"""
-    moment_residuals: np.ndarray
-    """(10,) signed (m - m_ref) / scale [-]"""
-    rigid: dict
-    """final tracked-body differences: com (3,) [m], rotvec (3,) [rad], vel (3,) [m/s], angvel (3,) [rad/s]"""
-    rotation_deg: float
-    """angle of the final relative orientation [deg]"""
-    direction_deg: float
-    """angle between the final centre-of-mass velocities of adversarial and reference runs [deg]"""
-    diagnostics: dict
-    """deterministic simulation diagnostics: steps, newton_iterations, max_step_newton_iterations,
-    min_det_F, min_distance_m (forward only) [m], cg_iterations (adjoint only)"""
-    timings: dict
-    """wall times [s]: forward_s, backward_s, wall_s (kept out of ``info``: not deterministic)"""
-    gradient: np.ndarray | None = None
-    """d reward / d action, (T, F) float64 (``gradients=True``)"""
-    trajectory: Trajectory | None = field(default=None, repr=False)
-    """the adversarial construct run (gradient-free evaluations only)"""
-    schedule: list | None = field(default=None, repr=False)
-    """the internal step sizes per output step [s] (``evaluate(schedule=...)`` replays them)"""
-
-    @property
-    def max_moment_residual(self) -> float:
-        return float(np.abs(self.moment_residuals).max())
-
-    def observation(self) -> np.ndarray:
-        r = self.rigid
-        obs = np.concatenate([r["com"], r["rotvec"], r["vel"], r["angvel"], self.moment_residuals,
-                              [self.divergence]])
-        out = obs.astype(np.float32)
-        if not np.isfinite(out).all():
-            raise SimulationError(f"observation: not finite in float32 ({obs.tolist()})")
-        return out
 
 
 class _ValueWithGradient(torch.autograd.Function):
@@ -220,6 +187,8 @@ class AttackEnv(gym.Env):
     max_steps: simulate at most this many construct steps (None: the stage's duration; tests use
     a few). horizon: tau [s] of the divergence's velocity term (None: demo minus construct
     duration). orientation_weight: w >= 0 of the divergence's non-centre-of-mass part.
+    failure_reward: the reward of a step whose simulation fails (None: the reference's reward
+    minus the action's moment penalty; module docstring, "Failures").
     newton_tol: override of the scene's Newton tolerance [m/s]. linear_solver: the simulator's
     backend ("auto": CHOLMOD, except in a forked child process where CHOLMOD's OpenMP
     hangs: cholespy, else scipy). checkpoint: the adjoint's low-memory mode (refactorise in backward).
@@ -230,7 +199,8 @@ class AttackEnv(gym.Env):
     def __init__(self, scene: str = "ball", *, size: str = "full", gradients: bool = False,
                  moment_mode: str = "project", penalty_coefficient: float = 1.0, max_steps: int | None = None,
                  horizon: float | None = None, orientation_weight: float = 1.0, newton_tol: float | None = None,
-                 linear_solver: str = "auto", checkpoint: bool = False, render_mode: str | None = None):
+                 linear_solver: str = "auto", checkpoint: bool = False, failure_reward: float | None = None,
+                 render_mode: str | None = None):
         if render_mode is not None:
             raise ValueError(f"render_mode: {render_mode!r} is not supported (allowed: None)")
         if moment_mode not in MOMENT_MODES:
@@ -246,6 +216,10 @@ class AttackEnv(gym.Env):
                 and orientation_weight >= 0):
             raise ValueError(f"orientation_weight: expected a finite number >= 0, got {orientation_weight!r}")
         self.orientation_weight = float(orientation_weight)
+        if failure_reward is not None and not (isinstance(failure_reward, (int, float))
+                                               and not isinstance(failure_reward, bool) and math.isfinite(failure_reward)):
+            raise ValueError(f"failure_reward: expected a finite number or None, got {failure_reward!r}")
+        self.failure_reward = None if failure_reward is None else float(failure_reward)
         if newton_tol is not None and not (isinstance(newton_tol, (int, float)) and newton_tol > 0):
             raise ValueError(f"newton_tol: expected a number > 0 [m/s] or None, got {newton_tol!r}")
         self.scene = load_scene(scene)
@@ -320,7 +294,13 @@ class AttackEnv(gym.Env):
         return np.zeros(len(OBS_NAMES), dtype=np.float32), {}
 
     def step(self, action):
-        ev = self.evaluate(action, gradients=self.gradients)
+        x = self.check_action(action)  # an action outside the Box raises ValueError (nothing is clamped)
+        self.reference()  # a reference that cannot be simulated is the scene's problem: it raises
+        try:
+            ev = self.evaluate(x, gradients=self.gradients)
+            obs = ev.observation()
+        except SimulationError as e:
+            return self._failed_step(x, e)
         info = dict(objective=ev.objective, divergence=ev.divergence, penalty=ev.penalty, moments=ev.moments,
                     moment_residuals=ev.moment_residuals, max_moment_residual=ev.max_moment_residual,
                     rotation_deg=ev.rotation_deg, direction_deg=ev.direction_deg, diagnostics=ev.diagnostics)
@@ -328,7 +308,29 @@ class AttackEnv(gym.Env):
             info["target_cost"] = ev.target_cost
         if ev.gradient is not None:
             info["gradient"] = ev.gradient.astype(np.float32)
-        return ev.observation(), float(ev.reward), False, False, info
+        return obs, float(ev.reward), False, False, info
+
+    def reference_reward(self) -> float:
+        """The reward of the reference field itself (no attack): 0 for ``divergence`` scenes,
+        -(x_c^ref(S) - target)^2 for ``target_x`` ones (its moment penalty is 0)."""
+        ref = self.reference()
+        div, tc = self._objective_terms(torch.from_numpy(ref.positions), torch.from_numpy(ref.velocities))
+        return float(div) if self.objective_kind == "divergence" else -float(tc)
+
+    def _failed_step(self, x: np.ndarray, err: SimulationError):
+        """``step``'s return for an action whose simulation failed (module docstring, "Failures")."""
+        _, fld, _, m, residuals = self._field(x)
+        penalty = self._penalty_value(fld)
+        reward = self.reference_reward() - penalty if self.failure_reward is None else self.failure_reward
+        obs = np.zeros(len(OBS_NAMES), dtype=np.float32)
+        obs[12:22] = residuals.astype(np.float32)
+        failed = failure_record(err)
+        info = dict(simulation_failed=failed, penalty=penalty, moments=m, moment_residuals=residuals,
+                    max_moment_residual=float(np.abs(residuals).max()),
+                    diagnostics=dict(steps=int(self.steps), completed_steps=failed["completed_steps"],
+                                     retries=failed["retries"]))
+        self.last_timings = {}
+        return obs, float(reward), True, False, info
 
     # ------------------------------------------------------------------ evaluation
     def check_action(self, action) -> np.ndarray:
@@ -355,16 +357,7 @@ class AttackEnv(gym.Env):
         is that of the discretisation with those steps held fixed."""
         x = self.check_action(action)
         self.reference()
-        field0 = MaterialField.from_normalised(x, self.bounds)
-        proj = None
-        if self.moment_mode == "project":
-            fld, proj = project_material_field(field0, self.mesh.vertices, self.mesh.tets, self.bounds, self.m_ref,
-                                               A=self.A, volumes=self.volumes)
-        else:
-            fld = field0
-        w = fld.per_tet_mass(self.volumes)
-        m = self.A @ w
-        residuals = (m - self.m_ref) / self.scales
+        field0, fld, proj, m, residuals = self._field(x)
         t0 = time.perf_counter()
         if gradients:
             out = self._evaluate_with_gradient(x, field0, fld, proj, schedule)
@@ -385,8 +378,21 @@ class AttackEnv(gym.Env):
                         diagnostics=diag, timings=timings, gradient=grad, trajectory=traj, schedule=sched)
         for name, v in (("reward", ev.reward), ("divergence", div)):
             if not math.isfinite(v):
-                raise SimulationError(f"evaluate: the {name} is not finite ({v})")
+                raise SimulationError(f"evaluate: the {name} is not finite ({v})", diagnostics=dict(cause="nonfinite"))
         return ev
+
+    def _field(self, x: np.ndarray):
+        """(field of the action, field simulated, projection or None, its moments (10,), signed
+        relative moment residuals (10,)) for a checked action x (T, F)."""
+        field0 = MaterialField.from_normalised(x, self.bounds)
+        proj = None
+        if self.moment_mode == "project":
+            fld, proj = project_material_field(field0, self.mesh.vertices, self.mesh.tets, self.bounds, self.m_ref,
+                                               A=self.A, volumes=self.volumes)
+        else:
+            fld = field0
+        m = self.A @ fld.per_tet_mass(self.volumes)
+        return field0, fld, proj, m, (m - self.m_ref) / self.scales
 
     def _objective_terms(self, qs: torch.Tensor, vs: torch.Tensor):
         """(divergence [m^2], target cost [m^2]) as torch scalars; qs, vs (S+1, N, 3) of all vertices."""
@@ -432,7 +438,9 @@ class AttackEnv(gym.Env):
                     max_step_newton_iterations=int(d["newton_iterations"].max()),
                     forward_s=float(d["wall_s"].sum()), backward_s=0.0,
                     min_distance_m=_finite_min(d["min_distance_m"]), min_det_F=float(d["min_det_F"].min()),
-                    internal_steps=int(d["substeps"].sum()), schedule=tr.metadata["schedule"])  # popped by evaluate
+                    internal_steps=int(d["substeps"].sum()), retries=int(np.nansum(d["retries"])),
+                    rejected_steps=int(np.nansum(d["rejected"])),
+                    schedule=tr.metadata["schedule"])  # popped by evaluate
         penalty = self._penalty_value(fld)
         return tr.positions, tr.velocities, penalty, None, diag, tr
 
@@ -471,7 +479,7 @@ class AttackEnv(gym.Env):
             g = torch.zeros_like(xt)
         grad = g.numpy().copy()
         if not np.isfinite(grad).all():
-            raise SimulationError("evaluate: the gradient is not finite")
+            raise SimulationError("evaluate: the gradient is not finite", diagnostics=dict(cause="nonfinite"))
         qn, vn = qs_t.detach().numpy(), vs_t.detach().numpy()
         fw = rec.get("forward", [])
         bw = rec.get("backward", [])
