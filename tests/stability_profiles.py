@@ -39,9 +39,9 @@ def profile_name() -> str:
 
 
 DEFAULT_NEWTON_BUDGET = 60
-"""Newton iterations per step in the default profile (the thorough one keeps SimOptions'
-default): a step needing more raises SimulationError, an allowed outcome, and the default
-run stays short"""
+"""Newton iterations per internal step in the default profile (the thorough one keeps
+SimOptions' default): a solve needing more is retried by the simulator with half the step, and
+the default run stays short"""
 
 
 def newton_options() -> dict:

@@ -10,9 +10,12 @@ plane, a triangle-mesh ground and a ridge (edge-edge contact), and two bodies co
 Meshes are small (6-24 tets), rollouts a few steps.
 
 Every case must satisfy (``run_checked``, ``check_momentum``, ``check_energy``):
-- Newton converged on every returned step (residual < newton_tol), or the rollout raised
-  ``SimulationError`` carrying a non-empty ``diagnostics`` dict and the trajectory so far
-  (which must obey the rest of this list too); any other exception fails the test;
+- the rollout converges: Newton converged on every step (residual < newton_tol), after the
+  simulator's own halved-step retries. A ``SimulationError`` fails the example, unless the
+  property states for that example why it may fail (``MayFail``, from what it drew); then the
+  error must carry a non-empty ``diagnostics`` dict and the trajectory so far (which must obey
+  the rest of this list too), and after the examples the property asserts the fraction of such
+  examples that converged (``Tally``). Any other exception fails the test;
 - positions, velocities and the energy/determinant diagnostics are finite;
 - no intersection, checked on every accepted Newton iterate (``Simulator.iterate_hook``),
   on every Newton start and on every accepted state: every vertex strictly on the normal
@@ -32,7 +35,8 @@ Every case must satisfy (``run_checked``, ``check_momentum``, ``check_energy``):
 
 Gradients (``rbadv.sim.adjoint.differentiable_rollout``, skipped if absent): in free flight
 the adjoint gradient w.r.t. log E, nu, rho, alpha and v0 matches central differences
-within ``GRAD_FD_RTOL`` + the FD noise; over the full ranges gradients are finite.
+within ``GRAD_FD_RTOL`` + the FD noise; over the full ranges the rollout converges, its
+backward succeeds and the gradients are finite.
 
 Failures found by this suite and reduced to a minimal case are kept at the end of the
 module as ``xfail(strict=True)`` tests (they flip to failures when the simulator is fixed).
@@ -41,16 +45,19 @@ Profiles (tests/stability_profiles.py): the default runs a few derandomised exam
 property with Newton capped at 60 iterations per step (this module's share of the suite:
 about 40 s of CPU, under 90 s wall on the shared 2 cores);
 ``RBADV_HYPOTHESIS_PROFILE=thorough`` runs ``THOROUGH_FACTOR`` times as many, with random
-seeds. ``--hypothesis-show-statistics`` shows per property how many examples converged
-and how many ended in ``SimulationError`` (hypothesis ``event``); with
+seeds. Each property prints "<name>: <converged>/<examples> examples converged" (``-s``);
+``--hypothesis-show-statistics`` shows the same per property as hypothesis ``event``s; with
 ``RBADV_STABILITY_LOG=<path>`` every rollout is appended to <path> as a JSON line (scene,
-material, options, outcome) from which it can be rebuilt.
+material, options, outcome) from which it can be rebuilt, and each property's tally too.
+Measured (2 shared cores): default 8 + 8 + 5 + 4 examples, all converged; thorough
+(see docs/reliability.md, "Stability suite").
 """
 from __future__ import annotations
 
 import json
 import math
 import os
+from dataclasses import dataclass
 
 import numpy as np
 import pytest
@@ -377,8 +384,89 @@ def rebuild_case(rec: dict, **option_overrides) -> Simulator:
     return Simulator(model, to_material({k: np.array(v) for k, v in rec["material"].items()}))
 
 
-def run_checked(sim: Simulator, steps: int, sides=()):
-    """Roll out with every check; returns (trajectory, SimulationError or None)."""
+@dataclass(frozen=True)
+class MayFail:
+    """Why one example may end in ``SimulationError`` (stated per example by the property from
+    what it drew), and the fraction of the examples given this allowance that must converge."""
+
+    reason: str
+    min_converged: float
+
+
+class Tally:
+    """Outcomes of one property's examples: converged, or failed under a stated ``MayFail``.
+    ``check`` asserts each allowance's fraction; an example without one must converge (its
+    failure fails the test at once, in ``run_checked``)."""
+
+    def __init__(self, name: str):
+        self.name = name
+        self.examples = 0
+        self.converged = 0
+        self.allowed: dict = {}
+        """MayFail -> [examples given it, of which converged]"""
+
+    def add(self, converged: bool, may_fail: MayFail | None) -> None:
+        self.examples += 1
+        self.converged += bool(converged)
+        if may_fail is not None:
+            n = self.allowed.setdefault(may_fail, [0, 0])
+            n[0] += 1
+            n[1] += bool(converged)
+
+    def summary(self) -> str:
+        parts = [f"{self.name}: {self.converged}/{self.examples} examples converged"]
+        parts += [f"{c}/{n} of those that may fail because {m.reason} (at least {m.min_converged:.0%} must)"
+                  for m, (n, c) in self.allowed.items()]
+        return "; ".join(parts)
+
+    def check(self) -> None:
+        print(self.summary())
+        path = os.environ.get(LOG_VARIABLE)
+        if path:
+            with open(path, "a") as f:
+                f.write(json.dumps(dict(test=self.name, tally=True, examples=self.examples, converged=self.converged,
+                                        allowed={m.reason: n for m, n in self.allowed.items()})) + "\n")
+        assert self.examples > 0, f"{self.name}: no example ran"
+        for m, (n, c) in self.allowed.items():
+            assert c >= m.min_converged * n, f"{self.name}: only {c}/{n} converged of the examples that may fail" \
+                                             f" because {m.reason} (at least {m.min_converged:.0%} must)"
+
+
+_TALLY: list = []
+"""the running property's Tally (``converging_property``), for ``run_checked``"""
+
+
+def converging_property(max_examples: int):
+    """Make ``body(data)`` a hypothesis property over ``max_examples`` examples (the profile's
+    count) whose examples must converge, or fail only under the ``MayFail`` they pass to
+    ``run_checked``; after the examples, the allowances' fractions are asserted and the count of
+    converged examples printed (``-s``) and logged (``RBADV_STABILITY_LOG``)."""
+
+    def deco(body):
+        # given on the body itself: hypothesis derives the derandomised seed from its source
+        examples = stability_settings(max_examples)(given(data=st.data())(body))
+
+        def test():
+            tally = Tally(body.__name__)
+            _TALLY.append(tally)
+            try:
+                examples()
+            finally:
+                _TALLY.pop()
+            tally.check()
+
+        test.__name__, test.__qualname__, test.__doc__ = body.__name__, body.__qualname__, body.__doc__
+        test.__module__ = body.__module__
+        return test
+
+    return deco
+
+
+def run_checked(sim: Simulator, steps: int, sides=(), *, may_fail: MayFail | None = None):
+    """Roll out with every check; returns (trajectory, SimulationError or None). A rollout that
+    raises ``SimulationError`` fails the test unless ``may_fail`` states why this example may fail
+    (its trajectory so far is checked all the same, and the property's ``Tally`` counts it); any
+    other exception fails the test."""
     watch = Watch(sim, sides)
     try:
         tr = sim.rollout(steps)
@@ -394,6 +482,11 @@ def run_checked(sim: Simulator, steps: int, sides=()):
     _check_states(sim, tr, watch)
     if watch.touched:
         event("contact reached")
+    if _TALLY:
+        _TALLY[-1].add(err is None, may_fail)
+    if err is not None and may_fail is None:
+        raise AssertionError(f"the rollout did not converge ({len(tr.times) - 1} of {steps} steps done): {err};"
+                             f" cause {err.diagnostics.get('cause')}, retries {err.diagnostics.get('retries')}") from err
     return tr, err
 
 
@@ -449,8 +542,7 @@ def speed_max(tr) -> float:
 
 
 # ------------------------------------------------------------------------------ properties
-@stability_settings(max_examples=8)
-@given(data=st.data())
+@converging_property(max_examples=8)
 def test_free_flight(data):
     """Free flight (spinning, deforming, with or without gravity): finite, converged or
     SimulationError, stiff tets not inverted, momentum = p_0 + m g t, energy not growing."""
@@ -498,8 +590,7 @@ def _ground(kind: str):
         [("ridge", above_ridge)]
 
 
-@stability_settings(max_examples=8)
-@given(data=st.data())
+@converging_property(max_examples=8)
 def test_impact_on_ground(data):
     """A rotated box (corner-, edge- or face-first) hits a plane, a triangle ground or a
     ridge at up to 30 m/s, head-on or grazing, with or without friction: no intersection
@@ -544,8 +635,7 @@ def test_impact_on_ground(data):
     check_energy(sim, tr, e0, speed_max(tr), ENERGY_CONTACT_RTOL)
 
 
-@stability_settings(max_examples=5)
-@given(data=st.data())
+@converging_property(max_examples=5)
 def test_two_bodies_collide(data):
     """Two rotated boxes with mixed fields meet at up to 30 m/s relative speed, head-on or
     offset, without gravity: no intersection on any iterate, momentum conserved (contact
@@ -665,12 +755,12 @@ def test_gradients_match_finite_differences_in_free_flight(data):
         assert abs(an - fd) <= tol, f"d/d {name}: adjoint {an:.10g} vs central FD {fd:.10g} (tol {tol:.3g})"
 
 
-@stability_settings(max_examples=4)
-@given(data=st.data())
+@converging_property(max_examples=4)
 def test_gradients_finite_at_the_extremes(data):
     """Over the full ranges (mixed fields, E to 1e13 Pa, alpha to 1e-3, h to 0.05 s, 30 m/s):
-    when the forward rollout converges, the adjoint gradients w.r.t. every field and the
-    initial state are finite (or the adjoint raises SimulationError, never NaN)."""
+    the differentiable rollout converges and its backward succeeds, and the adjoint gradients
+    w.r.t. every field and the initial state are finite (a SimulationError, forward or
+    backward, fails the example: it is not a pass)."""
     rollout = _adjoint()
     mesh = data.draw(box_meshes(), label="mesh")
     mat = data.draw(materials(mesh.num_tets), label="material")
@@ -686,21 +776,41 @@ def test_gradients_finite_at_the_extremes(data):
     v0 = torch.tensor(model.initial_velocity).requires_grad_(True)
     try:
         qs, vs = rollout(model, Material(*xs), steps, q0=q0, v0=v0)
-    except SimulationError as e:
-        assert e.diagnostics or "adjoint" in str(e), f"SimulationError without diagnostics: {e}"
-        event("forward SimulationError")
-        return
-    assert all(bool(torch.isfinite(q).all()) for q in qs) and all(bool(torch.isfinite(x).all()) for x in vs)
-    loss = (qs[-1] ** 2).sum() + (vs[-1] ** 2).sum()
-    try:
+        assert all(bool(torch.isfinite(q).all()) for q in qs) and all(bool(torch.isfinite(x).all()) for x in vs)
+        loss = (qs[-1] ** 2).sum() + (vs[-1] ** 2).sum()
         loss.backward()
     except SimulationError as e:
-        event("backward SimulationError")
-        note(f"backward SimulationError: {e}")
-        return
+        assert e.diagnostics or "adjoint" in str(e), f"SimulationError without diagnostics: {e}"
+        _TALLY[-1].add(False, None)
+        raise AssertionError(f"the differentiable rollout did not converge or its backward failed: {e};"
+                             f" diagnostics {e.diagnostics}") from e
+    _TALLY[-1].add(True, None)
     event("gradients computed")
     for name, x in zip(("E", "nu", "rho", "alpha", "q0", "v0"), xs + [q0, v0]):
         assert x.grad is not None and bool(torch.isfinite(x.grad).all()), f"gradient w.r.t. {name} not finite"
+
+
+def test_run_checked_does_not_count_a_failure_as_a_pass():
+    """A rollout that fails (Newton capped at one iteration: every retry fails too) fails the
+    example in ``run_checked``; with a stated ``MayFail`` it is returned and counted, and the
+    tally's fraction check fails when too few such examples converged."""
+    m = grid_box(size=(0.1, 0.1, 0.1), cells=(1, 1, 1), origin=(0, 0, 1.01e-3))
+    model = build_model([BodySpec("b", m, velocity=np.array([0.0, 0, -2.0]))], planes=[Plane(Z, np.zeros(3))],
+                        options=SimOptions(h=0.01, max_newton_iterations=1))
+    sim = Simulator(model, Material.uniform(m.num_tets, 1e9, 0.3, 1000.0))
+    with pytest.raises(AssertionError, match="did not converge"):
+        run_checked(sim, 3)
+    tally = Tally("reduced")
+    allow = MayFail("Newton is capped at one iteration", min_converged=0.5)
+    _TALLY.append(tally)
+    try:
+        tr, err = run_checked(Simulator(model, sim.material), 3, may_fail=allow)
+    finally:
+        _TALLY.pop()
+    assert isinstance(err, SimulationError) and err.diagnostics["cause"] == "newton" and err.diagnostics["retries"] > 0
+    assert (tally.examples, tally.converged, tally.allowed[allow]) == (1, 0, [1, 0])
+    with pytest.raises(AssertionError, match="only 0/1 converged"):
+        tally.check()
 
 
 # ------------------------------------------------------------------------------ reduced failures
@@ -712,9 +822,7 @@ def test_friction_lift_off_line_search():
     model = build_model([BodySpec("b", m, velocity=np.array([1.0, 0, -0.5]))], planes=[Plane(Z, np.zeros(3))],
                         options=SimOptions(h=0.005, friction=1.0))
     sim = Simulator(model, Material.uniform(m.num_tets, 1e9, 0.3, 1000.0))
-    tr, err = run_checked(sim, 4)
-    if err is not None:
-        raise err
+    run_checked(sim, 4)
 
 
 def _corner_cubes_with_one_stiff_tet(newton_tol: float) -> Simulator:
