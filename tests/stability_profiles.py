@@ -64,3 +64,24 @@ def stability_settings(max_examples: int) -> settings:
         print_blob=True,
         suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large, HealthCheck.filter_too_much],
     )
+
+
+# ---------------------------------------------------------------- the environments (tests/test_env_stability.py)
+ENV_FULL_CHECK = dict(default=("star", "ball"), thorough=("star", "ball", "cubes", "bunny", "bat"))
+"""scenes whose environment gymnasium's ``check_env`` runs at the full construct stage (small
+meshes). One check is five attempts plus the reference run; measured per attempt on the shared
+2 cores: star ~5 s, ball ~3.5 s, cubes ~18 s, bunny 16-65 s, bat 75-90 s, so bunny, cubes and bat
+are checked at full length in the thorough profile only (at one construct step in the default:
+tests/test_gym_env.py::test_check_env)"""
+
+FUZZ_ACTIONS = dict(default=dict(star=3, ball=3, cubes=1, bunny=0, bat=0),
+                    thorough=dict(star=8, ball=8, cubes=4, bunny=3, bat=2))
+"""random Box actions simulated per scene (full construct stage, small meshes)"""
+
+STIFF_CONSTRUCT = dict(default=("star", "ball", "cubes", "bunny"), thorough=("star", "ball", "cubes", "bunny", "bat"))
+"""scenes whose construct stage the stiff baseline (E = 1e13 Pa) must complete (bat: ~80 s)"""
+
+
+def env_profile(table: dict):
+    """The profile's entry of one of the tables above."""
+    return table[profile_name()]

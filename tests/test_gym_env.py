@@ -2,7 +2,7 @@
 envs, the adjoint gradient of the reward against central finite differences, moments, bad input.
 
 Registered ids run at their small size with one construct step (``max_steps=1``, the same code
-path as the whole stage). The gradient tests use a tiny scene written here: an 80-tet ball with
+path as the whole stage) where tests/test_env_stability.py does not run them at full length. The gradient tests use a tiny scene written here: an 80-tet ball with
 soft bounds (E in [1e6, 1e8] Pa, so the divergence is well above the Newton tolerance's noise)
 bouncing on a plane for 5 steps, Newton tolerance 1e-8 m/s. Measured: adjoint and central
 differences agree to ~5e-7 (project mode, both step sizes 1e-4 and 1e-5) and ~3e-8 (penalty).
@@ -18,6 +18,8 @@ import pytest
 import rbadv  # noqa: F401  (registers the environments)
 from rbadv.gym import ENV_IDS, MAX_EPISODE_STEPS
 from rbadv.material_field import MaterialField
+
+from stability_profiles import ENV_FULL_CHECK, env_profile
 
 TINY_SCENE = """
 name = "tiny"
@@ -113,14 +115,15 @@ def test_registered_ids():
         assert spec.max_episode_steps == MAX_EPISODE_STEPS
 
 
-_IDS = [pytest.param(i, marks=pytest.mark.slow) if i == "rbadv/Ball-v0" else i for i in ENV_IDS.values()]
-# the ball meets its plane in its first step (pre-rolled to 2 cm), so even one step costs Newton
-# iterations with contact (~20 s here); the other ids cover the same code path
+_IDS = [ENV_IDS[s] for s in ENV_IDS if s not in env_profile(ENV_FULL_CHECK)]
+# the ids whose full construct stage is too long for this profile; the others are checked at
+# full length by tests/test_env_stability.py::test_check_env_full_episode
 
 
 @pytest.mark.parametrize("env_id", _IDS)
 def test_check_env(env_id):
-    """gymnasium's env checker passes without warnings at small size and one construct step."""
+    """gymnasium's env checker passes without warnings at small size and one construct step (the
+    ids that tests/test_env_stability.py does not check at the full stage in this profile)."""
     from gymnasium.utils.env_checker import check_env
 
     env = gym.make(env_id, size="small", max_steps=1)
