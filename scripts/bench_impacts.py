@@ -32,14 +32,36 @@ MEASURED = dict(bat="ball")
 """the body whose bounce a scene's outcome hinges on (default: the attacked one)"""
 
 
-def restitution(rm, g) -> float:
-    """Normal restitution of a stage's first impact from the com velocity at its start and end:
-    gravity's share removed from the end velocity, the normal taken along the velocity change."""
-    v0 = rm.lin_vel[0]
-    v1 = rm.lin_vel[-1] - (0.0 if g is None else np.asarray(g) * (rm.times[-1] - rm.times[0]))
-    dv = v1 - v0
+def restitution(rm, g, threshold: float = 0.5) -> float:
+    """Normal restitution of the stage's first impact, from the com samples around it. The
+    impact is the first run of output steps whose mean acceleration departs from gravity by more
+    than ``threshold`` [m/s^2]; its normal is along that acceleration (gravity removed). In one
+    output step: the contact instant is where the ballistic parabolas before and after meet, and
+    the normal speeds in and out are taken there. Over several steps (a contact the output step
+    does not separate): the speeds at the run's ends, gravity's share over the run split evenly."""
+    g = np.zeros(3) if g is None else np.asarray(g, float)
+    t, c, v = rm.times, rm.com, rm.lin_vel
+    a = np.diff(v, axis=0) / np.diff(t)[:, None] - g
+    hit = np.linalg.norm(a, axis=1) > threshold
+    if not hit.any():
+        return float("nan")
+    k0 = int(np.argmax(hit))
+    k1 = k0
+    while k1 + 1 < len(hit) and hit[k1 + 1]:
+        k1 += 1
+    dv = v[k1 + 1] - v[k0] - g * (t[k1 + 1] - t[k0])
     n = dv / np.linalg.norm(dv)
-    return float(-(v1 @ n) / (v0 @ n))
+    gn = g @ n
+    u0, u1 = v[k0] @ n, v[k1 + 1] @ n
+    h = t[k1 + 1] - t[k0]
+    if k1 > k0:
+        return float(-(u1 - gn * h / 2) / (u0 + gn * h / 2))
+    p0, p1 = c[k0] @ n, c[k1 + 1] @ n
+    # p0 + u0 tau + gn tau^2 / 2 = p1 - u1 (h - tau) + gn (h - tau)^2 / 2, for tau in [0, h]
+    B, C = u0 - u1 + gn * h, p0 - p1 + u1 * h - 0.5 * gn * h * h
+    tau = -C / B if B != 0 else 0.5 * h
+    tau = min(max(tau, 0.0), h)
+    return float(-(u1 - gn * (h - tau)) / (u0 + gn * tau))
 
 
 def _angle_deg(qa, qb) -> float:
