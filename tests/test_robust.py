@@ -79,3 +79,34 @@ def test_robust_objective_gradient_is_the_mean_of_the_starts_and_matches_fd(tiny
           - env.evaluate(x - eps * d, schedule=ev.schedule).reward) / (2 * eps)
     adj = float((ev.gradient * d).sum())
     assert abs(adj - fd) <= 1e-4 * abs(fd), (adj, fd)
+
+
+def test_robust_step_ends_the_episode_when_a_start_fails(tmp_path):
+    """Issue 18 with robust = K: a converged step sums the starts' retries; when one perturbed
+    start's simulation fails (Newton capped at one iteration there, after its reference), step
+    does not raise: terminated, a finite observation, info["simulation_failed"] names the start,
+    and the reward is the mean of the starts' reference rewards (a directed scene, where they
+    differ); evaluate still raises, naming the start."""
+    from rbadv.errors import SimulationError
+    from rbadv.gym.env import AttackEnv
+
+    from test_gym_env import _random_action
+
+    env = AttackEnv(write_tiny_scene(tmp_path, directed=True), size="small", robust=2, robust_seed=5)
+    env.reset(seed=0)
+    a = _random_action(env, seed=4).astype(np.float32)
+    obs, rew, term, trunc, info = env.step(a)
+    d = info["diagnostics"]
+    assert (term, trunc) == (False, False) and "simulation_failed" not in info and d["starts"] == 2
+    assert d["retries"] == sum(s.evaluate(a).diagnostics["retries"] for s in env.starts)
+    refs = [s.reference_reward() for s in env.starts]
+    assert refs[0] != refs[1] and all(r < 0 for r in refs)
+    env.starts[1].stage.model.options.max_newton_iterations = 1
+    obs, rew, term, trunc, info = env.step(a)
+    assert (term, trunc) == (True, False)
+    assert obs.dtype == np.float32 and np.isfinite(obs).all() and env.observation_space.contains(obs)
+    f = info["simulation_failed"]
+    assert f["start"] == 1 and f["cause"] == "newton" and f["message"].startswith("perturbed start 1 of 2: ")
+    assert rew == pytest.approx(np.mean(refs), rel=1e-12) == env.reference_reward()
+    with pytest.raises(SimulationError, match="perturbed start 1 of 2"):
+        env.evaluate(a)

@@ -52,18 +52,20 @@ episode: ``step`` returns
 - observation: zeros (the reset observation: nothing was measured) except the moment residuals
   of the field, which are known without simulating it;
 - reward: ``failure_reward`` when given, else the reward of the reference field (no attack: 0 for
-  ``divergence`` scenes, -(x_c^ref - target)^2 for ``target_x`` ones) minus the action's moment
-  penalty in ``penalty`` mode. So a failure is never worth more than not attacking in a divergence
-  scene, depends on the action alone (deterministic, Markov), and is on the scene's own scale; in
-  a directed scene an attack can score below the reference, so give ``failure_reward`` below the
-  rewards you expect (e.g. -(scene size)^2) if failures must never pay;
+  ``divergence`` scenes, -(x_c^ref - target)^2 for ``target_x`` ones; with ``robust``, the mean
+  over the perturbed starts) minus the action's moment penalty in ``penalty`` mode. So a failure
+  is never worth more than not attacking in a divergence scene, depends on the action alone
+  (deterministic, Markov), and is on the scene's own scale; in a directed scene an attack can
+  score below the reference, so give ``failure_reward`` below the rewards you expect (e.g.
+  -(scene size)^2) if failures must never pay;
 - terminated=True, truncated=False: the attempt has no outcome to build on;
 - ``info``: ``simulation_failed`` (``failure_record``: the error's message and cause, completed
   steps, retries, ...), penalty, moments, moment_residuals, max_moment_residual, diagnostics
   (steps, completed_steps, retries); no objective, divergence or gradient (none was computed).
 ``evaluate`` (the attack loop's entry, which halves its own Adam step on a failure) still raises
 ``rbadv.errors.SimulationError``; so do ``reset`` and ``step`` when the reference field itself
-cannot be simulated (a problem of the scene, not of an action). Nothing non-finite is returned.
+cannot be simulated (a problem of the scene, not of an action; with ``robust``, a perturbed
+start's reference). Nothing non-finite is returned.
 """
 from __future__ import annotations
 
@@ -192,6 +194,10 @@ class AttackEnv(gym.Env):
     newton_tol: override of the scene's Newton tolerance [m/s]. linear_solver: the simulator's
     backend ("auto": CHOLMOD, except in a forked child process where CHOLMOD's OpenMP
     hangs: cholespy, else scipy). checkpoint: the adjoint's low-memory mode (refactorise in backward).
+    robust: K > 0 scores an action by the mean over K construct stages with perturbed throws
+    (``rbadv.robust.perturbed_scene``, seeded by robust_seed; one simulation and adjoint each); a
+    failure in any start fails the step (``info["simulation_failed"]["start"]``), and the failure
+    reward is then the mean of the starts' reference rewards.
     """
 
     metadata = {"render_modes": []}
@@ -283,7 +289,8 @@ class AttackEnv(gym.Env):
             self.starts = [AttackEnv(perturbed_scene(self.scene, rng, "construct"), size=size, gradients=gradients,
                                      moment_mode=moment_mode, penalty_coefficient=penalty_coefficient,
                                      max_steps=max_steps, horizon=horizon, orientation_weight=orientation_weight,
-                                     newton_tol=newton_tol, linear_solver=linear_solver, checkpoint=checkpoint)
+                                     newton_tol=newton_tol, linear_solver=linear_solver, checkpoint=checkpoint,
+                                     failure_reward=failure_reward)
                            for _ in range(self.robust)]
 
     # ------------------------------------------------------------------ reference
@@ -306,12 +313,18 @@ class AttackEnv(gym.Env):
     # ------------------------------------------------------------------ gym API
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
-        self.reference()
+        self._references()
         return np.zeros(len(OBS_NAMES), dtype=np.float32), {}
+
+    def _references(self) -> None:
+        """The reference runs that ``step`` scores against (the perturbed starts' with ``robust``);
+        one that cannot be simulated is the scene's problem: SimulationError."""
+        for env in self.starts or [self]:
+            env.reference()
 
     def step(self, action):
         x = self.check_action(action)  # an action outside the Box raises ValueError (nothing is clamped)
-        self.reference()  # a reference that cannot be simulated is the scene's problem: it raises
+        self._references()  # a reference that cannot be simulated is the scene's problem: it raises
         try:
             ev = self.evaluate(x, gradients=self.gradients)
             obs = ev.observation()
@@ -328,7 +341,10 @@ class AttackEnv(gym.Env):
 
     def reference_reward(self) -> float:
         """The reward of the reference field itself (no attack): 0 for ``divergence`` scenes,
-        -(x_c^ref(S) - target)^2 for ``target_x`` ones (its moment penalty is 0)."""
+        -(x_c^ref(S) - target)^2 for ``target_x`` ones (its moment penalty is 0); with ``robust``,
+        the mean over the perturbed starts."""
+        if self.starts:
+            return float(np.mean([env.reference_reward() for env in self.starts]))
         ref = self.reference()
         div, tc = self._objective_terms(torch.from_numpy(ref.positions), torch.from_numpy(ref.velocities))
         return float(div) if self.objective_kind == "divergence" else -float(tc)
@@ -415,12 +431,17 @@ class AttackEnv(gym.Env):
     def _evaluate_robust(self, x: np.ndarray, gradients: bool, schedule) -> Evaluation:
         """The mean over the perturbed starts: reward, objective and gradient are means (the
         gradient of the mean is the mean of the per-start adjoint gradients); schedule: one per start."""
-        evs = [s.evaluate(x, gradients=gradients, schedule=None if schedule is None else schedule[i])
-               for i, s in enumerate(self.starts)]
+        evs = []
+        for i, s in enumerate(self.starts):
+            try:
+                evs.append(s.evaluate(x, gradients=gradients, schedule=None if schedule is None else schedule[i]))
+            except SimulationError as e:  # say which start failed (step ends the episode on it)
+                raise SimulationError(f"perturbed start {i} of {len(self.starts)}: {e}", trajectory=e.trajectory,
+                                      diagnostics=dict(e.diagnostics, start=i)) from e
         mean = lambda key: float(np.mean([getattr(e, key) for e in evs]))  # noqa: E731
         e0 = evs[0]
-        diag = {k: sum(e.diagnostics[k] for e in evs) for k in ("newton_iterations", "internal_steps")
-                if k in e0.diagnostics}
+        diag = {k: sum(e.diagnostics[k] for e in evs)
+                for k in ("newton_iterations", "internal_steps", "retries", "rejected_steps") if k in e0.diagnostics}
         diag.update(steps=e0.diagnostics["steps"], starts=len(evs), min_det_F=min(e.diagnostics["min_det_F"] for e in evs),
                     start_objectives=[e.objective for e in evs])
         timings = {k: sum(e.timings[k] for e in evs) for k in e0.timings}

@@ -75,14 +75,15 @@ def failure_record(err: SimulationError) -> dict:
     completed_steps: output steps simulated before it (None when the adjoint's forward failed: it
     keeps no trajectory); retries: the simulator's halved-step retries, in the completed steps and
     the failing one; failures: the causes of the failing step's tries; t [s], h [s] (the last try),
-    stall_body, stall_vertex, stall_dominant (where Newton stalled) when the simulator gave them."""
+    stall_body, stall_vertex, stall_dominant (where Newton stalled) when the simulator gave them;
+    start: the perturbed start that failed (``AttackEnv(robust=K)``)."""
     d = err.diagnostics or {}
     tr = err.trajectory
     done = 0 if tr is None else int(np.nansum(tr.diagnostics.get("retries", np.zeros(0))))
     rec = dict(message=str(err), cause=str(d.get("cause", "error")),
                completed_steps=None if tr is None else int(tr.num_samples - 1),
                retries=done + int(d.get("retries", 0)), failures=[str(c) for c in d.get("failures", [])])
-    for k in ("t", "h", "stall_body", "stall_vertex", "stall_dominant"):
+    for k in ("t", "h", "stall_body", "stall_vertex", "stall_dominant", "start"):
         if k in d:
             v = d[k]
             rec[k] = v if isinstance(v, str) else (int(v) if isinstance(v, (int, np.integer)) else float(v))
