@@ -12,7 +12,8 @@
   with friction 0.3 onto a table (tests/test_evaluation.py's ``SPINNING_BOX_SCENE``).
 
 How much runs depends on the profile (tests/stability_profiles.py: ``ENV_FULL_CHECK``,
-``FUZZ_ACTIONS``, ``STIFF_CONSTRUCT``): the default fits about 3 minutes on 2 shared cores;
+``FUZZ_ACTIONS``, ``STIFF_CONSTRUCT``): the default takes 3.2 min on 2 shared cores (load 5-6;
+5 min measured under heavier load);
 ``RBADV_HYPOTHESIS_PROFILE=thorough`` covers every scene. Cases not run in the current profile
 are skipped with that reason. A case found to fail in the simulator is kept as an
 ``xfail(strict=True)`` with its reproducer (``KNOWN_FAILURES``).
