@@ -70,17 +70,18 @@ def stability_settings(max_examples: int) -> settings:
 ENV_FULL_CHECK = dict(default=("star", "ball"), thorough=("star", "ball", "cubes", "bunny", "bat"))
 """scenes whose environment gymnasium's ``check_env`` runs at the full construct stage (small
 meshes). One check is five attempts plus the reference run; measured per attempt on the shared
-2 cores (load 5-6): star ~4 s, ball ~6 s, cubes ~19 s, bunny 16-65 s, bat 75-90 s (a whole check:
-star 24 s, ball 35 s), so bunny, cubes and bat are checked at full length in the thorough profile
-only (at one construct step in the default: tests/test_gym_env.py::test_check_env)"""
+2 cores (load 5-7), a whole check: star 24-39 s, ball 35-38 s, cubes 191 s, bunny 436 s, bat
+793 s, so bunny, cubes and bat are checked at full length in the thorough profile only (at one
+construct step in the default: tests/test_gym_env.py::test_check_env)"""
 
 FUZZ_ACTIONS = dict(default=dict(star=3, ball=3, cubes=1, bunny=0, bat=0),
                     thorough=dict(star=8, ball=8, cubes=4, bunny=3, bat=2))
-"""random Box actions simulated per scene (full construct stage, small meshes)"""
+"""random Box actions simulated per scene (full construct stage, small meshes); measured per
+action: star, ball 3-6 s, cubes 15-24 s, bunny 43-65 s, bat 84-105 s"""
 
 STIFF_CONSTRUCT = dict(default=("star", "ball", "cubes", "bunny"), thorough=("star", "ball", "cubes", "bunny", "bat"))
 """scenes whose construct stage the stiff baseline (E = 1e13 Pa) must complete (measured: star,
-ball ~5 s, cubes ~9 s, bunny ~21 s; bat ~80 s)"""
+ball ~5 s, cubes ~9 s, bunny ~21 s; bat 213 s at load 7)"""
 
 
 def env_profile(table: dict):

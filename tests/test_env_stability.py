@@ -13,7 +13,7 @@
 
 How much runs depends on the profile (tests/stability_profiles.py: ``ENV_FULL_CHECK``,
 ``FUZZ_ACTIONS``, ``STIFF_CONSTRUCT``): the default takes 3.2 min on 2 shared cores (load 5-6;
-5 min measured under heavier load);
+5 min measured under heavier load); the thorough profile 38 min (load 6-7);
 ``RBADV_HYPOTHESIS_PROFILE=thorough`` covers every scene. Cases not run in the current profile
 are skipped with that reason. A case found to fail in the simulator is kept as an
 ``xfail(strict=True)`` with its reproducer (``KNOWN_FAILURES``).
