@@ -2,7 +2,7 @@
 envs, the adjoint gradient of the reward against central finite differences, moments, bad input.
 
 Registered ids run at their small size with one construct step (``max_steps=1``, the same code
-path as the whole stage). The gradient tests use a tiny scene written here: an 80-tet ball with
+path as the whole stage) where tests/test_env_stability.py does not run them at full length. The gradient tests use a tiny scene written here: an 80-tet ball with
 soft bounds (E in [1e6, 1e8] Pa, so the divergence is well above the Newton tolerance's noise)
 bouncing on a plane for 5 steps, Newton tolerance 1e-8 m/s. Measured: adjoint and central
 differences agree to ~5e-7 (project mode, both step sizes 1e-4 and 1e-5) and ~3e-8 (penalty).
@@ -18,6 +18,8 @@ import pytest
 import rbadv  # noqa: F401  (registers the environments)
 from rbadv.gym import ENV_IDS, MAX_EPISODE_STEPS
 from rbadv.material_field import MaterialField
+
+from stability_profiles import ENV_FULL_CHECK, env_profile
 
 TINY_SCENE = """
 name = "tiny"
@@ -113,14 +115,15 @@ def test_registered_ids():
         assert spec.max_episode_steps == MAX_EPISODE_STEPS
 
 
-_IDS = [pytest.param(i, marks=pytest.mark.slow) if i == "rbadv/Ball-v0" else i for i in ENV_IDS.values()]
-# the ball meets its plane in its first step (pre-rolled to 2 cm), so even one step costs Newton
-# iterations with contact (~20 s here); the other ids cover the same code path
+_IDS = [ENV_IDS[s] for s in ENV_IDS if s not in env_profile(ENV_FULL_CHECK)]
+# the ids whose full construct stage is too long for this profile; the others are checked at
+# full length by tests/test_env_stability.py::test_check_env_full_episode
 
 
 @pytest.mark.parametrize("env_id", _IDS)
 def test_check_env(env_id):
-    """gymnasium's env checker passes without warnings at small size and one construct step."""
+    """gymnasium's env checker passes without warnings at small size and one construct step (the
+    ids that tests/test_env_stability.py does not check at the full stage in this profile)."""
     from gymnasium.utils.env_checker import check_env
 
     env = gym.make(env_id, size="small", max_steps=1)
@@ -276,3 +279,80 @@ def test_bad_arguments_raise(scenes):
                      (dict(orientation_weight=-1.0), "orientation_weight")):
         with pytest.raises(ValueError, match=name):
             _env(scenes["alpha"], **kw)
+
+
+# ----------------------------------------------------------------------------- failures (issue 18)
+def _failing_env(path, **kw):
+    """An env on ``path`` whose reference run is done and whose later simulations all fail: Newton
+    is capped at one iteration per internal step after the reference (a real simulator failure,
+    after its halved-step retries down to min_step)."""
+    env = _env(path, **kw)
+    env.reset(seed=0)
+    env.stage.model.options.max_newton_iterations = 1
+    return env
+
+
+@pytest.mark.parametrize("gradients", [False, True])
+def test_failed_simulation_ends_the_episode_without_raising(tmp_path, gradients):
+    """An action inside the Box whose simulation fails: step does not raise; it returns a finite
+    observation inside the space (zeros but the field's moment residuals), the reference's reward
+    (0 in a divergence scene), terminated=True, and info["simulation_failed"] with the error's
+    message and cause; evaluate (what the attack loop calls) still raises SimulationError."""
+    from rbadv.errors import SimulationError
+
+    env = _failing_env(write_tiny_scene(tmp_path), gradients=gradients)
+    a = _random_action(env, seed=7).astype(np.float32)
+    obs, rew, term, trunc, info = env.step(a)
+    assert obs.dtype == np.float32 and env.observation_space.contains(obs) and np.isfinite(obs).all()
+    assert (term, trunc) == (True, False)
+    assert rew == 0.0 == env.reference_reward()
+    f = info["simulation_failed"]
+    assert f["cause"] == "newton" and "Newton did not converge" in f["message"] and f["retries"] > 0
+    assert f["failures"] and set(f["failures"]) == {"newton"}
+    assert np.all(obs[:12] == 0) and obs[22] == 0
+    assert np.allclose(obs[12:22], info["moment_residuals"].astype(np.float32)) and info["max_moment_residual"] < 1e-10
+    assert "gradient" not in info and "objective" not in info
+    if not gradients:
+        assert f["completed_steps"] == 0 and info["diagnostics"]["completed_steps"] == 0
+    with pytest.raises(SimulationError, match="Newton did not converge"):
+        env.evaluate(a)
+
+
+def test_failure_reward_directed_and_penalty(tmp_path):
+    """The failure reward is the reference's reward minus the action's moment penalty: in a
+    directed scene -(x_ref - target)^2; in penalty mode minus c * penalty of the field as given;
+    failure_reward overrides it with a fixed value."""
+    from rbadv.moments import moment_penalty
+
+    d = _failing_env(write_tiny_scene(tmp_path, directed=True))
+    ref = d.reference()
+    m = ref.vertex_masses
+    x_ref = float(m @ ref.positions[-1, :, 0] / m.sum())
+    rew = d.step(_random_action(d, seed=8))[1]
+    assert rew == pytest.approx(-x_ref**2, rel=1e-12) and rew < 0
+    p = _failing_env(write_tiny_scene(tmp_path), moment_mode="penalty", penalty_coefficient=3.0)
+    a = _random_action(p, seed=9)
+    _, rew, term, _, info = p.step(a)
+    import torch
+
+    fld = MaterialField.from_normalised(a, p.bounds)
+    pen = float(moment_penalty(torch.from_numpy(fld.per_tet_mass(p.volumes)), p.A, p.m_ref, p.scales, 3.0))
+    assert term and pen > 0 and info["penalty"] == pytest.approx(pen, rel=1e-12) and rew == pytest.approx(-pen, rel=1e-12)
+    fixed = _failing_env(write_tiny_scene(tmp_path), failure_reward=-5.0)
+    assert fixed.step(_random_action(fixed, seed=9))[1] == -5.0
+    with pytest.raises(ValueError, match="failure_reward"):
+        _env(write_tiny_scene(tmp_path), failure_reward=float("nan"))
+
+
+def test_check_env_with_failing_simulations(tmp_path):
+    """gymnasium's checker passes on an env whose every attempt fails (terminated steps): the
+    failure path is deterministic, returns fresh objects and valid spaces."""
+    from gymnasium.utils.env_checker import check_env
+
+    env = _failing_env(write_tiny_scene(tmp_path))
+    env.action_space.seed(0)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        check_env(env, skip_render_check=True, skip_close_check=True)
+    assert [str(w.message) for w in caught if "WARN" in str(w.message)] == []
+    assert env.step(env.action_space.sample())[2] is True
