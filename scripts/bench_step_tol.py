@@ -55,7 +55,7 @@ def main(argv=None) -> int:
     ap.add_argument("--duration", type=float, default=0.25)
     ap.add_argument("--tols", type=float, nargs="+", default=list(TOLS))
     ap.add_argument("--hs", type=float, nargs="+", default=list(HS))
-    ap.add_argument("--peer-dt", type=float, default=2e-6)
+    ap.add_argument("--peer-dt", type=float, default=2e-6, help="explicit peer step [s] (0: skip the peer, ~20 min at 2e-6)")
     ap.add_argument("--json", type=Path, default=REPO / "logs" / "step_tol" / "drop.json")
     args = ap.parse_args(argv)
     from tqdm import tqdm
@@ -76,15 +76,15 @@ def main(argv=None) -> int:
         r["restitution_rel_err"] = abs(r["restitution"] - ref["restitution"]) / ref["restitution"]
         r["com_err_m"] = float(np.linalg.norm(np.subtract(r["final_com"], ref["final_com"])))
         runs.append(r)
-    peer = explicit_peer(args.tets, args.peer_dt, duration=args.duration, sample_dt=0.01)
-    result = dict(tets=args.tets, duration_s=args.duration, converged=ref, runs=runs,
-                  explicit_peer=dict(dt=args.peer_dt, restitution_sampled=peer["restitution_sampled"],
-                                     final_com=list(map(float, peer["final_com"])), wall_s=peer["wall_s"],
-                                     com_diff_to_converged_m=float(np.linalg.norm(
-                                         np.subtract(peer["final_com"], ref["final_com"]))),
-                                     restitution_sampled_rel_diff=abs(peer["restitution_sampled"]
-                                                                      - ref["restitution_sampled"])
-                                     / ref["restitution_sampled"]))
+    result = dict(tets=args.tets, duration_s=args.duration, converged=ref, runs=runs, explicit_peer=None)
+    peer = explicit_peer(args.tets, args.peer_dt, duration=args.duration, sample_dt=0.01) if args.peer_dt > 0 else None
+    if peer is not None:
+        result["explicit_peer"] = dict(
+            dt=args.peer_dt, restitution_sampled=peer["restitution_sampled"],
+            final_com=list(map(float, peer["final_com"])), wall_s=peer["wall_s"],
+            com_diff_to_converged_m=float(np.linalg.norm(np.subtract(peer["final_com"], ref["final_com"]))),
+            restitution_sampled_rel_diff=abs(peer["restitution_sampled"] - ref["restitution_sampled"])
+            / ref["restitution_sampled"])
     write_json(args.json, result)
 
     import matplotlib
@@ -110,7 +110,8 @@ def main(argv=None) -> int:
     ax[1].set_ylabel("final com error vs converged [m]")
     ax[1].legend(fontsize=7)
     fig.suptitle(f"drop test, {args.tets} tets, converged e = {ref['restitution']:.4f} "
-                 f"(step_tol {CONVERGED_TOL:g}); explicit peer sampled e = {peer['restitution_sampled']:.4f}")
+                 f"(step_tol {CONVERGED_TOL:g})"
+                 + ("" if peer is None else f"; explicit peer sampled e = {peer['restitution_sampled']:.4f}"))
     fig.tight_layout()
     savefig(fig, args.json.with_suffix(".png"), dpi=110)
     print(f"converged: e = {ref['restitution']:.4f} sampled {ref['restitution_sampled']:.4f} "
@@ -119,8 +120,9 @@ def main(argv=None) -> int:
         print(f"{r['kind']:8s} h={r['h']:g} tol={r.get('step_tol', '-')!s:8s} e={r['restitution']:.4f} "
               f"err={r['restitution_rel_err']:.2e} com_err={r['com_err_m'] * 1e3:.2f} mm "
               f"wall={r['wall_s']:.2f} s steps={r['internal_steps']}")
-    print(f"explicit peer: sampled e = {peer['restitution_sampled']:.4f}, com diff "
-          f"{result['explicit_peer']['com_diff_to_converged_m'] * 1e3:.2f} mm")
+    if peer is not None:
+        print(f"explicit peer: sampled e = {peer['restitution_sampled']:.4f}, com diff "
+              f"{result['explicit_peer']['com_diff_to_converged_m'] * 1e3:.2f} mm")
     return 0
 
 

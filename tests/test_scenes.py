@@ -99,7 +99,7 @@ def test_friction_eps_v_reaches_the_simulator_only_with_friction():
 
 def test_step_control_keys_reach_the_stage():
     """integrator.adaptive / step_tol set both stages; a stage key overrides them; by default
-    every scene steps adaptively at the simulator's tolerance."""
+    every scene steps adaptively, at the simulator's tolerance unless its file names one."""
     from rbadv.sim.model import SimOptions
 
     d = _data("bunny")
@@ -112,7 +112,8 @@ def test_step_control_keys_reach_the_stage():
     assert construct.model.options.step_tol == 1e-2 and not construct.model.options.adaptive
     for name in ("ball", "star", "bunny", "cubes", "bat"):
         o = build_stage(load_scene(name), "construct", size="small").model.options
-        assert o.adaptive and o.step_tol == SimOptions().step_tol, name
+        want = _data(name)["integrator"].get("step_tol", SimOptions().step_tol)
+        assert o.adaptive and o.step_tol == want, name
 
 
 def test_preroll_is_reproducible_and_keeps_the_release_state():
