@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from .errors import SimulationError
-from .plausibility import field_plausibility
+from .plausibility import field_plausibility, inverted
 
 
 def finish(cfg, out: Path, env, ev_best, ev_final, history, opt_wall: float, *, evaluate: bool, log) -> dict:
@@ -37,6 +37,10 @@ def finish(cfg, out: Path, env, ev_best, ev_final, history, opt_wall: float, *, 
     _plot_field(env, ev_best.field, out / "material.png")
     _write_logs(env, ev_best, ev_final, out)
     summary["evaluation"] = _evaluation(env, out / "best_field.npz", out, log) if evaluate else None
+    dets = (summary["evaluation"] or {}).get("fem_min_det_F")
+    if dets:  # the demo's smallest det F per FEM run; <= 0: a tet turned inside out
+        summary["plausibility"]["demo_min_det_F"] = dets
+        summary["plausibility"]["demo_adversarial_inverted"] = inverted(dets.get("fem_adversarial"))
     return summary
 
 
@@ -72,6 +76,8 @@ def _evaluation(env, field_path: Path, out: Path, log):
     summary = {k: rep.get(k) for k in keys}
     summary["outcomes"] = {name: (r.get("outcome") or {}).get("label", r.get("status"))
                            for name, r in rep.get("runs", {}).items()}
+    summary["fem_min_det_F"] = {name: r.get("min_det_F") for name, r in rep.get("runs", {}).items()
+                                if name.startswith("fem_") and r.get("min_det_F") is not None}
     summary["files"] = files
     if "robust" in rep:
         summary["robust"] = {k: v for k, v in rep["robust"].items() if k not in ("throws",)}

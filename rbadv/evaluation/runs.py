@@ -206,7 +206,8 @@ def run_fem(demo: DemoStage, fld, runs: Runs, say, *, skip: bool = False, progre
         runs.fem[name] = traj
         runs.motions[name] = mo
         runs.entries[name] = dict(status="ok", wall_s=wall, s_per_step=wall / steps,
-                                  newton_iterations_mean=float(np.mean(traj.diagnostics["newton_iterations"])))
+                                  newton_iterations_mean=float(np.mean(traj.diagnostics["newton_iterations"])),
+                                  min_det_F=float(np.min(traj.diagnostics["min_det_F"])))
         # the rigid part of the FEM body's motion, with the rigid engines' mass and inertia (the
         # same ten moments): vibration and strain energy are not in it
         rs = demo.rigid[which] if which in demo.rigid else demo.rigid_scene(which)
