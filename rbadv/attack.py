@@ -1,8 +1,9 @@
-"""The attack: gradient ascent with Adam on the attacker environment's reward.
+"""The attack: gradient ascent with Adam on the attack problem's reward.
 
-The optimiser's variable is the normalised material field x (T, F) in [-1, 1] (``rbadv.gym.env``).
-Each iteration evaluates x with the adjoint (reward and d reward / dx, moments made exact by the
-environment's ``project`` mode), replaces x by the simulated, moment-exact field's normalised form,
+The optimiser's variable is the normalised material field x (T, F) in [-1, 1]
+(``rbadv.attack_problem``, the problem the Gymnasium env ``rbadv.gym.env`` wraps). Each iteration
+evaluates x with the adjoint (reward and d reward / dx, moments made exact by the problem's
+``project`` mode), replaces x by the simulated, moment-exact field's normalised form,
 and takes one Adam ascent step (beta1 = 0.7, beta2 = 0.95 as in the paper); the updated x is
 clipped to [-1, 1] (the optimiser's own variable, not user input). Adam's epsilon is relative:
 ``eps`` times the root mean square of the first gradient (rewards are O(1e-6) m^2, so an absolute
@@ -70,7 +71,7 @@ class AttackConfig:
     """simulate at most this many construct steps (None: the whole stage)"""
     moment_mode: str = "project"
     orientation_weight: float = 1.0
-    """weight of the divergence's non-centre-of-mass part (``AttackEnv``; 0: direction of travel only)"""
+    """weight of the divergence's non-centre-of-mass part (``AttackProblem``; 0: direction of travel only)"""
     init_field: str | None = None
     """start from this material field (.npz, ``MaterialField.save``) or structured field
     (``rattle[:ALPHA[:SKIN]]``, ``porous[:E]``: ``rbadv.structured_fields``) instead of the noisy reference"""
@@ -182,24 +183,24 @@ def _record(k: int, ev, wall_s: float, kind: str) -> dict:
     return r
 
 
-def initial_field(env, cfg: AttackConfig) -> np.ndarray:
+def initial_field(problem, cfg: AttackConfig) -> np.ndarray:
     """``cfg.init_field`` normalised, or the reference's normalised field plus seeded uniform noise
     of amplitude ``init_noise``, clipped."""
     from .structured_fields import is_spec, structured_field
 
     if is_spec(cfg.init_field):
-        fld, _ = structured_field(env.scene, cfg.size, cfg.init_field)
-        return fld.to_normalised(env.bounds)
+        fld, _ = structured_field(problem.scene, cfg.size, cfg.init_field)
+        return fld.to_normalised(problem.bounds)
     if cfg.init_field is not None:
         from .material_field import load_material
 
         fld, _ = load_material(cfg.init_field)
-        if fld.num_tets != env.num_tets:
+        if fld.num_tets != problem.num_tets:
             raise ValueError(f"init_field: {cfg.init_field} has {fld.num_tets} tets, the attacked mesh"
-                             f" {env.num_tets} (made for another size?)")
-        return fld.to_normalised(env.bounds)
+                             f" {problem.num_tets} (made for another size?)")
+        return fld.to_normalised(problem.bounds)
     rng = np.random.default_rng(cfg.seed)
-    x = env.reference_field.to_normalised(env.bounds)
+    x = problem.reference_field.to_normalised(problem.bounds)
     return np.clip(x + cfg.init_noise * rng.uniform(-1.0, 1.0, size=x.shape), -1.0, 1.0)
 
 
@@ -266,12 +267,17 @@ def _load_checkpoint(out: Path, shape) -> dict:
     return st
 
 
-def make_env(cfg: AttackConfig, *, gradients: bool = True):
-    from .gym.env import AttackEnv
+def make_problem(cfg: AttackConfig):
+    """The ``AttackProblem`` that ``cfg`` attacks (robust starts seeded by ``cfg.seed``)."""
+    from .attack_problem import AttackProblem
 
-    return AttackEnv(cfg.scene, size=cfg.size, gradients=gradients, moment_mode=cfg.moment_mode,
-                     max_steps=cfg.max_steps, orientation_weight=cfg.orientation_weight, robust=cfg.robust,
-                     robust_seed=cfg.seed)
+    return AttackProblem(cfg.scene, size=cfg.size, moment_mode=cfg.moment_mode, max_steps=cfg.max_steps,
+                         orientation_weight=cfg.orientation_weight, robust=cfg.robust, robust_seed=cfg.seed)
+
+
+def make_env(cfg: AttackConfig, *, gradients: bool = True):
+    """:func:`make_problem` under its old name (``gradients`` is asked per ``evaluate`` now)."""
+    return make_problem(cfg)
 
 
 def default_folder(cfg: AttackConfig) -> Path:
@@ -314,8 +320,8 @@ def run_attack(cfg: AttackConfig, out: Path | None, *, resume: bool = False, for
         out = claim(out, default_out or default_folder(cfg), command="attack", force=force, log=log)
     if cfg.scene_sha256 != digest:
         cfg.scene_sha256 = digest
-    env = make_env(cfg)
-    T, F = env.action_space.shape
+    problem = make_problem(cfg)
+    T, F = problem.shape
     adam = Adam((T, F), cfg.lr, cfg.beta1, cfg.beta2)
     history: list = []
     retry = dict(x_good=None, last_step=None, failures=0)
@@ -331,7 +337,7 @@ def run_attack(cfg: AttackConfig, out: Path | None, *, resume: bool = False, for
             started_over = True
             log(f"resume: {out} has no {CHECKPOINT} yet (interrupted before the first one, every"
                 f" {cfg.checkpoint_every} iterations): starting over from iteration 0 with its config")
-        x, k0 = initial_field(env, cfg), 0
+        x, k0 = initial_field(problem, cfg), 0
         best_x, best_reward = x.copy(), -math.inf
     if cfg.scene_changes and cfg.scene_changes[-1].get("at_iteration") is None:
         cfg.scene_changes[-1]["at_iteration"] = k0
@@ -341,14 +347,14 @@ def run_attack(cfg: AttackConfig, out: Path | None, *, resume: bool = False, for
     if progress:
         from tqdm import tqdm
 
-        bar = tqdm(total=cfg.iterations, initial=min(k0, cfg.iterations), desc=f"attack {env.scene.name}",
+        bar = tqdm(total=cfg.iterations, initial=min(k0, cfg.iterations), desc=f"attack {problem.scene.name}",
                    unit="it", file=sys.stderr)
     x_good, last_step, failures = retry["x_good"], retry["last_step"], retry["failures"]
     k = k0
     while k < cfg.iterations:
         t0 = time.perf_counter()
         try:
-            ev = env.evaluate(x, gradients=True)
+            ev = problem.evaluate(x, gradients=True)
         except SimulationError as e:
             failures += 1
             history.append(dict(iteration=k, kind="failed", error=str(e)))
@@ -385,16 +391,15 @@ def run_attack(cfg: AttackConfig, out: Path | None, *, resume: bool = False, for
     opt_wall = time.perf_counter() - t_start
     # the final iterate (the last update), forward only
     t0 = time.perf_counter()
-    fwd = env
-    ev_final = fwd.evaluate(x)
+    ev_final = problem.evaluate(x)
     history.append(_record(cfg.iterations, ev_final, time.perf_counter() - t0, "final"))
     if ev_final.reward > best_reward:
         best_reward, best_x = ev_final.reward, ev_final.normalised.copy()
-    ev_best = ev_final if np.array_equal(best_x, ev_final.normalised) else fwd.evaluate(best_x)
+    ev_best = ev_final if np.array_equal(best_x, ev_final.normalised) else problem.evaluate(best_x)
     _write_json(out / HISTORY, history)
     from .attack_outputs import finish
 
-    summary = finish(cfg, out, fwd, ev_best, ev_final, history, opt_wall, evaluate=evaluate, log=log)
+    summary = finish(cfg, out, problem, ev_best, ev_final, history, opt_wall, evaluate=evaluate, log=log)
     summary["resumed"] = dict(from_iteration=k0, started_over=started_over) if resume else None
     _write_json(out / SUMMARY, summary)
     return summary

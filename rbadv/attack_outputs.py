@@ -84,7 +84,7 @@ def _evaluation(env, field_path: Path, out: Path, log):
 def _write_logs(env, ev_best, ev_final, out: Path) -> None:
     import torch
 
-    from .gym.env import FIELDS
+    from .attack_problem import FIELDS
     from .logging import run_metadata
     from .logging.mcap_log import write_mcap
     from .logging.rrd import write_rrd
@@ -94,7 +94,7 @@ def _write_logs(env, ev_best, ev_final, out: Path) -> None:
     fem = {"reference": ref, "best": ev_best.trajectory, "final": ev_final.trajectory}
     colors = {}
     for key, fld in (("reference", env.reference_field), ("best", ev_best.field), ("final", ev_final.field)):
-        mat = env._material({k: torch.from_numpy(getattr(fld, k)) for k in FIELDS})
+        mat = env.material({k: torch.from_numpy(getattr(fld, k)) for k in FIELDS})
         colors[key] = np.log10(mat.E.numpy())
     meta = run_metadata(scene=env.scene.name, material_file=out / "best_field.npz", stage="construct",
                         size=env.size, keys="reference, best, final")

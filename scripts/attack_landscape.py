@@ -36,13 +36,13 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     from tqdm import tqdm
 
-    from rbadv.attack import AttackConfig, initial_field, make_env
-    from rbadv.gym.env import AttackEnv
+    from rbadv.attack import AttackConfig, initial_field, make_problem
+    from rbadv.attack_problem import AttackProblem
     from rbadv.logging.atomic import savefig, write_json
 
     out = args.json or REPO / "logs" / "attack_landscape" / f"{args.scene}-{args.size}.json"
     cfg = AttackConfig(args.scene, size=args.size, seed=args.seed, init_field=args.init_field)
-    env = make_env(cfg)
+    env = make_problem(cfg)
     x0 = initial_field(env, cfg)
     t0 = time.perf_counter()
     ev0 = env.evaluate(x0, gradients=True)
@@ -52,8 +52,8 @@ def main(argv=None) -> int:
                          share=float(np.linalg.norm(g[:, i]) ** 2 / (np.linalg.norm(g) ** 2 + 1e-300)))
                  for i, n in enumerate(names)}
     # the same simulated field without the projection: the raw gradient, and how much projecting cancels
-    raw_env = AttackEnv(cfg.scene, size=cfg.size, gradients=True, moment_mode="none",
-                        orientation_weight=cfg.orientation_weight)
+    raw_env = AttackProblem(cfg.scene, size=cfg.size, moment_mode="none",
+                            orientation_weight=cfg.orientation_weight)
     ev_raw = raw_env.evaluate(ev0.normalised, gradients=True)
     gr = ev_raw.gradient
     cancel = {n: dict(raw_l2=float(np.linalg.norm(gr[:, i])), projected_l2=float(np.linalg.norm(g[:, i])),
@@ -71,8 +71,8 @@ def main(argv=None) -> int:
     # the same points at tolerances / 4: how much of the scan is the discretisation's
     from rbadv.robust import fine_scene
 
-    fine_env = AttackEnv(fine_scene(env.scene, "construct"), size=cfg.size, gradients=False,
-                         orientation_weight=cfg.orientation_weight)
+    fine_env = AttackProblem(fine_scene(env.scene, "construct"), size=cfg.size,
+                             orientation_weight=cfg.orientation_weight)
     near = sorted(args.steps, key=abs)[: args.fine]
     fine = [dict(step=s, reward=float(fine_env.evaluate(np.clip(x0 + s * dirs["sign"], -1, 1)).reward)) for s in near]
     result = dict(scene=args.scene, size=args.size, seed=args.seed, init_field=args.init_field,

@@ -40,11 +40,11 @@ def _one(scene: str, size: str, seed: int, threads: int | None, q) -> None:
 def _measure(scene: str, size: str, seed: int) -> dict:
     import torch
 
-    from rbadv.attack import AttackConfig, initial_field, make_env
+    from rbadv.attack import AttackConfig, initial_field, make_problem
     from rbadv.sim import linear
 
     cfg = AttackConfig(scene, size=size, seed=seed)
-    env = make_env(cfg)
+    env = make_problem(cfg)
     x = initial_field(env, cfg)
     env.evaluate(x, gradients=True)  # warm-up
     times = []

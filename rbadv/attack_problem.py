@@ -1,0 +1,437 @@
+"""The attack problem: one scene's ``construct`` stage simulated with a material field and scored.
+
+What the attack (``rbadv.attack``) optimises and the Gymnasium environment (``rbadv.gym.env``)
+wraps. One pass per evaluation: normalised action -> field -> per-tet mass -> moment projection ->
+field -> simulator (forward, or forward and adjoint) -> objective (``rbadv.objective``).
+
+Action x: the attacked body template's material field in its normalised form
+(``rbadv.material_field``), shape (T, F), in [-1, 1]: columns E (log scale), nu, rho and alpha, or
+E, nu, rho where the scene keeps alpha = 1 (star, bat). T is the number of tets of the attacked
+template's mesh; every instance of that template in the stage takes the field, other bodies keep
+their reference.
+
+Moments (``moment_mode``):
+- ``"project"`` (default): the field is made moment-exact before it is simulated
+  (``rbadv.projection.project_material_field``), and gradients are differentiated through the
+  projection (``rbadv.differentiable_projection``).
+- ``"penalty"``: the field is simulated as given; reward = objective - c * moment_penalty.
+- ``"none"``: simulated as given, no moment term.
+
+Reward (the attack's objective, ``scene.objective.kind``; the terms are ``rbadv.objective``'s):
+- ``divergence`` (undirected) [m^2]: D, the mass-weighted mean squared distance of the tracked
+  body's vertices from the reference run's over the construct stage, plus their final velocity
+  difference extrapolated over ``horizon`` tau [s] (default: the demo's duration beyond the
+  construct stage's); ``orientation_weight`` w scales its non-centre-of-mass part (w = 0: the
+  centre of mass's path and velocity alone, the direction of travel).
+- ``target_x`` (directed) [m^2]: -(x_c(S) - target)^2, x_c the tracked body's final centre of mass x.
+The tracked body is the objective's ``body`` when the scene names one, else the attacked body.
+
+``evaluate`` raises ``rbadv.errors.SimulationError`` when a simulation fails after the
+simulator's own retries, or when its reward or gradient would not be finite; ValueError for an
+action outside [-1, 1] or of the wrong shape or dtype (nothing is clamped).
+"""
+from __future__ import annotations
+
+import math
+import os
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from .attack_results import Evaluation
+from .differentiable_projection import projected_parts, value_with_gradient
+from .errors import SimulationError
+from .material_field import MaterialField, from_normalised_torch
+from .moments import MOMENT_MODES, body_size, moment_matrix, moment_penalty, moment_scales
+from .objective import Objective
+from .projection import MomentProjection, mass_bounds, project_material_field
+from .scenes import load_scene
+from .scenes.build import build_stage, template_mesh
+from .scenes.outcome import rigid_motion
+from .sim.energies import inertia, neo_hookean
+from .sim.simulator import Material
+from .trajectory import Trajectory
+
+FIELDS = ("E", "nu", "rho", "alpha")
+
+_FORKED = False
+"""set in a child process made by fork (gymnasium's async vector env on Linux)"""
+
+
+def _after_fork_in_child() -> None:
+    """A forked child inherits the parent's GNU OpenMP thread team in a state it cannot use: its
+    first OpenMP parallel region waits forever (e.g. a torch indexing op, and CHOLMOD's
+    supernodal factorisation, whose OpenMP loops name their own thread count). So the child runs
+    torch on one intra-op thread (no team) and ``AttackProblem`` picks a linear solver without OpenMP."""
+    global _FORKED
+    _FORKED = True
+    torch.set_num_threads(1)
+
+
+if hasattr(os, "register_at_fork"):
+    os.register_at_fork(after_in_child=_after_fork_in_child)
+_REFERENCE_CACHE: dict = {}
+"""reference construct runs, one per process and configuration (``AttackProblem.reference``)"""
+
+
+def _finite_min(a) -> float:
+    """Smallest finite entry (inf when there is none, e.g. no contact pair within dhat)."""
+    a = np.asarray(a, dtype=np.float64)
+    a = a[np.isfinite(a)]
+    return float(a.min()) if a.size else math.inf
+
+
+@dataclass
+class PreparedField:
+    """A checked action on its way to the simulator (``AttackProblem.prepare``): computed once per
+    attempt and shared by the perturbed starts and the failure path."""
+
+    x: np.ndarray
+    """the action, float64 (T, F)"""
+    field0: MaterialField
+    """the action's field"""
+    field: MaterialField
+    """the field simulated (moment-projected in ``project`` mode, else ``field0``)"""
+    projection: MomentProjection | None
+    moments: np.ndarray
+    """(10,) moments of ``field``"""
+    residuals: np.ndarray
+    """(10,) signed relative moment residuals (m - m_ref) / scale"""
+    penalty: float
+    """the moment penalty of ``field`` (``penalty`` mode, else 0)"""
+
+
+class AttackProblem:
+    """The attack problem on one scene (module docstring).
+
+    scene: a scene name (``envs/NAME.toml``), path or loaded scene. size: "full" or "small" (the
+    scene's reduced meshes). moment_mode: "project" | "penalty" | "none". penalty_coefficient:
+    c >= 0 of the penalty mode [m^2]. max_steps: simulate at most this many construct steps (None:
+    the stage's duration; tests use a few). horizon: tau [s] of the divergence's velocity term
+    (None: demo minus construct duration). orientation_weight: w >= 0 of the divergence's
+    non-centre-of-mass part. newton_tol: override of the scene's Newton tolerance [m/s].
+    linear_solver: the simulator's backend ("auto": CHOLMOD, except in a forked child process where
+    CHOLMOD's OpenMP hangs: cholespy, else scipy). checkpoint: the adjoint's low-memory mode
+    (refactorise in backward). robust: K > 0 scores an action by the mean over K construct stages
+    with perturbed throws (``rbadv.robust.perturbed_scene``, seeded by robust_seed; one simulation
+    and adjoint each, in ``starts``); a failure in any start fails the evaluation (its
+    SimulationError's diagnostics name the ``start``).
+    """
+
+    def __init__(self, scene="ball", *, size: str = "full", moment_mode: str = "project",
+                 penalty_coefficient: float = 1.0, max_steps: int | None = None, horizon: float | None = None,
+                 orientation_weight: float = 1.0, newton_tol: float | None = None, linear_solver: str = "auto",
+                 checkpoint: bool = False, robust: int = 0, robust_seed: int = 0):
+        if moment_mode not in MOMENT_MODES:
+            raise ValueError(f"moment_mode: {moment_mode!r} is not one of {MOMENT_MODES}")
+        if not (isinstance(penalty_coefficient, (int, float)) and math.isfinite(penalty_coefficient)
+                and penalty_coefficient >= 0):
+            raise ValueError(f"penalty_coefficient: expected a finite number >= 0, got {penalty_coefficient!r}")
+        if max_steps is not None and not (isinstance(max_steps, int) and max_steps >= 1):
+            raise ValueError(f"max_steps: expected an integer >= 1 or None, got {max_steps!r}")
+        if horizon is not None and not (isinstance(horizon, (int, float)) and math.isfinite(horizon) and horizon >= 0):
+            raise ValueError(f"horizon: expected a finite number >= 0 [s] or None, got {horizon!r}")
+        if not (isinstance(orientation_weight, (int, float)) and math.isfinite(orientation_weight)
+                and orientation_weight >= 0):
+            raise ValueError(f"orientation_weight: expected a finite number >= 0, got {orientation_weight!r}")
+        if newton_tol is not None and not (isinstance(newton_tol, (int, float)) and newton_tol > 0):
+            raise ValueError(f"newton_tol: expected a number > 0 [m/s] or None, got {newton_tol!r}")
+        if not (isinstance(robust, int) and not isinstance(robust, bool) and 0 <= robust <= 1000):
+            raise ValueError(f"robust: expected a number of perturbed starts in [0, 1000], got {robust!r}")
+        self.orientation_weight = float(orientation_weight)
+        self.scene = load_scene(scene)
+        self.scene_arg, self.size = scene, size
+        self.moment_mode, self.penalty_coefficient = moment_mode, float(penalty_coefficient)
+        self.checkpoint = bool(checkpoint)
+        if linear_solver == "auto" and _FORKED:  # CHOLMOD's OpenMP hangs in a forked child
+            from .sim.linear import available_backends
+
+            linear_solver = next(b for b in available_backends() if b != "cholmod")
+        self.linear_solver = linear_solver
+        opts = dict(linear_solver=linear_solver)
+        if newton_tol is not None:
+            opts["newton_tol"] = float(newton_tol)
+        self._options = opts
+        self.stage = build_stage(self.scene, "construct", size=size, linear_solver=linear_solver, options=opts)
+        self.steps = self.stage.steps if max_steps is None else min(self.stage.steps, max_steps)
+        sc = self.scene
+        self.horizon = float(max(sc.demo.duration - sc.construct.duration, 0.0) if horizon is None else horizon)
+        self.bounds = sc.bounds
+        self.template = sc.attacked_template
+        self.mesh = template_mesh(sc, self.template, size)
+        self.num_tets = self.mesh.num_tets
+        self.volumes = self.mesh.volumes
+        self.A = moment_matrix(self.mesh.vertices, self.mesh.tets)
+        ref = sc.templates[self.template].reference
+        self.reference_field = MaterialField.uniform(self.num_tets, ref.E, ref.nu, ref.rho)
+        self.m_ref = self.A @ self.reference_field.per_tet_mass(self.volumes)
+        self.scales = moment_scales(self.m_ref[0], body_size(self.mesh.vertices))
+        self.mass_lo, self.mass_hi = mass_bounds(self.volumes, self.bounds)
+        bodies = self.stage.bodies
+        self.attacked_bodies = [i for i, b in enumerate(bodies) if b.instance.template == self.template]
+        names = [b.instance.name for b in bodies]
+        obj = sc.objective
+        self.objective_kind = obj["kind"]
+        tracked = obj.get("body")
+        if tracked is not None:
+            match = [i for i, b in enumerate(bodies) if b.instance.name == tracked or b.instance.template == tracked]
+            if not match:
+                raise ValueError(f"{sc.path}: objective.body: {tracked!r} is not a construct body (allowed: {names})")
+            self.tracked = match[0]
+        else:
+            self.tracked = self.attacked_bodies[0]
+        self.target = float(obj.get("target", 0.0))
+        self._ref = None
+        self.last_timings: dict = {}
+        """wall times [s] of the last evaluation: forward_s, backward_s, wall_s"""
+        self.robust, self.robust_seed = int(robust), int(robust_seed)
+        self.starts: list[AttackProblem] = []
+        """with ``robust`` = K: K problems on construct stages with perturbed throws (``rbadv.robust``);
+        the objective is then their mean (expectation over the perturbations), one adjoint each"""
+        if self.robust:
+            from .robust import perturbed_scene
+
+            rng = np.random.default_rng(self.robust_seed)
+            self.starts = [AttackProblem(perturbed_scene(self.scene, rng, "construct"), size=size,
+                                         moment_mode=moment_mode, penalty_coefficient=penalty_coefficient,
+                                         max_steps=max_steps, horizon=horizon, orientation_weight=orientation_weight,
+                                         newton_tol=newton_tol, linear_solver=linear_solver, checkpoint=checkpoint)
+                           for _ in range(self.robust)]
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        """(T, F) of an action"""
+        return self.num_tets, self.bounds.num_fields
+
+    # ------------------------------------------------------------------ reference
+    def reference(self) -> Trajectory:
+        """The reference material's construct run (computed once per process and configuration)."""
+        if self._ref is None:
+            starts = tuple((b.name, tuple(b.position), tuple(np.asarray(b.velocity))) for b in self.scene.construct.bodies)
+            key = (str(self.scene.path), self.size, self.steps, tuple(sorted(self._options.items())), starts)
+            if key not in _REFERENCE_CACHE:
+                _REFERENCE_CACHE[key] = self.stage.simulator("reference").rollout(self.steps)
+            self._ref = _REFERENCE_CACHE[key]
+            s, e = self.stage.model.body_vertex_ranges[self.tracked]
+            m = self._ref.vertex_masses[s:e]
+            self.objective = Objective(self.objective_kind, s, e, torch.from_numpy(self._ref.positions[:, s:e]),
+                                       torch.from_numpy(self._ref.velocities[:, s:e]), torch.from_numpy(m / m.sum()),
+                                       self.horizon, self.orientation_weight, self.target)
+            self._ref_motion = rigid_motion(self._ref, self.tracked)
+        return self._ref
+
+    def references(self) -> None:
+        """The reference runs that evaluations score against (the perturbed starts' with ``robust``);
+        one that cannot be simulated is the scene's problem: SimulationError."""
+        for p in self.starts or [self]:
+            p.reference()
+
+    def reference_reward(self) -> float:
+        """The reward of the reference field itself (no attack): 0 for ``divergence`` scenes,
+        -(x_c^ref(S) - target)^2 for ``target_x`` ones (its moment penalty is 0); with ``robust``,
+        the mean over the perturbed starts."""
+        if self.starts:
+            return float(np.mean([p.reference_reward() for p in self.starts]))
+        ref = self.reference()
+        return float(self.objective.value(torch.from_numpy(ref.positions), torch.from_numpy(ref.velocities)))
+
+    # ------------------------------------------------------------------ action -> field
+    def check_action(self, action) -> np.ndarray:
+        """The action as float64 (T, F); ValueError naming the problem for a bad one (never clamped)."""
+        a = np.asarray(action)
+        F = self.bounds.num_fields
+        if a.shape != (self.num_tets, F):
+            raise ValueError(f"action: expected shape ({self.num_tets}, {F}) (tets x fields"
+                             f" {', '.join(self.bounds.field_names)}), got {a.shape}")
+        if not np.issubdtype(a.dtype, np.floating):
+            raise ValueError(f"action: expected a float array, got dtype {a.dtype}")
+        a = a.astype(np.float64)
+        bad = ~(np.abs(a) <= 1.0)
+        if bad.any():
+            i, j = np.argwhere(bad)[0]
+            raise ValueError(f"action: {int(bad.sum())} entries outside the allowed range [-1, 1] or not finite"
+                             f" (first: tet {i}, field {self.bounds.field_names[j]}, value {a[i, j]!r})")
+        return a
+
+    def prepare(self, action) -> PreparedField:
+        """The action checked, its field, the field simulated (projected in ``project`` mode), its
+        moments, residuals and penalty: everything known without simulating it."""
+        x = self.check_action(action)
+        field0 = MaterialField.from_normalised(x, self.bounds)
+        proj = None
+        if self.moment_mode == "project":
+            fld, proj = project_material_field(field0, self.mesh.vertices, self.mesh.tets, self.bounds, self.m_ref,
+                                               A=self.A, volumes=self.volumes)
+        else:
+            fld = field0
+        w = fld.per_tet_mass(self.volumes)
+        m = self.A @ w
+        penalty = 0.0
+        if self.moment_mode == "penalty":
+            penalty = float(moment_penalty(torch.from_numpy(w), self.A, self.m_ref, self.scales,
+                                           self.penalty_coefficient))
+        return PreparedField(x, field0, fld, proj, m, (m - self.m_ref) / self.scales, penalty)
+
+    def material(self, parts: dict) -> Material:
+        """All bodies' per-tet tensors: the attacked template's bodies take ``parts`` (T,) tensors."""
+        cols = {k: [] for k in FIELDS}
+        for i, b in enumerate(self.stage.bodies):
+            T = b.mesh.num_tets
+            if i in self.attacked_bodies:
+                for k in FIELDS:
+                    cols[k].append(parts[k])
+            else:
+                r = self.scene.templates[b.instance.template].reference
+                for k, v in zip(FIELDS, (r.E, r.nu, r.rho, 1.0)):
+                    cols[k].append(torch.full((T,), float(v), dtype=torch.float64))
+        return Material(*(torch.cat(cols[k]) for k in FIELDS))
+
+    # ------------------------------------------------------------------ evaluation
+    def evaluate(self, action, *, gradients: bool = False, schedule: list | None = None) -> Evaluation:
+        """Simulate the construct stage with ``action`` (float32 or float64 (T, F) in [-1, 1]) and
+        score it; ``gradients`` adds d reward / d action (float64) from the adjoint. schedule:
+        replay an earlier evaluation's internal steps (``diagnostics["schedule"]``): the gradient
+        is that of the discretisation with those steps held fixed."""
+        return self.evaluate_prepared(self.prepare(action), gradients=gradients, schedule=schedule)
+
+    def evaluate_prepared(self, prep: PreparedField, *, gradients: bool = False,
+                          schedule: list | None = None) -> Evaluation:
+        """``evaluate`` of an action already through ``prepare``."""
+        if self.starts:
+            return self._evaluate_robust(prep, gradients, schedule)
+        self.reference()
+        fld = prep.field
+        t0 = time.perf_counter()
+        if gradients:
+            out = self._evaluate_with_gradient(prep, schedule)
+        else:
+            out = self._evaluate_forward(prep, schedule)
+        qs, vs, penalty, grad, diag, traj = out
+        sched = diag.pop("schedule")
+        timings = dict(forward_s=diag.pop("forward_s"), backward_s=diag.pop("backward_s"),
+                       wall_s=time.perf_counter() - t0)
+        self.last_timings = timings
+        div, target_cost = (float(v) for v in self.objective.terms(torch.from_numpy(qs), torch.from_numpy(vs)))
+        target_cost = target_cost if self.objective_kind == "target_x" else None
+        objective = div if target_cost is None else -target_cost
+        rigid, rot_deg, dir_deg = self._rigid_differences(qs, vs, fld)
+        ev = Evaluation(reward=objective - penalty, objective=objective, divergence=div, target_cost=target_cost,
+                        penalty=penalty, field=fld, normalised=fld.to_normalised(self.bounds), moments=prep.moments,
+                        moment_residuals=prep.residuals, rigid=rigid, rotation_deg=rot_deg, direction_deg=dir_deg,
+                        diagnostics=diag, timings=timings, gradient=grad, trajectory=traj, schedule=sched)
+        for name, v in (("reward", ev.reward), ("divergence", div)):
+            if not math.isfinite(v):
+                raise SimulationError(f"evaluate: the {name} is not finite ({v})", diagnostics=dict(cause="nonfinite"))
+        return ev
+
+    def _evaluate_robust(self, prep: PreparedField, gradients: bool, schedule) -> Evaluation:
+        """The mean over the perturbed starts: reward, objective and gradient are means (the
+        gradient of the mean is the mean of the per-start adjoint gradients); schedule: one per start.
+        The starts share the attacked template's mesh, so they share the prepared field."""
+        evs = []
+        for i, s in enumerate(self.starts):
+            try:
+                evs.append(s.evaluate_prepared(prep, gradients=gradients,
+                                               schedule=None if schedule is None else schedule[i]))
+            except SimulationError as e:  # say which start failed (step ends the episode on it)
+                raise SimulationError(f"perturbed start {i} of {len(self.starts)}: {e}", trajectory=e.trajectory,
+                                      diagnostics=dict(e.diagnostics, start=i)) from e
+        mean = lambda key: float(np.mean([getattr(e, key) for e in evs]))  # noqa: E731
+        e0 = evs[0]
+        diag = {k: sum(e.diagnostics[k] for e in evs)
+                for k in ("newton_iterations", "internal_steps", "retries", "rejected_steps") if k in e0.diagnostics}
+        diag.update(steps=e0.diagnostics["steps"], starts=len(evs), min_det_F=min(e.diagnostics["min_det_F"] for e in evs),
+                    start_objectives=[e.objective for e in evs])
+        timings = {k: sum(e.timings[k] for e in evs) for k in e0.timings}
+        self.last_timings = timings
+        tc = None if e0.target_cost is None else mean("target_cost")
+        return Evaluation(reward=mean("reward"), objective=mean("objective"), divergence=mean("divergence"),
+                          target_cost=tc, penalty=e0.penalty, field=e0.field, normalised=e0.normalised,
+                          moments=e0.moments, moment_residuals=e0.moment_residuals, rigid=e0.rigid,
+                          rotation_deg=mean("rotation_deg"), direction_deg=mean("direction_deg"), diagnostics=diag,
+                          timings=timings, gradient=None if not gradients else np.mean([e.gradient for e in evs], 0),
+                          trajectory=e0.trajectory, schedule=[e.schedule for e in evs])
+
+    def _min_det_F(self, qs: np.ndarray) -> float:
+        mdl = self.stage.model
+        with torch.no_grad():
+            dets = [float(neo_hookean.det3(neo_hookean.deformation_gradient(torch.from_numpy(q), mdl.tets_t,
+                                                                             mdl.dm_inv)).min()) for q in qs[1:]]
+        return min(dets) if dets else 1.0
+
+    def _evaluate_forward(self, prep: PreparedField, schedule=None):
+        sim = self.stage.simulator("adversarial", prep.field)
+        tr = sim.rollout(self.steps, schedule=schedule)
+        d = tr.diagnostics
+        diag = dict(steps=int(self.steps), newton_iterations=int(d["newton_iterations"].sum()),
+                    max_step_newton_iterations=int(d["newton_iterations"].max()),
+                    forward_s=float(d["wall_s"].sum()), backward_s=0.0,
+                    min_distance_m=_finite_min(d["min_distance_m"]), min_det_F=float(d["min_det_F"].min()),
+                    internal_steps=int(d["substeps"].sum()), retries=int(np.nansum(d["retries"])),
+                    rejected_steps=int(np.nansum(d["rejected"])),
+                    schedule=tr.metadata["schedule"])  # popped by evaluate
+        return tr.positions, tr.velocities, prep.penalty, None, diag, tr
+
+    def _evaluate_with_gradient(self, prep: PreparedField, schedule=None):
+        from .sim.adjoint import differentiable_rollout
+
+        xt = torch.from_numpy(prep.x.copy()).requires_grad_(True)
+        f0 = from_normalised_torch(xt, self.bounds)
+        V = torch.from_numpy(self.volumes)
+        parts = {k: value_with_gradient(f0[k], torch.from_numpy(getattr(prep.field0, k))) for k in FIELDS}
+        if self.moment_mode == "project":
+            parts = projected_parts(parts, prep.field0, prep.field, prep.projection, self.A, self.volumes,
+                                    self.bounds)
+        penalty_t = torch.zeros((), dtype=torch.float64)
+        if self.moment_mode == "penalty":
+            penalty_t = moment_penalty(parts["rho"] * parts["alpha"] * V, self.A, self.m_ref, self.scales,
+                                       self.penalty_coefficient)
+        mat = self.material(parts)
+        rec: dict = {}
+        qs, vs = differentiable_rollout(self.stage.model, mat, self.steps, checkpoint=self.checkpoint, record=rec,
+                                        schedule=schedule)
+        qs_t, vs_t = torch.stack(qs), torch.stack(vs)
+        reward = self.objective.value(qs_t, vs_t) - penalty_t
+        t0 = time.perf_counter()
+        reward.backward()
+        backward_s = time.perf_counter() - t0
+        g = xt.grad
+        if g is None:  # the reward does not depend on the field (e.g. no contact in the steps simulated)
+            g = torch.zeros_like(xt)
+        grad = g.numpy().copy()
+        if not np.isfinite(grad).all():
+            raise SimulationError("evaluate: the gradient is not finite", diagnostics=dict(cause="nonfinite"))
+        qn, vn = qs_t.detach().numpy(), vs_t.detach().numpy()
+        fw = rec.get("forward", [])
+        bw = rec.get("backward", [])
+        diag = dict(steps=int(self.steps), newton_iterations=int(sum(d["newton_iterations"] for d in fw)),
+                    max_step_newton_iterations=int(max((d["newton_iterations"] for d in fw), default=0)),
+                    forward_s=float(sum(d["wall_s"] for d in fw)), backward_s=backward_s,
+                    cg_iterations=int(sum(max(d.get("cg_iterations", 0), 0) for d in bw)),
+                    min_det_F=self._min_det_F(qn), internal_steps=len(fw), schedule=rec["schedule"])
+        return qn, vn, float(penalty_t.detach()), grad, diag, None
+
+    def _rigid_differences(self, qs: np.ndarray, vs: np.ndarray, fld: MaterialField):
+        from scipy.spatial.transform import Rotation
+
+        ref = self.reference()
+        mdl = self.stage.model
+        mat = self.material({k: torch.from_numpy(getattr(fld, k)) for k in FIELDS})
+        masses = inertia.lumped_masses(mdl.tets_t, mat.rho * mat.alpha * mdl.volumes, mdl.num_vertices).numpy()
+        last = slice(len(qs) - 1, len(qs))
+        first = np.concatenate([qs[:1], qs[last]])
+        tr = Trajectory(times=ref.times[[0, -1]], positions=first, velocities=np.concatenate([vs[:1], vs[last]]),
+                        tets=ref.tets, surface_faces=ref.surface_faces, body_names=ref.body_names,
+                        body_vertex_ranges=ref.body_vertex_ranges, vertex_masses=masses)
+        adv = rigid_motion(tr, self.tracked)
+        rm = self._ref_motion
+        R = Rotation.from_quat(adv.quat[-1, [1, 2, 3, 0]]) * Rotation.from_quat(rm.quat[-1, [1, 2, 3, 0]]).inv()
+        rotvec = R.as_rotvec()
+        rigid = dict(com=adv.com[-1] - rm.com[-1], rotvec=rotvec, vel=adv.lin_vel[-1] - rm.lin_vel[-1],
+                     angvel=adv.ang_vel[-1] - rm.ang_vel[-1])
+        a, b = adv.lin_vel[-1], rm.lin_vel[-1]
+        na, nb = np.linalg.norm(a), np.linalg.norm(b)
+        direction = float(np.degrees(np.arccos(np.clip(a @ b / (na * nb), -1.0, 1.0)))) if na > 0 and nb > 0 else 0.0
+        return rigid, float(np.degrees(np.linalg.norm(rotvec))), direction
