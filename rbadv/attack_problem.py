@@ -383,7 +383,7 @@ class AttackProblem:
         parts = {k: value_with_gradient(f0[k], torch.from_numpy(getattr(prep.field0, k))) for k in FIELDS}
         if self.moment_mode == "project":
             parts = projected_parts(parts, prep.field0, prep.field, prep.projection, self.A, self.volumes,
-                                    self.bounds)
+                                    self.bounds, w_bounds=(self.mass_lo, self.mass_hi))
         penalty_t = torch.zeros((), dtype=torch.float64)
         if self.moment_mode == "penalty":
             penalty_t = moment_penalty(parts["rho"] * parts["alpha"] * V, self.A, self.m_ref, self.scales,

@@ -65,15 +65,17 @@ def row_space_basis(A: np.ndarray, free: np.ndarray) -> np.ndarray:
 
 
 def projected_parts(parts: dict, field0: MaterialField, fld: MaterialField, proj: MomentProjection,
-                    A: np.ndarray, volumes: np.ndarray, bounds: MaterialBounds) -> dict:
+                    A: np.ndarray, volumes: np.ndarray, bounds: MaterialBounds, *,
+                    w_bounds: tuple[np.ndarray, np.ndarray] | None = None) -> dict:
     """``parts`` ({"E", "nu", "rho", "alpha"}: (T,) tensors of the action's field ``field0``) with
     (rho, alpha) replaced by those of the projected field ``fld`` (``project_material_field``'s,
     ``proj`` its record), as differentiable functions of the action's; ``A`` (10, T) the moment
-    matrix, ``volumes`` (T,) [m^3]."""
+    matrix, ``volumes`` (T,) [m^3]; ``w_bounds``: ``mass_bounds(volumes, bounds)`` when the caller
+    has them."""
     V = torch.from_numpy(volumes)
     w0_np = field0.per_tet_mass(volumes)
     w_np = proj.w
-    lo, hi = mass_bounds(volumes, bounds)
+    lo, hi = mass_bounds(volumes, bounds) if w_bounds is None else w_bounds
     untouched = w_np == w0_np
     free = ((w_np > lo) & (w_np < hi)) | untouched
     Q = row_space_basis(A, free)

@@ -13,9 +13,9 @@ construct steps, and the reference run's q_ref, v_ref of the same shape:
   D as written, w = 0 the centre of mass's path and velocity alone.
 - :func:`target_cost` (directed) [m^2]: (x_c(S) - target)^2, x_c the final centre of mass's x.
 
-They are what the Gym environment (``rbadv.gym.env``) rewards and what the attack
-(``rbadv.attack``) differentiates through the adjoint; :class:`Objective` binds them to one
-scene's tracked body and reference run.
+They are what the attack problem (``rbadv.attack_problem``, wrapped by ``rbadv.gym.env``) scores
+and what the attack (``rbadv.attack``) differentiates through the adjoint; :class:`Objective`
+binds them to one scene's tracked body and reference run.
 """
 from __future__ import annotations
 
