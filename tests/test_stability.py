@@ -590,7 +590,7 @@ def _ground(kind: str):
         [("ridge", above_ridge)]
 
 
-@converging_property(max_examples=8)
+@converging_property(max_examples=5)  # 60 in the thorough profile; 8 took 232 s of the default suite
 def test_impact_on_ground(data):
     """A rotated box (corner-, edge- or face-first) hits a plane, a triangle ground or a
     ridge at up to 30 m/s, head-on or grazing, with or without friction: no intersection
