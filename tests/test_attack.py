@@ -34,9 +34,9 @@ def test_adam_ascends_a_concave_quadratic():
     assert np.abs(x - c).max() < 0.02
 
 
-def test_attack_writes_everything_and_resumes(scene, tmp_path):
+def test_attack_writes_everything_and_resumes(scene, tmp_path, capsys):
     """Two iterations raise the objective, keep moments exact, write every file; --resume to 3
-    continues bit for bit like an uninterrupted 3-iteration run."""
+    continues bit for bit like an uninterrupted 3-iteration run; with --json stdout is the summary alone."""
     cfg = AttackConfig(scene=scene, iterations=2, lr=0.2, checkpoint_every=1)
     out = tmp_path / "run"
     s = run_attack(cfg, out, progress=False, evaluate=False)
@@ -49,7 +49,9 @@ def test_attack_writes_everything_and_resumes(scene, tmp_path):
     field, bounds = load_material(out / "best_field.npz")
     assert bounds is not None and field.num_tets == s["tets"]
     # resume through the CLI up to 3 iterations
-    assert cli(["attack", "--resume", str(out), "--iterations", "3", "--no-evaluate"]) == 0
+    capsys.readouterr()
+    assert cli(["attack", "--resume", str(out), "--iterations", "3", "--no-evaluate", "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["iterations"] == 3
     resumed = json.loads((out / "history.json").read_text())
     assert [h["iteration"] for h in resumed if h["kind"] == "gradient"] == [0, 1, 2]
     assert [h["reward"] for h in resumed[:2]] == [h["reward"] for h in hist[:2]]

@@ -7,6 +7,7 @@ attacker environment's adjoint gradient, moments kept exact. Writes ``logs/<run>
 from __future__ import annotations
 
 import json
+import sys
 from pathlib import Path
 
 from rbadv.scenes import SIZES
@@ -120,8 +121,10 @@ def run(args) -> int:
     from rbadv.attack import run_attack
 
     cfg, out = config_from_args(args)
+    # with --json, stdout holds the summary alone: the run's messages (and the evaluation's table) go to stderr
+    log = (lambda msg: print(msg, file=sys.stderr, flush=True)) if args.json else print
     summary = run_attack(cfg, out, resume=args.resume is not None, force=args.force,
-                         allow_changed_scene=args.allow_changed_scene, evaluate=not args.no_evaluate)
+                         allow_changed_scene=args.allow_changed_scene, evaluate=not args.no_evaluate, log=log)
     if args.json:
         from rbadv.attack import _jsonable
 
