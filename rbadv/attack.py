@@ -275,11 +275,6 @@ def make_problem(cfg: AttackConfig):
                          orientation_weight=cfg.orientation_weight, robust=cfg.robust, robust_seed=cfg.seed)
 
 
-def make_env(cfg: AttackConfig, *, gradients: bool = True):
-    """:func:`make_problem` under its old name (``gradients`` is asked per ``evaluate`` now)."""
-    return make_problem(cfg)
-
-
 def default_folder(cfg: AttackConfig) -> Path:
     """``logs/attack-<scene>-<size>-<time>`` (``rbadv.run_folder.claim`` adds ``-2``, ... if taken)."""
     from .run_folder import timestamp

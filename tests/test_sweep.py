@@ -101,10 +101,10 @@ def test_interrupted_sweep_resumes_and_a_failing_trial_is_recorded(ray_local, sc
     runs the rest without re-running the finished trial (its run folder, start time included, is
     untouched); the bad trial is retried once, then recorded as failed with its error line while
     the other finishes (exit code 1)."""
-    from rbadv.attack import AttackConfig, make_env
+    from rbadv.attack import AttackConfig, make_problem
     from rbadv.material_field import MaterialField
 
-    env = make_env(AttackConfig(scene=scene), gradients=False)
+    env = make_problem(AttackConfig(scene=scene))
     fields = []
     for i in (1, 2):
         fields.append(tmp_path / f"random{i}.npz")
