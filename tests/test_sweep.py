@@ -149,6 +149,32 @@ def test_interrupted_sweep_resumes_and_a_failing_trial_is_recorded(ray_local, sc
     assert len(_csv(out)) == 3
 
 
+def test_a_trial_reported_finished_before_its_final_checkpoint_stays_pending(tmp_path):
+    """Tune records a trial's final result before it registers the checkpoint reported with it;
+    interrupted in between, the trial's checkpoint is an earlier one (no summary). Collected as
+    finished, that folder would be a finished row without results: it stays pending instead, and
+    the complete checkpoint is collected as finished."""
+    from ray import tune
+
+    from rbadv.sweep.driver import FINISHED, PENDING, collect_trial
+
+    point = dict(name="000_x=1", index=0, params={}, varying={"x": 1})
+    early = tmp_path / "early"
+    early.mkdir()
+    (early / "trial.json").write_text(json.dumps(dict(name=point["name"], attempts=[dict(started=1.0)])))
+    out = tmp_path / "sweep"
+    r = collect_trial(out, point, tune.Checkpoint.from_directory(str(early)), FINISHED, None)
+    assert r["status"] == PENDING and r["run"] is None
+    assert not (out / "trials" / f"{point['name']}.json").exists()
+    assert not list((out / "runs").iterdir())  # no partial folder left behind
+
+    (early / "summary.json").write_text(json.dumps(dict(initial_objective=1.0, best=dict(objective=2.0))))
+    (early / "trial.json").write_text(json.dumps(dict(name=point["name"], attempts=[dict(started=1.0)],
+                                                      finished=3.0, wall_s=2.0)))
+    r = collect_trial(out, point, tune.Checkpoint.from_directory(str(early)), FINISHED, None)
+    assert r["status"] == FINISHED and r["objective_best"] == 2.0 and r["run"] == f"runs/{point['name']}"
+
+
 @pytest.mark.parametrize("body, key, allowed", [
     ('[base]\nscene = "star"\nlearning_rate = 0.1', "base.learning_rate", "iterations"),
     ('[base]\nscene = "star"\niterations = "two"', "base.iterations", "an integer"),

@@ -113,7 +113,8 @@ def _g(v, fmt: str = ".4g") -> str:
 def collect_trial(out: Path, point: dict, checkpoint, status: str, error: str | None) -> dict:
     """Copy a trial's last checkpoint (its run folder) to ``out/runs/<name>`` (via a partial folder,
     renamed) and write ``out/trials/<name>.json``; returns the table row. A finished trial
-    already collected is left as it is."""
+    already collected is left as it is; one reported finished whose checkpoint is not yet its
+    final run folder (no summary) stays pending, for a resume to continue."""
     name = point["name"]
     dest = out / "runs" / name
     rec_path = out / "trials" / f"{name}.json"
@@ -125,12 +126,25 @@ def collect_trial(out: Path, point: dict, checkpoint, status: str, error: str | 
                 shutil.rmtree(part)
             part.parent.mkdir(parents=True, exist_ok=True)
             checkpoint.to_directory(str(part))
+            if status == FINISHED and not _complete(part):
+                # Tune records a trial's last result before the checkpoint reported with it is
+                # registered: stopped in between, the trial is still running in Tune's state and a
+                # resume continues it from this (earlier) checkpoint. Leave it pending.
+                shutil.rmtree(part)
+                return row(out, point)
             if dest.exists():
                 shutil.rmtree(dest)
             os.replace(part, dest)
+        elif status == FINISHED:
+            return row(out, point)
         _write_json(rec_path, dict(name=name, index=point["index"], status=status, error=error,
                                    checkpoint=getattr(checkpoint, "path", None), recorded=time.time()))
     return row(out, point)
+
+
+def _complete(run: Path) -> bool:
+    """Whether a copied run folder is a finished attack's: its summary and a finished trial record."""
+    return (run / "summary.json").is_file() and bool((_read_json(run / TRIAL_INFO) or {}).get("finished"))
 
 
 def row(out: Path, point: dict) -> dict:
