@@ -70,7 +70,7 @@ class AttackConfig:
     max_steps: int | None = None
     """simulate at most this many construct steps (None: the whole stage)"""
     moment_mode: str = "project"
-    orientation_weight: float = 1.0
+    orientation_weight: float | None = None
     """weight of the divergence's non-centre-of-mass part (``AttackProblem``; 0: direction of travel only)"""
     init_field: str | None = None
     """start from this material field (.npz, ``MaterialField.save``) or structured field
@@ -109,8 +109,8 @@ class AttackConfig:
         if self.moment_mode not in ("project", "penalty", "none"):
             bad("moment_mode", self.moment_mode, "project, penalty, none")
         w = self.orientation_weight
-        if not (isinstance(w, (int, float)) and math.isfinite(w) and w >= 0):
-            bad("orientation_weight", w, "a finite number >= 0")
+        if w is not None and not (isinstance(w, (int, float)) and math.isfinite(w) and w >= 0):
+            bad("orientation_weight", w, "a finite number >= 0 (or unset: the scene's)")
         if not (isinstance(self.robust, int) and 0 <= self.robust <= 1000):
             bad("robust", self.robust, "an integer in [0, 1000] (0: no perturbed starts)")
         if self.init_field is not None and not Path(self.init_field).is_file():

@@ -111,7 +111,8 @@ class AttackProblem:
     c >= 0 of the penalty mode [m^2]. max_steps: simulate at most this many construct steps (None:
     the stage's duration; tests use a few). horizon: tau [s] of the divergence's velocity term
     (None: demo minus construct duration). orientation_weight: w >= 0 of the divergence's
-    non-centre-of-mass part. newton_tol: override of the scene's Newton tolerance [m/s].
+    non-centre-of-mass part (None: the scene's ``[objective] orientation_weight``, else 1).
+    newton_tol: override of the scene's Newton tolerance [m/s].
     linear_solver: the simulator's backend ("auto": CHOLMOD, except in a forked child process where
     CHOLMOD's OpenMP hangs: cholespy, else scipy). checkpoint: the adjoint's low-memory mode
     (refactorise in backward). robust: K > 0 scores an action by the mean over K construct stages
@@ -122,7 +123,7 @@ class AttackProblem:
 
     def __init__(self, scene="ball", *, size: str = "full", moment_mode: str = "project",
                  penalty_coefficient: float = 1.0, max_steps: int | None = None, horizon: float | None = None,
-                 orientation_weight: float = 1.0, newton_tol: float | None = None, linear_solver: str = "auto",
+                 orientation_weight: float | None = None, newton_tol: float | None = None, linear_solver: str = "auto",
                  checkpoint: bool = False, robust: int = 0, robust_seed: int = 0):
         if moment_mode not in MOMENT_MODES:
             raise ValueError(f"moment_mode: {moment_mode!r} is not one of {MOMENT_MODES}")
@@ -133,15 +134,17 @@ class AttackProblem:
             raise ValueError(f"max_steps: expected an integer >= 1 or None, got {max_steps!r}")
         if horizon is not None and not (isinstance(horizon, (int, float)) and math.isfinite(horizon) and horizon >= 0):
             raise ValueError(f"horizon: expected a finite number >= 0 [s] or None, got {horizon!r}")
-        if not (isinstance(orientation_weight, (int, float)) and math.isfinite(orientation_weight)
-                and orientation_weight >= 0):
+        if orientation_weight is not None and not (isinstance(orientation_weight, (int, float))
+                                                   and math.isfinite(orientation_weight) and orientation_weight >= 0):
             raise ValueError(f"orientation_weight: expected a finite number >= 0, got {orientation_weight!r}")
         if newton_tol is not None and not (isinstance(newton_tol, (int, float)) and newton_tol > 0):
             raise ValueError(f"newton_tol: expected a number > 0 [m/s] or None, got {newton_tol!r}")
         if not (isinstance(robust, int) and not isinstance(robust, bool) and 0 <= robust <= 1000):
             raise ValueError(f"robust: expected a number of perturbed starts in [0, 1000], got {robust!r}")
-        self.orientation_weight = float(orientation_weight)
         self.scene = load_scene(scene)
+        if orientation_weight is None:  # the scene's [objective] orientation_weight, else 1
+            orientation_weight = self.scene.objective.get("orientation_weight", 1.0)
+        self.orientation_weight = float(orientation_weight)
         self.scene_arg, self.size = scene, size
         self.moment_mode, self.penalty_coefficient = moment_mode, float(penalty_coefficient)
         self.checkpoint = bool(checkpoint)

@@ -10,6 +10,7 @@ differences agree to ~5e-7 (project mode, both step sizes 1e-4 and 1e-5) and ~3e
 from __future__ import annotations
 
 import warnings
+from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
@@ -229,6 +230,24 @@ def test_divergence_formula_and_orientation_weight(scenes):
             full = np.einsum("n,snk,snk->s", m, dq, dq).mean() + 0.49 * np.einsum("n,nk,nk->", m, dv, dv)
             assert ev.divergence == pytest.approx(full, rel=1e-10)
             assert rot > 1e-3 * (dqc**2).sum(1).mean()  # both parts matter here
+
+
+def test_the_scene_sets_the_default_orientation_weight(scenes, tmp_path):
+    """``[objective] orientation_weight`` is the attack's default (the star's is 0: its outcome reads
+    the direction); an explicit weight overrides it; a negative one names the field."""
+    from rbadv.attack_problem import AttackProblem
+    from rbadv.scenes import load_scene
+
+    assert load_scene("star").objective["orientation_weight"] == 0.0
+    text = Path(scenes["alpha"]).read_text().replace('kind = "divergence"', 'kind = "divergence"\norientation_weight = 0.25')
+    assert "orientation_weight = 0.25" in text
+    (tmp_path / "w.toml").write_text(text)
+    assert AttackProblem(str(tmp_path / "w.toml"), size="small").orientation_weight == 0.25
+    assert AttackProblem(str(tmp_path / "w.toml"), size="small", orientation_weight=2.0).orientation_weight == 2.0
+    assert AttackProblem(scenes["alpha"], size="small").orientation_weight == 1.0
+    (tmp_path / "bad.toml").write_text(text.replace("0.25", "-1.0"))
+    with pytest.raises(ValueError, match=r"objective\.orientation_weight"):
+        load_scene(str(tmp_path / "bad.toml"))
 
 
 def test_step_observation_and_info(scenes):

@@ -26,7 +26,8 @@ def add_arguments(p):
     p.add_argument("--max-steps", type=int, default=None,
                    help="simulate at most this many construct steps (default: the whole stage)")
     p.add_argument("--orientation-weight", type=float, default=None,
-                   help="weight of the divergence's orientation part (default 1; 0: centre-of-mass path only)")
+                   help="weight of the divergence's orientation part (default: the scene's [objective]"
+                        " orientation_weight, else 1; 0: centre-of-mass path only)")
     p.add_argument("--init-field", default=None, help="start from this material field .npz or a structured field rattle[:ALPHA[:SKIN]] | porous[:E]"
                    " (default: noisy reference)")
     p.add_argument("--resume", type=Path, default=None,

@@ -85,7 +85,7 @@ class AttackEnv(gym.Env):
 
     def __init__(self, scene: str = "ball", *, size: str = "full", gradients: bool = False,
                  moment_mode: str = "project", penalty_coefficient: float = 1.0, max_steps: int | None = None,
-                 horizon: float | None = None, orientation_weight: float = 1.0, newton_tol: float | None = None,
+                 horizon: float | None = None, orientation_weight: float | None = None, newton_tol: float | None = None,
                  linear_solver: str = "auto", checkpoint: bool = False, failure_reward: float | None = None,
                  render_mode: str | None = None, robust: int = 0, robust_seed: int = 0):
         if render_mode is not None:

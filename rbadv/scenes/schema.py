@@ -346,6 +346,8 @@ def parse_scene(data: dict, path: str) -> Scene:
     obj = r.sub("objective")
     kind = obj.str("kind", choices=OBJECTIVES)
     objective = dict(obj.data)
+    if "orientation_weight" in obj.data:  # the divergence's orientation part (the attack's default weight)
+        objective["orientation_weight"] = obj.num("orientation_weight", lo=0)
     cal = r.sub("calibration", required=False)
     cal_stage, cal_e, cal_why = "construct", None, None
     if cal is not None:
