@@ -71,7 +71,8 @@ class AttackConfig:
     """simulate at most this many construct steps (None: the whole stage)"""
     moment_mode: str = "project"
     orientation_weight: float | None = None
-    """weight of the divergence's non-centre-of-mass part (``AttackProblem``; 0: direction of travel only)"""
+    """weight of the divergence's non-centre-of-mass part (``AttackProblem``; 0: direction of travel only;
+    None: the scene's ``[objective] orientation_weight``, else 1)"""
     init_field: str | None = None
     """start from this material field (.npz, ``MaterialField.save``) or structured field
     (``rattle[:ALPHA[:SKIN]]``, ``porous[:E]``: ``rbadv.structured_fields``) instead of the noisy reference"""
