@@ -46,6 +46,8 @@ def plot(result: dict, path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    from rbadv.logging.atomic import savefig
+
     runs = result["runs"]
     n = [r["tets"] for r in runs]
     fig, ax = plt.subplots(figsize=(6, 4))
@@ -58,7 +60,7 @@ def plot(result: dict, path: Path) -> None:
     ax.set_title("sphere drop: cost growth")
     ax.legend()
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    savefig(fig, path, dpi=110)
     plt.close(fig)
 
 
@@ -86,10 +88,10 @@ def main(argv=None) -> int:
         factorization_exponent=fit_exponent(tets, [r["factorization_ms_median"] for r in runs]),
     )
     result["iteration_grows_no_faster"] = result["iteration_exponent"] <= result["factorization_exponent"]
+    from rbadv.logging.atomic import write_json
+
     args.json.parent.mkdir(parents=True, exist_ok=True)
-    tmp = args.json.with_suffix(".json.part")
-    tmp.write_text(json.dumps(result, indent=2))
-    os.replace(tmp, args.json)
+    write_json(args.json, result, indent=2)
     plot(result, args.json.with_suffix(".png"))
     for r in runs:
         print(f"{r['tets']:>7} tets: iteration {r['per_iteration_ms_median']:8.1f} ms, factorisation "
