@@ -6,8 +6,8 @@ one CHOLMOD loads) and ipctk's TBB pool (CCD and broad phase). Two jobs on two c
 four-plus busy threads each, several times slower (docs/threads.md).
 :func:`apply_thread_policy` picks one count N and applies it everywhere: the
 ``OMP_NUM_THREADS``/``OPENBLAS_NUM_THREADS``/``MKL_NUM_THREADS`` variables (read by libraries
-loaded later, and by child processes), ``OMP_WAIT_POLICY=PASSIVE`` unless set (spinning OpenMP
-threads hold cores their partners need on shared cores), ``threadpoolctl`` for the libraries
+loaded later, and by child processes), ``OMP_WAIT_POLICY=PASSIVE`` and ``OPENBLAS_THREAD_TIMEOUT=4``
+unless set (spinning OpenMP and OpenBLAS threads hold cores their partners need), ``threadpoolctl`` for the libraries
 already loaded, ``torch.set_num_threads`` and, while torch still allows it, its inter-op pool,
 and ``ipctk.set_num_threads`` (TBB reads no variable; threadpoolctl does not see it).
 
@@ -38,6 +38,9 @@ LIBRARY_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
 """variables the BLAS/OpenMP libraries read when they load"""
 WAIT_POLICY = ("OMP_WAIT_POLICY", "PASSIVE")
 """set unless the user set it: idle OpenMP threads sleep instead of spinning (docs/threads.md)"""
+BLAS_TIMEOUT = ("OPENBLAS_THREAD_TIMEOUT", "4")
+"""set unless the user set it: an idle OpenBLAS thread yields for 2^4 cycles, not 2^28 (its
+default, ~0.1 s of ``sched_yield`` after every call), before it sleeps (docs/threads.md)"""
 
 _registered: Path | None = None
 _lock_fd: int | None = None
@@ -201,6 +204,7 @@ def apply_thread_policy(threads: int | None = None, *, register: bool = False, i
     for var in LIBRARY_VARS:
         os.environ[var] = str(n)
     os.environ.setdefault(*WAIT_POLICY)  # read when libgomp loads (with torch): later has no effect
+    os.environ.setdefault(*BLAS_TIMEOUT)  # read when an OpenBLAS loads (CHOLMOD's: with sksparse)
     pol = ThreadPolicy(threads=n, source=source, cores=cores, jobs=jobs, wait_policy=os.environ[WAIT_POLICY[0]])
     try:
         from threadpoolctl import threadpool_info, threadpool_limits

@@ -31,7 +31,7 @@ cholesky(A)(np.ones(400))
 import torch, threadpoolctl, ipctk
 import os
 print(json.dumps(dict(torch=torch.get_num_threads(), interop=torch.get_num_interop_threads(), ipctk=ipctk.get_num_threads(),
-                      wait=os.environ.get("OMP_WAIT_POLICY"),
+                      wait=os.environ.get("OMP_WAIT_POLICY"), blas_timeout=os.environ.get("OPENBLAS_THREAD_TIMEOUT"),
                       libs=[(i["internal_api"], i["num_threads"], i["filepath"]) for i in threadpoolctl.threadpool_info()])))
 """
 
@@ -39,7 +39,7 @@ print(json.dumps(dict(torch=torch.get_num_threads(), interop=torch.get_num_inter
 def _probe(apply: str, env=None) -> dict:
     e = dict(os.environ, **(env or {}))
     for var in ("RBADV_THREADS", "RBADV_JOBS", "OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS",
-                "OMP_WAIT_POLICY"):
+                "OMP_WAIT_POLICY", "OPENBLAS_THREAD_TIMEOUT"):
         if var not in (env or {}):
             e.pop(var, None)
     r = subprocess.run([sys.executable, "-c", PROBE.format(apply=apply)], cwd=ROOT, env=e, capture_output=True,
@@ -71,7 +71,7 @@ def test_cli_flag_and_environment_variable(tmp_path):
     for args, extra in (("[]", {"RBADV_THREADS": "1"}), ("['--threads', '1']", {"RBADV_THREADS": "2"})):
         info = _probe(run.format(args=args), env=dict(env, **extra))
         _assert_all(info, 1)
-        assert info["interop"] == 1 and info["wait"] == "PASSIVE"
+        assert info["interop"] == 1 and info["wait"] == "PASSIVE" and info["blas_timeout"] == "4"
     r = subprocess.run([sys.executable, "-m", "rbadv.cli", "--threads", "0", "moments", scene], cwd=ROOT,
                        env=dict(os.environ, **env), capture_output=True, text=True, timeout=120)
     assert r.returncode == 2 and "--threads: got 0 (allowed: an integer >= 1)" in r.stderr
