@@ -113,18 +113,19 @@ def main(argv=None) -> int:
                 print("[bench_sweep]   sequential, one thread ...", file=sys.stderr, flush=True)
                 sq1 = run_sequential(Path(tmp), args, threads=1)
                 print(f"[bench_sweep]   sequential, one thread {sq1['wall_s']:.1f} s", file=sys.stderr, flush=True)
-            agree = all(abs(a["best_objective"] - b["best_objective"]) <= 1e-9 * abs(b["best_objective"])
-                        for a, b in zip(sorted(sw["attacks"], key=lambda x: x["seed"]), sq["attacks"]))
+            rel = max(abs(a["best_objective"] - b["best_objective"]) / abs(b["best_objective"])
+                      for a, b in zip(sorted(sw["attacks"], key=lambda x: x["seed"]), sq["attacks"]))
+            agree = rel <= 1e-8  # 1 vs 2 threads sum in another order; Newton stops at its tolerance
             pairs.append(dict(sweep=sw, sequential=sq, speedup=sq["wall_s"] / sw["wall_s"], sequential_one_thread=sq1,
                               speedup_vs_one_thread=sq1["wall_s"] / sw["wall_s"] if sq1 else None,
-                              best_objectives_agree=agree, loadavg_before=load0, loadavg_after=os.getloadavg()))
+                              best_objectives_agree=agree, best_objective_max_rel_diff=rel, loadavg_before=load0, loadavg_after=os.getloadavg()))
 
     result = dict(
         what=f"4 attacks ({args.scene} --size {args.size} --iterations {args.iterations} --no-evaluate, seeds 0-3):"
              " rbadv sweep (Ray Tune, 1 trial per core, 1 thread each) vs one process running them one after"
              " another (one thread per core); whole-process wall times, back to back",
         cores=len(os.sched_getaffinity(0)), machine=platform.machine(), python=platform.python_version(),
-        shared_machine=True, pairs=pairs, speedup_median=statistics.median(p["speedup"] for p in pairs),
+        pairs=pairs, speedup_median=statistics.median(p["speedup"] for p in pairs),
         sweep_wall_s=[p["sweep"]["wall_s"] for p in pairs], sequential_wall_s=[p["sequential"]["wall_s"] for p in pairs],
         written=time.strftime("%Y-%m-%d %H:%M:%S"))
     args.json.write_text(json.dumps(result, indent=1))
@@ -154,7 +155,8 @@ def _plot(result: dict, path: Path) -> None:
     ax.set_xticks(range(n), [f"pair {i + 1}" for i in range(n)])
     ax.set_ylabel("wall time [s]")
     ax.set_ylim(0, max(max(p["sweep"]["wall_s"], p["sequential"]["wall_s"]) for p in result["pairs"]) * 1.3)
-    ax.set_title(f"4 attacks on {result['cores']} cores (machine shared with other jobs)", fontsize=9)
+    load = max(p["loadavg_before"][0] for p in result["pairs"])
+    ax.set_title(f"4 attacks on {result['cores']} cores (1-min load before a pair: up to {load:.1f})", fontsize=9)
     ax.legend(fontsize=7, loc="lower right")
     fig.tight_layout()
     fig.savefig(path, dpi=90)
