@@ -9,6 +9,7 @@ on this machine. Writes JSON:
 
     python scripts/bench_attack.py --scenes ball,bat --size full --json logs/bench_attack.json
 
+``--profile PATH`` writes a pyinstrument profile of the timed evaluation (needs pyinstrument).
 ``scenes.<scene>.{tets, steps, substeps, newton_iterations, forward_s, backward_s, iteration_s,
 factorizations, factorization_ms_median, peak_rss_mb}`` and ``bench_sim``.
 """
@@ -27,17 +28,17 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 
 
-def _one(scene: str, size: str, seed: int, threads: int | None, q) -> None:
+def _one(scene: str, size: str, seed: int, threads: int | None, profile: str | None, q) -> None:
     try:
         from rbadv.threads import apply_thread_policy
 
         apply_thread_policy(threads)
-        q.put(_measure(scene, size, seed))
+        q.put(_measure(scene, size, seed, profile))
     except Exception as e:  # noqa: BLE001 - reported as the scene's row
         q.put(dict(failed=f"{type(e).__name__}: {e}"[:400]))
 
 
-def _measure(scene: str, size: str, seed: int) -> dict:
+def _measure(scene: str, size: str, seed: int, profile: str | None = None) -> dict:
     import torch
 
     from rbadv.attack import AttackConfig, initial_field, make_problem
@@ -56,10 +57,21 @@ def _measure(scene: str, size: str, seed: int) -> dict:
         times.append(time.perf_counter() - t0)
 
     linear.CholmodSolver.factorize = timed
+    prof = None
+    if profile:
+        from pyinstrument import Profiler
+
+        prof = Profiler(interval=0.005)
+        prof.start()
     t0 = time.perf_counter()
     ev = env.evaluate(x, gradients=True)
     wall = time.perf_counter() - t0
     linear.CholmodSolver.factorize = orig
+    if prof is not None:
+        prof.stop()
+        from rbadv.logging.atomic import write_text
+
+        write_text(Path(profile.replace("{scene}", scene)), prof.output_text(unicode=False, color=False))
     d = ev.diagnostics
     return dict(tets=int(env.num_tets), model_tets=int(env.stage.model.num_tets), steps=int(d["steps"]),
                 substeps=int(d.get("internal_steps", d["steps"])), newton_iterations=int(d["newton_iterations"]),
@@ -87,6 +99,8 @@ def main(argv=None) -> int:
     ap.add_argument("--threads", type=int, default=None)
     ap.add_argument("--sim-tets", type=int, default=2000, help="bench_sim's drop in the same run (0: skip)")
     ap.add_argument("--json", type=Path, default=REPO / "logs" / "bench_attack.json")
+    ap.add_argument("--profile", default=None, metavar="PATH",
+                    help="pyinstrument profile of the timed iteration, as text ({scene} in PATH: the scene)")
     args = ap.parse_args(argv)
     from rbadv.logging.atomic import write_json
 
@@ -94,7 +108,7 @@ def main(argv=None) -> int:
     ctx = mp.get_context("spawn")
     for s in [x for x in args.scenes.split(",") if x]:
         q = ctx.Queue()
-        p = ctx.Process(target=_one, args=(s, args.size, args.seed, args.threads, q))
+        p = ctx.Process(target=_one, args=(s, args.size, args.seed, args.threads, args.profile, q))
         p.start()
         row = q.get()
         p.join()
