@@ -128,7 +128,9 @@ def main(argv=None) -> int:
         pairs=pairs, speedup_median=statistics.median(p["speedup"] for p in pairs),
         sweep_wall_s=[p["sweep"]["wall_s"] for p in pairs], sequential_wall_s=[p["sequential"]["wall_s"] for p in pairs],
         written=time.strftime("%Y-%m-%d %H:%M:%S"))
-    args.json.write_text(json.dumps(result, indent=1))
+    from rbadv.logging.atomic import write_json
+
+    write_json(args.json, result)
     _plot(result, args.json.with_suffix(".png"))
     print(f"[bench_sweep] speed-up (median of {len(pairs)}): {result['speedup_median']:.2f}x; wrote {args.json}",
           file=sys.stderr)
@@ -159,7 +161,9 @@ def _plot(result: dict, path: Path) -> None:
     ax.set_title(f"4 attacks on {result['cores']} cores (1-min load before a pair: up to {load:.1f})", fontsize=9)
     ax.legend(fontsize=7, loc="lower right")
     fig.tight_layout()
-    fig.savefig(path, dpi=90)
+    from rbadv.logging.atomic import savefig
+
+    savefig(fig, path, dpi=90)
     plt.close(fig)
 
 
