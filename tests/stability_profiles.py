@@ -17,10 +17,18 @@ The profiles are applied per test (``stability_settings``), never loaded globall
 other modules' hypothesis tests keep their own settings. (hypothesis' own
 ``--hypothesis-profile`` option cannot name them: it is read in ``pytest_configure``,
 before test modules are imported, and tests/conftest.py is not ours to edit.)
+
+"Derandomised" needs one more thing: hypothesis (6.13x on) mixes constants mined from every
+local module in ``sys.modules`` into its draws, so the examples of a property depended on
+which rbadv modules the tests before it had imported (alone: 5-14 s; in the full suite the
+same property drew other examples and took 111-131 s). ``load_the_package`` imports all of
+rbadv first, so the pool, and the examples, are the same alone and in the suite.
 """
 from __future__ import annotations
 
+import importlib
 import os
+import pkgutil
 
 from hypothesis import HealthCheck, Phase, settings
 
@@ -42,6 +50,17 @@ DEFAULT_NEWTON_BUDGET = 60
 """Newton iterations per internal step in the default profile (the thorough one keeps
 SimOptions' default): a solve needing more is retried by the simulator with half the step, and
 the default run stays short"""
+
+
+def load_the_package() -> None:
+    """Import every module of rbadv (see the module docstring: hypothesis' constant pool)."""
+    import rbadv
+
+    for info in pkgutil.walk_packages(rbadv.__path__, "rbadv."):
+        importlib.import_module(info.name)
+
+
+load_the_package()
 
 
 def newton_options() -> dict:
