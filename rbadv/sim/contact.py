@@ -20,6 +20,14 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.sparse as sp
 
+CCD_MAX_ITERATIONS = 100_000
+"""Tight-Inclusion CCD's iteration cap per query (ipctk's default: 1e7). A query that reaches it
+returns the lower bound of its earliest interval: a smaller, still collision-free step. Measured
+on a stiff box grazing a 4-m triangle ground (tests/sim/test_ccd.py): 17 queries of 8 candidates
+took 31.8 s at the default (up to 8.3 s each) and 1.2 s here, steps smaller by at most 2e-4
+(relative); ordinary queries against that ground (10-100 ms each) return what the default does.
+A cap of 1e4 was 10x faster again but shortened ordinary steps too (by 8e-4)."""
+
 
 @dataclass
 class ContactGeometry:
@@ -37,6 +45,7 @@ class ContactSystem:
         import ipctk
 
         self.ipctk = ipctk
+        self.ccd = ipctk.TightInclusionCCD(max_iterations=CCD_MAX_ITERATIONS)
         self.N = len(body_vertices)
         self.K = len(geom.obstacle_vertices)
         self.dhat = float(dhat)
@@ -83,7 +92,7 @@ class ContactSystem:
         """Largest fraction of the linear step V0 -> V1 that is collision free (CCD)."""
         if cands.empty():
             return 1.0
-        return float(cands.compute_collision_free_stepsize(self.mesh, V0, V1))
+        return float(cands.compute_collision_free_stepsize(self.mesh, V0, V1, 0.0, self.ccd))
 
     def collisions(self, cands, V: np.ndarray):
         col = self.ipctk.NormalCollisions()
