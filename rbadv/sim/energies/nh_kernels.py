@@ -6,6 +6,8 @@ one pass per tet with no temporaries, and scatter the Hessian straight into the 
 array of ``assembly.Pattern``. The projection is the analytic eigensystem of Kim & Eberle
 (Dynamic Deformables §7) from a 3x3 SVD by cyclic Jacobi on F^T F (rotation-variant: U, V
 proper rotations, the sign in the last singular value); negative eigenvalues are clamped.
+The optional inversion barrier (``jhat`` > 0: mu b(J), see ``neo_hookean``) enters the J part
+of Psi, so the same eigensystem carries it; ``inversion_free_step`` is its line-search bound.
 Tested against the torch functions (tests/sim/test_neo_hookean.py).
 """
 from __future__ import annotations
@@ -46,6 +48,19 @@ def _cofactor(F, C):
     C[2, 0] = F[0, 1] * F[1, 2] - F[0, 2] * F[1, 1]
     C[2, 1] = F[0, 2] * F[1, 0] - F[0, 0] * F[1, 2]
     C[2, 2] = F[0, 0] * F[1, 1] - F[0, 1] * F[1, 0]
+
+
+@njit(cache=True, inline="always")
+def _barrier(J, jhat):
+    """(b, b', b'') of the inversion barrier -(J - jhat)^2 ln(J / jhat) below jhat (0 above);
+    b = inf for J <= 0."""
+    if jhat <= 0.0 or J >= jhat:
+        return 0.0, 0.0, 0.0
+    if J <= 0.0:
+        return np.inf, 0.0, 0.0
+    d = J - jhat
+    lg = math.log(J / jhat)
+    return -d * d * lg, -2.0 * d * lg - d * d / J, -2.0 * lg - 4.0 * d / J + d * d / (J * J)
 
 
 @njit(cache=True)
@@ -142,8 +157,9 @@ def _svd3(F, U, S, V, A, W):
 
 
 @njit(cache=True)
-def energy(q, tets, dm_inv, scale, mu, lam):
-    """Sum over tets of scale * Psi(F) [J] (scale = V alpha^3)."""
+def energy(q, tets, dm_inv, scale, mu, lam, jhat=0.0):
+    """Sum over tets of scale * Psi(F) [J] (scale = V alpha^3); inf if the barrier is on and a
+    tet is inverted."""
     F = np.empty((3, 3))
     e = 0.0
     for t in range(tets.shape[0]):
@@ -154,6 +170,8 @@ def energy(q, tets, dm_inv, scale, mu, lam):
             for c in range(3):
                 I2 += F[r, c] * F[r, c]
         e += scale[t] * (0.5 * mu[t] * (I2 - 3.0) - mu[t] * (J - 1.0) + 0.5 * lam[t] * (J - 1.0) ** 2)
+        if jhat > 0.0:
+            e += scale[t] * mu[t] * _barrier(J, jhat)[0]
     return e
 
 
@@ -169,12 +187,13 @@ def min_det(q, tets, dm_inv):
 
 
 @njit(cache=True, inline="always")
-def _gradient_local(F, C, J, mu_t, lam_t, sc, dmi, t, g):
-    """g (4, 3): d(scale Psi)/dx of the tet's vertices."""
+def _gradient_local(F, C, J, mu_t, lam_t, sc, dmi, t, g, f1):
+    """g (4, 3): d(scale Psi)/dx of the tet's vertices; f1 = dPsi/dJ's J part
+    (lam (J - 1) - mu, plus the barrier's mu b')."""
     for i in range(3):
-        p0 = sc * (mu_t * F[i, 0] + (lam_t * (J - 1.0) - mu_t) * C[i, 0])
-        p1 = sc * (mu_t * F[i, 1] + (lam_t * (J - 1.0) - mu_t) * C[i, 1])
-        p2 = sc * (mu_t * F[i, 2] + (lam_t * (J - 1.0) - mu_t) * C[i, 2])
+        p0 = sc * (mu_t * F[i, 0] + f1 * C[i, 0])
+        p1 = sc * (mu_t * F[i, 1] + f1 * C[i, 1])
+        p2 = sc * (mu_t * F[i, 2] + f1 * C[i, 2])
         s = 0.0
         for a in range(3):
             v = p0 * dmi[t, a, 0] + p1 * dmi[t, a, 1] + p2 * dmi[t, a, 2]
@@ -184,7 +203,7 @@ def _gradient_local(F, C, J, mu_t, lam_t, sc, dmi, t, g):
 
 
 @njit(cache=True)
-def gradient(q, tets, dm_inv, scale, mu, lam, out):
+def gradient(q, tets, dm_inv, scale, mu, lam, out, jhat=0.0):
     """out (N, 3) += d(strain energy)/dq."""
     F = np.empty((3, 3))
     C = np.empty((3, 3))
@@ -193,7 +212,10 @@ def gradient(q, tets, dm_inv, scale, mu, lam, out):
         _deformation(q, tets, dm_inv, t, F)
         _cofactor(F, C)
         J = _det(F)
-        _gradient_local(F, C, J, mu[t], lam[t], scale[t], dm_inv, t, g)
+        f1 = lam[t] * (J - 1.0) - mu[t]
+        if jhat > 0.0:
+            f1 += mu[t] * _barrier(J, jhat)[1]
+        _gradient_local(F, C, J, mu[t], lam[t], scale[t], dm_inv, t, g, f1)
         for a in range(4):
             v = tets[t, a]
             for i in range(3):
@@ -201,7 +223,7 @@ def gradient(q, tets, dm_inv, scale, mu, lam, out):
 
 
 @njit(cache=True)
-def gradient_and_hessian(q, tets, dm_inv, scale, mu, lam, weight, block_pos, grad, data, project):
+def gradient_and_hessian(q, tets, dm_inv, scale, mu, lam, weight, block_pos, grad, data, project, jhat=0.0):
     """grad (N, 3) += d(strain)/dq; data (nnz + 1,) += weight * (PSD-projected if ``project``)
     per-tet Hessian blocks, scattered through ``block_pos`` (T, 144) (the Pattern's map; the
     last slot of data collects pinned entries). Returns the smallest det F."""
@@ -224,7 +246,13 @@ def gradient_and_hessian(q, tets, dm_inv, scale, mu, lam, weight, block_pos, gra
         J = _det(F)
         min_det = min(min_det, J)
         mt, lt, sc = mu[t], lam[t], scale[t]
-        _gradient_local(F, C, J, mt, lt, sc, dm_inv, t, g)
+        f1 = lt * (J - 1.0) - mt  # dPsi/dJ and d2Psi/dJ2 of Psi's J part
+        f2 = lt
+        if jhat > 0.0:
+            _, b1, b2 = _barrier(J, jhat)
+            f1 += mt * b1
+            f2 += mt * b2
+        _gradient_local(F, C, J, mt, lt, sc, dm_inv, t, g, f1)
         for a in range(4):
             v = tets[t, a]
             for i in range(3):
@@ -236,11 +264,17 @@ def gradient_and_hessian(q, tets, dm_inv, scale, mu, lam, weight, block_pos, gra
         _svd3(F, U, S, V, A, W)
         s0, s1, s2 = S[0], S[1], S[2]
         Js = s0 * s1 * s2
-        cc = lt * (Js - 1.0) - mt
-        kk = lt * (2.0 * Js - 1.0) - mt
-        A[0, 0] = mt + lt * (s1 * s2) ** 2
-        A[1, 1] = mt + lt * (s0 * s2) ** 2
-        A[2, 2] = mt + lt * (s0 * s1) ** 2
+        if jhat > 0.0:  # the barrier's derivatives at the SVD's J (the eigensystem's own)
+            _, b1, b2 = _barrier(Js, jhat)
+            cc = lt * (Js - 1.0) - mt + mt * b1
+            fs2 = lt + mt * b2
+        else:
+            cc = lt * (Js - 1.0) - mt
+            fs2 = lt
+        kk = cc + Js * fs2
+        A[0, 0] = mt + fs2 * (s1 * s2) ** 2
+        A[1, 1] = mt + fs2 * (s0 * s2) ** 2
+        A[2, 2] = mt + fs2 * (s0 * s1) ** 2
         A[0, 1] = A[1, 0] = s2 * kk
         A[0, 2] = A[2, 0] = s1 * kk
         A[1, 2] = A[2, 1] = s0 * kk
@@ -287,3 +321,66 @@ def gradient_and_hessian(q, tets, dm_inv, scale, mu, lam, weight, block_pos, gra
             for c in range(12):
                 data[block_pos[t, 12 * r + c]] += H[r, c]
     return min_det
+
+
+@njit(cache=True, inline="always")
+def _cubic(c0, c1, c2, c3, a):
+    return c0 + a * (c1 + a * (c2 + a * c3))
+
+
+@njit(cache=True)
+def inversion_free_step(q, dq, tets, dm_inv, alpha_max):
+    """The first alpha in (0, alpha_max] at which some tet's det F(q + alpha dq) reaches 0
+    (alpha_max if none): det F along the line is a cubic per tet, monotone between its
+    critical points, so the first sign change is bracketed exactly and bisected to 1e-12."""
+    F = np.empty((3, 3))
+    D = np.empty((3, 3))
+    C = np.empty((3, 3))
+    B = np.empty((3, 3))
+    first = alpha_max
+    for t in range(tets.shape[0]):
+        _deformation(q, tets, dm_inv, t, F)
+        _deformation(dq, tets, dm_inv, t, D)
+        c0 = _det(F)
+        if c0 <= 0.0:
+            return 0.0
+        _cofactor(F, C)
+        _cofactor(D, B)
+        c1 = 0.0
+        c2 = 0.0
+        for r in range(3):
+            for c in range(3):
+                c1 += C[r, c] * D[r, c]
+                c2 += F[r, c] * B[r, c]
+        c3 = _det(D)
+        # breakpoints: the roots of c1 + 2 c2 a + 3 c3 a^2 inside (0, first)
+        pts = [0.0]
+        qa, qb, qc = 3.0 * c3, 2.0 * c2, c1
+        if qa != 0.0:
+            disc = qb * qb - 4.0 * qa * qc
+            if disc >= 0.0:
+                sq = math.sqrt(disc)
+                r1 = (-qb - sq) / (2.0 * qa)
+                r2 = (-qb + sq) / (2.0 * qa)
+                for r in (min(r1, r2), max(r1, r2)):
+                    if 0.0 < r < first:
+                        pts.append(r)
+        elif qb != 0.0:
+            r = -qc / qb
+            if 0.0 < r < first:
+                pts.append(r)
+        pts.append(first)
+        for k in range(len(pts) - 1):
+            lo, hi = pts[k], pts[k + 1]
+            if _cubic(c0, c1, c2, c3, hi) <= 0.0:  # the first segment that reaches 0: bisect it
+                for _ in range(80):
+                    mid = 0.5 * (lo + hi)
+                    if _cubic(c0, c1, c2, c3, mid) > 0.0:
+                        lo = mid
+                    else:
+                        hi = mid
+                    if hi - lo <= 1e-12 * hi:
+                        break
+                first = lo
+                break
+    return first

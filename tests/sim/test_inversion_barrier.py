@@ -1,0 +1,134 @@
+"""The inversion barrier of stable Neo-Hookean (``jhat`` > 0, SimOptions.inversion_barrier): the
+finite-difference chain energy -> gradient -> Hessian of the torch energy and the compiled kernels
+with the barrier active on some tets, kernels = torch, the projected Hessian PSD, and the line
+search's bound ``nh_kernels.inversion_free_step`` against a brute-force scan of det F."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from rbadv.sim.energies import neo_hookean as nh
+from rbadv.sim.energies import nh_kernels
+
+from fdchain import check_chain, relative_error
+from test_neo_hookean import H_FD, _body, _kernel_args, _pattern
+
+JHAT = 0.9
+"""barrier threshold: the test bodies' tets have det F 0.3-1.3, so it is active on some"""
+
+
+def _dets(b, q):
+    return nh.det3(nh.deformation_gradient(torch.tensor(q), b["tets"], b["dm_inv"])).numpy()
+
+
+def _torch(b, jhat=JHAT):
+    def energy(q):
+        return float(nh.energy(torch.tensor(q), b["tets"], b["dm_inv"], b["vol"], b["mu"], b["lam"], b["a3"], jhat))
+
+    def gradient(q):
+        return nh.gradient(torch.tensor(q), b["tets"], b["dm_inv"], b["vol"], b["mu"], b["lam"], b["a3"], b["N"],
+                           jhat).numpy()
+
+    def hessian(q, project_psd=False):
+        pat = _pattern(b)
+        blocks = nh.hessian_blocks(torch.tensor(q), b["tets"], b["dm_inv"], b["vol"], b["mu"], b["lam"], b["a3"],
+                                   project_psd=project_psd, jhat=jhat)
+        return pat.matrix(pat.scatter_blocks(blocks.numpy()))
+
+    return energy, gradient, hessian
+
+
+def _kernels(b, jhat=JHAT):
+    args = _kernel_args(b)
+    pat = _pattern(b)
+
+    def energy(q):
+        return nh_kernels.energy(np.ascontiguousarray(q), *args, jhat)
+
+    def gradient(q):
+        out = np.zeros((b["N"], 3))
+        nh_kernels.gradient(np.ascontiguousarray(q), *args, out, jhat)
+        return out
+
+    def grad_hess(q, weight=1.0, project=False):
+        grad = np.zeros((b["N"], 3))
+        data = np.zeros(pat.nnz + 1)
+        nh_kernels.gradient_and_hessian(np.ascontiguousarray(q), *args, weight, pat.block_pos.reshape(-1, 144), grad,
+                                        data, project, jhat)
+        return grad, pat.matrix(data[:pat.nnz])
+
+    return energy, gradient, grad_hess
+
+
+def _compressed(seed):
+    b = _body(seed, stretch=0.15, min_det=0.1)
+    J = _dets(b, b["q"])
+    assert (J < JHAT).any() and (J > JHAT).any()  # the barrier is on for some tets, off for others
+    return b
+
+
+@pytest.mark.parametrize("seed", [4, 5])
+def test_barrier_energy_gradient_hessian_chain(seed):
+    b = _compressed(seed)
+    e, g, H = _torch(b)
+    check_chain(e, g, H, b["q"], H_FD)
+    ek, gk, ghk = _kernels(b)
+    check_chain(ek, gk, lambda q: ghk(q)[1], b["q"], H_FD)
+
+
+@pytest.mark.parametrize("seed", [4, 5])
+def test_barrier_kernels_match_torch_and_add_energy(seed):
+    b = _compressed(seed)
+    q = b["q"]
+    e, g, H = _torch(b)
+    ek, gk, ghk = _kernels(b)
+    assert abs(ek(q) - e(q)) <= 1e-12 * abs(e(q))
+    assert e(q) > _torch(b, 0.0)[0](q)  # the barrier adds energy where it is on
+    assert relative_error(gk(q), g(q)) < 1e-12
+    # autograd of the torch energy agrees with its gradient
+    qt = torch.tensor(q, requires_grad=True)
+    nh.energy(qt, b["tets"], b["dm_inv"], b["vol"], b["mu"], b["lam"], b["a3"], JHAT).backward()
+    assert relative_error(g(q), qt.grad.numpy()) < 1e-12
+    for project in (False, True):
+        gh, Hk = ghk(q, 0.37, project)
+        assert relative_error(gh, g(q)) < 1e-12
+        assert relative_error(Hk.toarray(), 0.37 * H(q, project).toarray()) < 1e-10
+    ev = np.linalg.eigvalsh(H(q, True).toarray())
+    assert ev.min() >= -1e-10 * np.abs(ev).max()
+
+
+def test_barrier_off_is_the_plain_energy_and_inverted_is_infinite():
+    b = _compressed(4)
+    q = b["q"]
+    args = _kernel_args(b)
+    assert nh_kernels.energy(q, *args, 0.0) == nh_kernels.energy(q, *args)
+    q_inv = q.copy()
+    t0 = b["tets"][0].numpy()
+    q_inv[t0[0]] = q[t0[1:]].mean(0) + 2.0 * (q[t0[1:]].mean(0) - q[t0[0]])  # vertex 0 through its opposite face
+    assert _dets(b, q_inv)[0] < 0
+    assert nh_kernels.energy(q_inv, *args, JHAT) == np.inf
+    assert np.isfinite(nh_kernels.energy(q_inv, *args, 0.0))  # stable Neo-Hookean alone is finite there
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_inversion_free_step_is_the_first_zero_of_det_f(seed):
+    """Against det F sampled at 20,001 points of the line: positive on every sample before the
+    returned fraction, and some tet at 0 there (when it is below alpha_max)."""
+    b = _body(seed)
+    rng = np.random.default_rng(seed)
+    q = b["q"]
+    dq = 0.1 * rng.normal(size=q.shape) * (seed + 1) / 3
+    args = (b["tets"].numpy(), np.ascontiguousarray(b["dm_inv"].numpy()))
+    a = nh_kernels.inversion_free_step(q, dq, *args, 1.0)
+    assert (a == 1.0) == (seed == 0)  # the smallest direction inverts nothing; the others do
+    s = np.linspace(0.0, 1.0, 20001)
+    s = s[s < a]
+    qs = torch.tensor(q[None] + s[:, None, None] * dq[None]).reshape(-1, 3)
+    tets = (b["tets"][None] + b["N"] * torch.arange(len(s))[:, None, None]).reshape(-1, 4)
+    mins = nh.det3(nh.deformation_gradient(qs, tets, b["dm_inv"].repeat(len(s), 1, 1)))
+    assert (mins > 0).all()
+    if a < 1.0:
+        assert abs(_dets(b, q + a * dq).min()) < 1e-9
+        assert _dets(b, q + min(1.0, a + 1e-6) * dq).min() < 0
+    assert nh_kernels.inversion_free_step(q, 0.0 * dq, *args, 1.0) == 1.0
