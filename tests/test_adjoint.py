@@ -27,12 +27,14 @@ from rbadv.sim.adjoint import (
     smooth_residual,
 )
 from rbadv.sim.model import BodySpec, Handle, MeshObstacle, Plane, SimOptions, build_model
-from rbadv.sim.simulator import Material
+from rbadv.sim.simulator import Material, Simulator
 
 Z = np.array([0.0, 0.0, 1.0])
 FIELDS = ("E", "nu", "rho", "alpha", "v0")
 EPS = {"E": 1e-3, "nu": 3e-4, "rho": 1e-4, "alpha": 1e-4, "v0": 1e-4, "q0": 1e-4}
 TOL = 1e-4
+BARRIER_JHAT = 0.995
+"""the barrier scene's inversion-barrier threshold (active below this det F)"""
 KAPPA = 2.25e7
 """[J/m^4] the fixed barrier stiffness of the contact scenes (1e3 in incremental-potential units at h = 0.01 s)"""
 
@@ -89,6 +91,12 @@ def _scene(name):
         model = build_model([BodySpec("b", m, velocity=np.array([0.3, 0, -1.0]))], planes=[Plane(Z, np.zeros(3))],
                             options=SimOptions(kappa=KAPPA, **tight))
         return model, _fields(m.num_tets), 4, 0.1
+    if name == "barrier":  # the plane scene, softer, its impact compressing tets below det F = 0.995: the inversion
+        # barrier is on (a scene that squashes deeper is too rough for central differences)
+        m = ball(0.05, subdivisions=1, center=(0, 0, 0.052))
+        model = build_model([BodySpec("b", m, velocity=np.array([0.3, 0, -1.0]))], planes=[Plane(Z, np.zeros(3))],
+                            options=SimOptions(kappa=KAPPA, inversion_barrier=BARRIER_JHAT, **tight))
+        return model, _fields(m.num_tets, E=1e7), 6, 0.1
     if name == "mesh":  # a pyramid of triangles: vertex-triangle and edge-edge pairs
         g = np.array([[-0.2, -0.2, 0], [0.2, -0.2, 0], [0.2, 0.2, 0], [-0.2, 0.2, 0], [0.01, 0.005, 0.02]])
         f = np.array([[0, 1, 4], [1, 2, 4], [2, 3, 4], [3, 0, 4]])
@@ -187,13 +195,14 @@ def _check(name, **kw):
     return _CACHE[key]
 
 
-@pytest.mark.parametrize("scene", ["free", "plane", "extreme", "mesh", "friction", "handle", "impact"])
+@pytest.mark.parametrize("scene", ["free", "plane", "extreme", "mesh", "friction", "handle", "impact", "barrier"])
 @pytest.mark.parametrize("field", FIELDS)
 def test_adjoint_matches_finite_differences(scene, field):
     """Each field's (and the initial velocity's) gradient along a random direction agrees
     with a central FD of the whole rollout to 1e-4 relative: free flight, plane contact,
     E = 6.5e11 / nu = 0.4 / alpha = 1e-3 regions on a plane, a triangle-mesh obstacle,
-    friction (mu = 0.5, sliding), a Dirichlet handle, an impact step redone in sub-steps."""
+    friction (mu = 0.5, sliding), a Dirichlet handle, an impact step redone in sub-steps, the
+    inversion barrier active in an impact."""
     c = _check(scene)
     eps, tol = EPS[field], TOL
     if scene == "extreme":
@@ -225,6 +234,13 @@ def test_scenes_exercise_what_they_claim():
     assert len(rec["schedule"]) == 4 and len(hs) > 4 * 2 and min(hs) < 0.1 * _check("impact").model.options.h
     assert len(rec["forward"]) == len(rec["backward"]) == len(hs)
     assert max(s["contact_pairs"] for s in rec["backward"]) > 0
+    # the barrier scene's impact compresses tets below the barrier's threshold, and the barrier moves the result
+    model, m0, steps, _ = _scene("barrier")
+    on = Simulator(model, Material(*m0)).rollout(steps)
+    assert on.diagnostics["min_det_F"].min() < BARRIER_JHAT
+    model.options.inversion_barrier = 0.0
+    off = Simulator(model, Material(*m0)).rollout(steps)
+    assert np.abs(on.positions[-1] - off.positions[-1]).max() > 1e-7
 
 
 def test_two_bodies_in_contact():

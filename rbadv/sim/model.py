@@ -104,6 +104,11 @@ class SimOptions:
     motion it carries (no Newton solve); off by default. Forward only (not taped)."""
     contact_window_safety: float = 0.02
     """[m] clearance the rigid path must keep for a contact-window step"""
+    inversion_barrier: float = 0.0
+    """jhat in [0, 1): 0 (default) is plain stable Neo-Hookean, whose tets may invert (det F < 0)
+    under a large enough load; jhat > 0 adds mu * b(J) to each tet's energy below det F = jhat
+    (IPC's log barrier in the volume ratio, ``energies.neo_hookean``) and keeps every Newton
+    iterate at det F > 0 (``nh_kernels.inversion_free_step`` bounds the line search)"""
 
     def validate(self) -> None:
         def bad(key, val, rng):
@@ -133,6 +138,8 @@ class SimOptions:
             bad("step_tol", self.step_tol, "(0, 1]")
         if not (np.isfinite(self.min_step) and 0 < self.min_step <= self.h):
             bad("min_step", self.min_step, f"(0, h = {self.h:g}] s")
+        if not (np.isfinite(self.inversion_barrier) and 0 <= self.inversion_barrier < 1):
+            bad("inversion_barrier", self.inversion_barrier, "[0, 1) (0: off)")
         if not (np.isfinite(self.contact_window_safety) and self.contact_window_safety > self.dhat):
             bad("contact_window_safety", self.contact_window_safety, f"(dhat = {self.dhat:g}, inf) m")
         if self.gravity is not None:
@@ -187,6 +194,8 @@ class Model:
     def active_terms(self) -> list[str]:
         """The energies and machinery this model builds."""
         terms = ["inertia", "neo_hookean"]
+        if self.options.inversion_barrier > 0:
+            terms.append("inversion_barrier")
         if self.options.gravity is not None:
             terms.append("gravity")
         if self.contact is not None:

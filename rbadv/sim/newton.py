@@ -10,6 +10,7 @@ import time
 import numpy as np
 
 from ..errors import SimulationError
+from .energies import nh_kernels
 from .state import State
 
 ROUNDOFF = 64 * np.finfo(np.float64).eps
@@ -101,6 +102,13 @@ class NewtonSolve:
                 if alpha <= 0:
                     raise SimulationError(f"step {st.step}: CCD allows no motion (stuck at contact)",
                                           diagnostics=dict(iteration=it, min_distance_m=min_d, cause="ccd"))
+            if o.inversion_barrier > 0:  # no iterate inverts a tet (the barrier's energy is inf there)
+                a_inv = nh_kernels.inversion_free_step(q, dq, mdl.tets, self._k_dmi, 1.0)
+                if a_inv < 1.0:
+                    alpha = min(alpha, 0.8 * a_inv)
+                if alpha <= 0:
+                    raise SimulationError(f"step {st.step}: a tet is at det F = 0 (inversion barrier)",
+                                          diagnostics=dict(iteration=it, cause="inversion"))
             tc0 = time.perf_counter()
             e0 = self._energy(q, ctx, col, V)
             slope = float((grad * dq).sum())

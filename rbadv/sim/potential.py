@@ -24,7 +24,8 @@ class IncrementalPotential:
     options, material arrays and mass matrix)."""
 
     def _elastic_energy(self, q: np.ndarray) -> float:
-        return float(nh_kernels.energy(q, self.model.tets, self._k_dmi, self._k_scale, self._k_mu, self._k_lam))
+        return float(nh_kernels.energy(q, self.model.tets, self._k_dmi, self._k_scale, self._k_mu, self._k_lam,
+                                       self.opts.inversion_barrier))
 
     def _gravity_energy(self, q: np.ndarray) -> float:
         """-sum_i m_i g . q_i [J] (0 without gravity)."""
@@ -82,7 +83,8 @@ class IncrementalPotential:
     def _smooth_gradient(self, q, q_tilde, q_n, wgt) -> np.ndarray:
         """Gradient of inertia + w (strain + gravity) (no contact), (N, 3)."""
         gs = np.zeros_like(q)
-        nh_kernels.gradient(q, self.model.tets, self._k_dmi, self._k_scale, self._k_mu, self._k_lam, gs)
+        nh_kernels.gradient(q, self.model.tets, self._k_dmi, self._k_scale, self._k_mu, self._k_lam, gs,
+                            self.opts.inversion_barrier)
         if self._gravity_force is not None:
             gs -= self._gravity_force
         return self.M @ (q - q_tilde) + wgt * gs
@@ -103,7 +105,8 @@ class IncrementalPotential:
         gs = np.zeros_like(q)
         data = np.zeros(pat.nnz + 1)
         nh_kernels.gradient_and_hessian(q, mdl.tets, self._k_dmi, self._k_scale, self._k_mu, self._k_lam, wgt,
-                                        pat.block_pos.reshape(-1, 144), gs, data, self._project)
+                                        pat.block_pos.reshape(-1, 144), gs, data, self._project,
+                                        self.opts.inversion_barrier)
         if self._gravity_force is not None:
             gs -= self._gravity_force
         grad = self.M @ (q - ctx["q_tilde"]) + wgt * gs

@@ -143,6 +143,8 @@ class Simulator(IncrementalPotential, NewtonSolve, InitialGuess):
         c = mdl.contact
         obstacle = self._move_obstacles(st, t1) if c is not None else st.obstacle
         q = self._initial_guess(st, q_tilde, t1, obstacle, approach)
+        if o.inversion_barrier > 0 and self.min_det_F(q) <= 0:
+            q = self._uninverted_guess(st, q)
         ctx = dict(q_tilde=q_tilde, q_n=st.q, q_prev=st.q_prev, bdf=bdf, pot=None, fric=None, obstacle=obstacle,
                    kappa_ip=0.0, kappa_max_ip=np.inf)
         kappa_phys = None
@@ -194,6 +196,20 @@ class Simulator(IncrementalPotential, NewtonSolve, InitialGuess):
             tape.q_lag = q_lag if c is not None else None
             tape.lag_tape = lag_tape
         return StepResult(new, diag, tape)
+
+    def _uninverted_guess(self, st: State, q: np.ndarray) -> np.ndarray:
+        """With the inversion barrier, a Newton start that inverts a tet (the rigid fit keeps
+        det F; a CCD-shortened blend or a handle's prescribed motion need not): without
+        handles, the guess moved back along st.q -> q to 0.8 of the first det F = 0 (a point
+        of the CCD-checked segment); with handles, ``StepTooLarge`` (the handles must arrive)."""
+        from .energies import nh_kernels
+        from .initial_guess import StepTooLarge
+
+        a = nh_kernels.inversion_free_step(st.q, q - st.q, self.model.tets, self._k_dmi, 1.0)
+        if self.model.handles:
+            raise StepTooLarge(f"step {st.step}: the handles' prescribed motion would invert a tet within the step",
+                               0.5 * a, cause="inversion")
+        return st.q + 0.8 * a * (q - st.q)
 
     def _tape(self, st, q, bdf, ctx, rec, keep_factor, diag) -> StepTape:
         tape = StepTape(bdf=bdf, q_new=q, v_new=bdf.velocity(q, st.q, st.q_prev), q_n=st.q, v_n=st.v,

@@ -1,7 +1,9 @@
 """The inversion barrier of stable Neo-Hookean (``jhat`` > 0, SimOptions.inversion_barrier): the
 finite-difference chain energy -> gradient -> Hessian of the torch energy and the compiled kernels
 with the barrier active on some tets, kernels = torch, the projected Hessian PSD, and the line
-search's bound ``nh_kernels.inversion_free_step`` against a brute-force scan of det F."""
+search's bound ``nh_kernels.inversion_free_step`` against a brute-force scan of det F, and a soft
+box's impact that inverts tets without the barrier and not with it. (Its adjoint through an impact:
+tests/test_adjoint.py, scene "barrier".)"""
 from __future__ import annotations
 
 import numpy as np
@@ -132,3 +134,31 @@ def test_inversion_free_step_is_the_first_zero_of_det_f(seed):
         assert abs(_dets(b, q + a * dq).min()) < 1e-9
         assert _dets(b, q + min(1.0, a + 1e-6) * dq).min() < 0
     assert nh_kernels.inversion_free_step(q, 0.0 * dq, *args, 1.0) == 1.0
+
+
+def test_soft_box_inverts_without_the_barrier_and_not_with_it():
+    """A 6-tet box of E = 2 kPa hitting a plane at 8 m/s: plain stable Neo-Hookean inverts tets
+    (its energy is finite there), the barrier keeps every tet at det F > 0 through the impact."""
+    from rbadv.sim.model import BodySpec, Plane, SimOptions, build_model
+    from rbadv.sim.simulator import Material, Simulator
+    from simhelpers import grid_box
+
+    dets = {}
+    for jhat in (0.0, 0.5):
+        m = grid_box(size=(0.1, 0.1, 0.1), cells=(1, 1, 1), origin=(-0.05, -0.05, 0.0012))
+        model = build_model([BodySpec("b", m, velocity=np.array([0.3, 0.0, -8.0]))],
+                            planes=[Plane(np.array([0.0, 0.0, 1.0]), np.zeros(3))],
+                            options=SimOptions(h=0.01, inversion_barrier=jhat))
+        T = m.num_tets
+        f = lambda x: torch.full((T,), float(x), dtype=torch.float64)  # noqa: E731
+        tr = Simulator(model, Material(f(2e3), f(0.3), f(1000.0), f(0.9))).rollout(1)
+        dets[jhat] = float(tr.diagnostics["min_det_F"].min())
+    assert dets[0.0] < 0.0 < dets[0.5]
+
+
+def test_option_range():
+    from rbadv.sim.model import SimOptions
+
+    for bad in (-0.1, 1.0, float("nan")):
+        with pytest.raises(ValueError, match="inversion_barrier"):
+            SimOptions(inversion_barrier=bad).validate()
