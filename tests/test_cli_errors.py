@@ -69,9 +69,10 @@ def test_wrong_material_file_types_are_one_line(tmp_path, capfd):
 
 
 def test_bad_option_values_and_folders_are_one_line(tmp_path, capfd):
-    """A bad --duration and an --out that is a file: one line each, exit code 2."""
+    """A bad --duration, a bad --inversion-barrier and an --out that is a file: one line each, exit code 2."""
     (tmp_path / "taken").write_text("x")
     for args, what in ((["--duration", "-1"], "--duration: -1.0 s (allowed:"),
+                       (["--inversion-barrier", "1.5"], "--inversion-barrier: 1.5 (allowed: a det F threshold in [0, 1)"),
                        (["--out", str(tmp_path / "taken")], "is a file, not a folder")):
         rc = main(["evaluate", "ball", "--size", "small", "--skip-fem", *args])
         err = capfd.readouterr().err.strip().splitlines()

@@ -291,17 +291,19 @@ def test_evaluate_json_rigid_only(tmp_path):
 def test_evaluate_json_with_short_fem_run(tmp_path, capfd):
     """In process, with three FEM steps of the star demo (before any contact): stdout (file
     descriptor 1) holds only the JSON, every run is 'ok', the FEM runs' com paths agree with
-    the rigid engines' to 1e-6 m in free flight, and the .rrd and .mcap logs are written."""
+    the rigid engines' to 1e-6 m in free flight, and the .rrd and .mcap logs are written. (With
+    ``--inversion-barrier 0.1``: reported, and inactive in free flight.)"""
     from rbadv.cli import main
 
     out = tmp_path / "run"
     rc = main(["evaluate", "star", "--size", "small", "--material", "random:2", "--duration", "0.03",
-               "--no-calibration", "--json", "--out", str(out)])
+               "--no-calibration", "--json", "--out", str(out), "--inversion-barrier", "0.1"])
     cap = capfd.readouterr()
     assert rc == 0, cap.err
     rep = json.loads(cap.out)
     _check_schema(rep, fem=True, rule="direction")
     assert rep["num_samples"] == 4
+    assert rep["inversion_barrier"] == 0.1  # the FEM ran with the barrier (inactive in free flight)
     fc = {n: np.array(run["final_com"]["star"]) for n, run in rep["runs"].items()}
     for n in ("fem_stiff", "fem_reference", "fem_adversarial", "pybullet_reference"):
         np.testing.assert_allclose(fc[n], fc["mujoco_reference"], atol=1e-6)

@@ -45,6 +45,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="also re-run the demo for K perturbed throws (position 1 cm, speed 2 %%, direction 1 deg)"
                              " and once with every tolerance / 4 (rbadv.robust); the JSON gets 'robust'")
     parser.add_argument("--seed", type=int, default=0, help="seed of the perturbed throws (default 0)")
+    parser.add_argument("--inversion-barrier", type=float, metavar="JHAT",
+                        help="run the FEM with the inversion barrier below det F = JHAT in [0, 1) (overrides the"
+                             " scene's integrator.inversion_barrier; 0: off, tets may invert)")
 
 
 @contextlib.contextmanager
@@ -73,7 +76,13 @@ def run(args) -> int:
         raise ValueError(f"--robust: {args.robust} (allowed: a number of throws >= 1)")
     if args.robust is not None and (args.skip_fem or args.duration is not None):
         raise ValueError("--robust: needs the whole demo in the FEM (allowed: without --skip-fem and --duration)")
+    if args.inversion_barrier is not None and not 0 <= args.inversion_barrier < 1:
+        raise ValueError(f"--inversion-barrier: {args.inversion_barrier} (allowed: a det F threshold in [0, 1); 0: off)")
     scene = load_scene(args.scene)
+    if args.inversion_barrier is not None:
+        from rbadv.scenes.schema import with_inversion_barrier
+
+        scene = with_inversion_barrier(scene, args.inversion_barrier)
     default = Path("logs") / f"evaluate-{scene.name}-{args.size}-{timestamp()}"
     out = claim(args.out, default, command="evaluate", force=args.force, log=lambda m: print(m, file=sys.stderr))
     redirect = _stdout_to_stderr() if args.json else contextlib.nullcontext()

@@ -24,10 +24,13 @@ KEYED_SOURCES = ("sim", "scenes", "rigid", "meshgen", "moments.py", "mesh.py", "
 
 
 def cache_key(scene, size: str) -> str:
-    """Hex SHA-256 of the scene file, the size, the version and the keyed sources."""
+    """Hex SHA-256 of the scene file, the size, the version, the inversion barrier (when on) and the
+    keyed sources."""
     h = hashlib.sha256()
     h.update(Path(scene.path).read_bytes())
     h.update(f"|{size}|v{CALIBRATION_VERSION}".encode())
+    if getattr(scene, "inversion_barrier", 0.0):  # an override of the file's value (``rbadv evaluate --inversion-barrier``)
+        h.update(f"|inversion_barrier={scene.inversion_barrier!r}".encode())
     for name in KEYED_SOURCES:
         p = PACKAGE_ROOT / name
         for f in sorted(p.rglob("*.py")) if p.is_dir() else [p]:

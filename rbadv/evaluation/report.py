@@ -99,6 +99,8 @@ def build_report(scene, size: str, mat, calib: dict, demo: DemoStage, runs: Runs
                       max_relative_moment_error=mat.max_relative_moment_error,
                       moments_reference=mat.moments_reference.tolist(), moments_field=mat.moments_field.tolist()),
         h_s=float(scene.demo.h),
+        inversion_barrier=float(scene.demo.inversion_barrier if scene.demo.inversion_barrier is not None
+                                else scene.inversion_barrier),
         duration_s=float(times[-1]),
         stage_duration_s=float(scene.demo.duration),
         num_samples=int(len(times)),

@@ -27,9 +27,11 @@ STAGE_OVERRIDES = {
     "max_newton_iterations": dict(lo=1, hi=100000, integer=True),
     "adaptive": dict(boolean=True),
     "step_tol": dict(lo=0, hi=1, lo_open=True),
+    "inversion_barrier": dict(lo=0, hi=1, hi_open=True),
 }
 """scene-level settings a stage may override (None on the Stage: the scene's), with their range"""
-INTEGRATOR_DEFAULTS = {"newton_tol": 1e-5, "max_newton_iterations": 300, "adaptive": True, "step_tol": 4e-3}
+INTEGRATOR_DEFAULTS = {"newton_tol": 1e-5, "max_newton_iterations": 300, "adaptive": True, "step_tol": 4e-3,
+                       "inversion_barrier": 0.0}
 """the overridable settings read from [integrator] (eps_v is read from [physics]), with their defaults
 (those of ``rbadv.sim.model.SimOptions``)"""
 OUTCOME_RULES = ("through_hoop", "in_bin", "stack_standing", "direction")
@@ -57,16 +59,17 @@ class _Reader:
             self.err(key, f"expected a table, got {type(v).__name__}")
         return _Reader(self.path, v, f"{self.prefix}{key}.")
 
-    def num(self, key, default=None, *, lo=-math.inf, hi=math.inf, lo_open=False, integer=False):
+    def num(self, key, default=None, *, lo=-math.inf, hi=math.inf, lo_open=False, hi_open=False, integer=False):
         v = self.data.get(key, default)
+        rng = f"{'(' if lo_open else '['}{lo:g}, {hi:g}{')' if hi_open else ']'}"
         if v is None:
-            self.err(key, f"missing (allowed: a number in {'(' if lo_open else '['}{lo}, {hi}])")
+            self.err(key, f"missing (allowed: a number in {rng})")
         if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
             self.err(key, f"{v!r} is not a finite number")
         if integer and int(v) != v:
             self.err(key, f"{v!r} is not an integer")
-        if v < lo or v > hi or (lo_open and v == lo):
-            self.err(key, f"{v!r} outside the allowed range {'(' if lo_open else '['}{lo:g}, {hi:g}]")
+        if v < lo or v > hi or (lo_open and v == lo) or (hi_open and v == hi):
+            self.err(key, f"{v!r} outside the allowed range {rng}")
         return int(v) if integer else float(v)
 
     def vec(self, key, default=None, n=3):
@@ -189,6 +192,8 @@ class Stage:
     """stage override of SimOptions.adaptive (None: the scene's)"""
     step_tol: float | None = None
     """stage override of SimOptions.step_tol (None: the scene's)"""
+    inversion_barrier: float | None = None
+    """stage override of SimOptions.inversion_barrier (None: the scene's)"""
 
 
 @dataclass
@@ -216,6 +221,8 @@ class Scene:
     """integrator: the step controller's tolerance (SimOptions.step_tol)"""
     max_newton_iterations: int = 300
     """integrator: Newton budget per step (SimOptions.max_newton_iterations)"""
+    inversion_barrier: float = 0.0
+    """integrator: det F below which a barrier keeps tets from inverting (SimOptions.inversion_barrier; 0: off)"""
     calibration_stage: str = "construct"
     """stage whose first rebound the rigid engines are calibrated on ([calibration] stage)"""
     calibration_restitution: float | None = None
@@ -363,6 +370,15 @@ def parse_scene(data: dict, path: str) -> Scene:
                  gravity=gravity, dhat=dhat, kappa=kappa, bdf_order=bdf, bounds=bounds,
                  construct=stages["construct"], demo=stages["demo"], outcome=outcome, objective=objective, eps_v=eps_v,
                  **integrator, calibration_stage=cal_stage, calibration_restitution=cal_e, calibration_reason=cal_why)
+
+
+def with_inversion_barrier(scene: Scene, jhat: float) -> Scene:
+    """A copy of ``scene`` whose stages all run with SimOptions.inversion_barrier = jhat."""
+    import dataclasses
+
+    return dataclasses.replace(scene, inversion_barrier=float(jhat),
+                               construct=dataclasses.replace(scene.construct, inversion_barrier=None),
+                               demo=dataclasses.replace(scene.demo, inversion_barrier=None))
 
 
 def _override(r: _Reader, key: str, default=None):
