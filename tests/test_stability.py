@@ -50,7 +50,7 @@ seeds. Each property prints "<name>: <converged>/<examples> examples converged" 
 ``RBADV_STABILITY_LOG=<path>`` every rollout is appended to <path> as a JSON line (scene,
 material, options, outcome) from which it can be rebuilt, and each property's tally too.
 Measured (2 shared cores): default 8 + 8 + 5 + 4 examples, all converged; thorough
-(see docs/reliability.md, "Stability suite").
+(see docs/reliability.md, §6 "Stability suite").
 """
 from __future__ import annotations
 
