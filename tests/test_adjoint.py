@@ -91,11 +91,14 @@ def _scene(name):
         model = build_model([BodySpec("b", m, velocity=np.array([0.3, 0, -1.0]))], planes=[Plane(Z, np.zeros(3))],
                             options=SimOptions(kappa=KAPPA, **tight))
         return model, _fields(m.num_tets), 4, 0.1
-    if name == "barrier":  # the plane scene, softer, its impact compressing tets below det F = 0.995: the inversion
-        # barrier is on (a scene that squashes deeper is too rough for central differences)
+    if name in ("barrier", "barrier_stiff"):  # the plane scene, softer, its impact compressing tets below det F =
+        # 0.995: the inversion barrier is on (a scene that squashes deeper is too rough for central differences);
+        # barrier_stiff: with one barrier modulus of 1e8 Pa instead of each tet's alpha^3 mu (~3e6 Pa)
         m = ball(0.05, subdivisions=1, center=(0, 0, 0.052))
+        k = 1e8 if name == "barrier_stiff" else 0.0
         model = build_model([BodySpec("b", m, velocity=np.array([0.3, 0, -1.0]))], planes=[Plane(Z, np.zeros(3))],
-                            options=SimOptions(kappa=KAPPA, inversion_barrier=BARRIER_JHAT, **tight))
+                            options=SimOptions(kappa=KAPPA, inversion_barrier=BARRIER_JHAT,
+                                               inversion_barrier_stiffness=k, **tight))
         return model, _fields(m.num_tets, E=1e7), 6, 0.1
     if name == "mesh":  # a pyramid of triangles: vertex-triangle and edge-edge pairs
         g = np.array([[-0.2, -0.2, 0], [0.2, -0.2, 0], [0.2, 0.2, 0], [-0.2, 0.2, 0], [0.01, 0.005, 0.02]])
@@ -214,6 +217,17 @@ def test_adjoint_matches_finite_differences(scene, field):
     adj, fd = c.compare([field], eps=eps)
     assert np.isfinite(adj) and abs(fd) > 0
     assert _rel(adj, fd) < tol, (scene, field, adj, fd)
+
+
+@pytest.mark.parametrize("field", ["E", "alpha", "v0"])
+def test_adjoint_with_a_fixed_barrier_modulus(field):
+    """The inversion barrier at one modulus for every tet (its energy then carries no alpha^3):
+    the adjoint gradient agrees with central differences, as with each tet's own modulus."""
+    c = _check("barrier_stiff")
+    adj, fd = c.compare([field], eps=EPS[field])
+    assert np.isfinite(adj) and abs(fd) > 0
+    assert _rel(adj, fd) < TOL, (field, adj, fd)
+    assert abs(adj - _check("barrier").compare([field], eps=EPS[field])[0]) > 1e-6 * abs(adj)  # the modulus matters
 
 
 def test_scenes_exercise_what_they_claim():

@@ -73,6 +73,7 @@ def test_bad_option_values_and_folders_are_one_line(tmp_path, capfd):
     (tmp_path / "taken").write_text("x")
     for args, what in ((["--duration", "-1"], "--duration: -1.0 s (allowed:"),
                        (["--inversion-barrier", "1.5"], "--inversion-barrier: 1.5 (allowed: a det F threshold in [0, 1)"),
+                       (["--inversion-barrier-stiffness", "-1"], "--inversion-barrier-stiffness: -1.0 (allowed:"),
                        (["--out", str(tmp_path / "taken")], "is a file, not a folder")):
         rc = main(["evaluate", "ball", "--size", "small", "--skip-fem", *args])
         err = capfd.readouterr().err.strip().splitlines()

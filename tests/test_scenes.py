@@ -75,6 +75,8 @@ def _data(name):
     (lambda d: d["demo"].__setitem__("max_newton_iterations", 10.5), "demo.max_newton_iterations", "integer"),
     (lambda d: d["integrator"].__setitem__("inversion_barrier", 1.0), "integrator.inversion_barrier", "[0, 1)"),
     (lambda d: d["demo"].__setitem__("inversion_barrier", -0.1), "demo.inversion_barrier", "outside"),
+    (lambda d: d["integrator"].__setitem__("inversion_barrier_stiffness", -1.0),
+     "integrator.inversion_barrier_stiffness", "outside"),
 ])
 def test_bad_scene_names_file_key_and_range(mutate, key, words):
     """Errors name the file, the key and what is allowed; nothing is silently fixed."""
@@ -119,13 +121,16 @@ def test_step_control_keys_reach_the_stage():
 
 
 def test_inversion_barrier_key_reaches_the_stage():
-    """integrator.inversion_barrier sets both stages, a stage key overrides it; off by default."""
+    """integrator.inversion_barrier (and its stiffness) set both stages, a stage key overrides
+    them; off by default."""
     d = _data("bunny")
     d["integrator"]["inversion_barrier"] = 0.2
+    d["integrator"]["inversion_barrier_stiffness"] = 1e6
     d["construct"]["inversion_barrier"] = 0.0
     s = parse_scene(d, "envs/bunny.toml")
     demo, construct = build_stage(s, "demo", size="small"), build_stage(s, "construct", size="small")
     assert demo.model.options.inversion_barrier == 0.2 and "inversion_barrier" in demo.model.active_terms
+    assert demo.model.options.inversion_barrier_stiffness == 1e6
     assert construct.model.options.inversion_barrier == 0.0
     assert build_stage(load_scene("bunny"), "demo", size="small").model.options.inversion_barrier == 0.0
 

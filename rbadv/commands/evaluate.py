@@ -48,6 +48,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--inversion-barrier", type=float, metavar="JHAT",
                         help="run the FEM with the inversion barrier below det F = JHAT in [0, 1) (overrides the"
                              " scene's integrator.inversion_barrier; 0: off, tets may invert)")
+    parser.add_argument("--inversion-barrier-stiffness", type=float, metavar="PA",
+                        help="the barrier's modulus [Pa] for every tet (default: the scene's; 0: each tet's own"
+                             " alpha^3 mu)")
 
 
 @contextlib.contextmanager
@@ -78,11 +81,17 @@ def run(args) -> int:
         raise ValueError("--robust: needs the whole demo in the FEM (allowed: without --skip-fem and --duration)")
     if args.inversion_barrier is not None and not 0 <= args.inversion_barrier < 1:
         raise ValueError(f"--inversion-barrier: {args.inversion_barrier} (allowed: a det F threshold in [0, 1); 0: off)")
+    if args.inversion_barrier_stiffness is not None and not (0 <= args.inversion_barrier_stiffness < float("inf")):
+        raise ValueError(f"--inversion-barrier-stiffness: {args.inversion_barrier_stiffness} (allowed: a modulus in"
+                         " [0, inf) Pa; 0: each tet's own)")
     scene = load_scene(args.scene)
-    if args.inversion_barrier is not None:
+    if args.inversion_barrier is not None or args.inversion_barrier_stiffness is not None:
         from rbadv.scenes.schema import with_inversion_barrier
 
-        scene = with_inversion_barrier(scene, args.inversion_barrier)
+        jhat = args.inversion_barrier
+        if jhat is None:
+            jhat = scene.demo.inversion_barrier if scene.demo.inversion_barrier is not None else scene.inversion_barrier
+        scene = with_inversion_barrier(scene, jhat, args.inversion_barrier_stiffness)
     default = Path("logs") / f"evaluate-{scene.name}-{args.size}-{timestamp()}"
     out = claim(args.out, default, command="evaluate", force=args.force, log=lambda m: print(m, file=sys.stderr))
     redirect = _stdout_to_stderr() if args.json else contextlib.nullcontext()

@@ -30,7 +30,7 @@ def cache_key(scene, size: str) -> str:
     h.update(Path(scene.path).read_bytes())
     h.update(f"|{size}|v{CALIBRATION_VERSION}".encode())
     if getattr(scene, "inversion_barrier", 0.0):  # an override of the file's value (``rbadv evaluate --inversion-barrier``)
-        h.update(f"|inversion_barrier={scene.inversion_barrier!r}".encode())
+        h.update(f"|inversion_barrier={scene.inversion_barrier!r},{scene.inversion_barrier_stiffness!r}".encode())
     for name in KEYED_SOURCES:
         p = PACKAGE_ROOT / name
         for f in sorted(p.rglob("*.py")) if p.is_dir() else [p]:

@@ -101,6 +101,9 @@ def build_report(scene, size: str, mat, calib: dict, demo: DemoStage, runs: Runs
         h_s=float(scene.demo.h),
         inversion_barrier=float(scene.demo.inversion_barrier if scene.demo.inversion_barrier is not None
                                 else scene.inversion_barrier),
+        inversion_barrier_stiffness_pa=float(scene.demo.inversion_barrier_stiffness
+                                             if scene.demo.inversion_barrier_stiffness is not None
+                                             else scene.inversion_barrier_stiffness),
         duration_s=float(times[-1]),
         stage_duration_s=float(scene.demo.duration),
         num_samples=int(len(times)),

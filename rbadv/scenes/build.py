@@ -250,6 +250,7 @@ def build_stage(scene: Scene, stage_name: str, *, size: str = "full", linear_sol
                 adaptive=bool(pick("adaptive")), step_tol=float(pick("step_tol")),
                 max_newton_iterations=int(pick("max_newton_iterations")),
                 inversion_barrier=float(pick("inversion_barrier")),
+                inversion_barrier_stiffness=float(pick("inversion_barrier_stiffness")),
                 linear_solver=linear_solver)
     if stage.friction > 0:  # no friction data at all without friction
         opts["eps_v"] = pick("eps_v")

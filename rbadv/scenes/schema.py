@@ -28,10 +28,11 @@ STAGE_OVERRIDES = {
     "adaptive": dict(boolean=True),
     "step_tol": dict(lo=0, hi=1, lo_open=True),
     "inversion_barrier": dict(lo=0, hi=1, hi_open=True),
+    "inversion_barrier_stiffness": dict(lo=0),
 }
 """scene-level settings a stage may override (None on the Stage: the scene's), with their range"""
 INTEGRATOR_DEFAULTS = {"newton_tol": 1e-5, "max_newton_iterations": 300, "adaptive": True, "step_tol": 4e-3,
-                       "inversion_barrier": 0.0}
+                       "inversion_barrier": 0.0, "inversion_barrier_stiffness": 0.0}
 """the overridable settings read from [integrator] (eps_v is read from [physics]), with their defaults
 (those of ``rbadv.sim.model.SimOptions``)"""
 OUTCOME_RULES = ("through_hoop", "in_bin", "stack_standing", "direction")
@@ -194,6 +195,8 @@ class Stage:
     """stage override of SimOptions.step_tol (None: the scene's)"""
     inversion_barrier: float | None = None
     """stage override of SimOptions.inversion_barrier (None: the scene's)"""
+    inversion_barrier_stiffness: float | None = None
+    """stage override of SimOptions.inversion_barrier_stiffness [Pa] (None: the scene's)"""
 
 
 @dataclass
@@ -223,6 +226,8 @@ class Scene:
     """integrator: Newton budget per step (SimOptions.max_newton_iterations)"""
     inversion_barrier: float = 0.0
     """integrator: det F below which a barrier keeps tets from inverting (SimOptions.inversion_barrier; 0: off)"""
+    inversion_barrier_stiffness: float = 0.0
+    """integrator: the barrier's modulus [Pa] (SimOptions.inversion_barrier_stiffness; 0: each tet's own)"""
     calibration_stage: str = "construct"
     """stage whose first rebound the rigid engines are calibrated on ([calibration] stage)"""
     calibration_restitution: float | None = None
@@ -372,13 +377,17 @@ def parse_scene(data: dict, path: str) -> Scene:
                  **integrator, calibration_stage=cal_stage, calibration_restitution=cal_e, calibration_reason=cal_why)
 
 
-def with_inversion_barrier(scene: Scene, jhat: float) -> Scene:
-    """A copy of ``scene`` whose stages all run with SimOptions.inversion_barrier = jhat."""
+def with_inversion_barrier(scene: Scene, jhat: float, stiffness: float | None = None) -> Scene:
+    """A copy of ``scene`` whose stages all run with SimOptions.inversion_barrier = jhat (and
+    inversion_barrier_stiffness = stiffness [Pa] unless None: the scene's)."""
     import dataclasses
 
-    return dataclasses.replace(scene, inversion_barrier=float(jhat),
-                               construct=dataclasses.replace(scene.construct, inversion_barrier=None),
-                               demo=dataclasses.replace(scene.demo, inversion_barrier=None))
+    keys = dict(inversion_barrier=float(jhat))
+    if stiffness is not None:
+        keys["inversion_barrier_stiffness"] = float(stiffness)
+    none = {k: None for k in keys}
+    return dataclasses.replace(scene, **keys, construct=dataclasses.replace(scene.construct, **none),
+                               demo=dataclasses.replace(scene.demo, **none))
 
 
 def _override(r: _Reader, key: str, default=None):

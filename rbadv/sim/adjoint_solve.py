@@ -45,8 +45,10 @@ def smooth_residual(model: Model, bdf: BDFStep, gravity: torch.Tensor | None, q1
     w = rho * alpha * model.volumes
     q_tilde = bdf.predictor(q_n, v_n, q_prev, v_prev)
     r = inertia.mass_times(q1 - q_tilde, model.tets_t, w)
+    kb = model.options.inversion_barrier_stiffness
     r = r + bdf.weight * neo_hookean.gradient(q1, model.tets_t, model.dm_inv, model.volumes, mu, lam, alpha**3,
-                                              model.num_vertices, model.options.inversion_barrier)
+                                              model.num_vertices, model.options.inversion_barrier,
+                                              None if kb == 0 else kb / alpha**3)
     if gravity is not None:
         r = r + bdf.weight * grav.gravity_gradient(inertia.lumped_masses(model.tets_t, w, model.num_vertices), gravity)
     return r
@@ -102,7 +104,8 @@ class StepBackward:
         """The exact Hessian over the free DOFs, assembled (checkpoint mode)."""
         sim, mdl, t = self.sim, self.model, self.tape
         H12 = neo_hookean.hessian_blocks(torch.from_numpy(t.q_new), mdl.tets_t, mdl.dm_inv, mdl.volumes, sim.mu,
-                                         sim.lam, sim.a3, project_psd=False, jhat=mdl.options.inversion_barrier)
+                                         sim.lam, sim.a3, project_psd=False, jhat=mdl.options.inversion_barrier,
+                                         bmod=None if sim._k_bmod is None else torch.from_numpy(sim._k_bmod))
         pat = mdl.pattern
         data = pat.scatter_blocks(inertia.mass_blocks(sim.w.numpy())) + t.bdf.weight * pat.scatter_blocks(H12.numpy())
         if self.Hc is not None:

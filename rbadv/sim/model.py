@@ -109,6 +109,11 @@ class SimOptions:
     under a large enough load; jhat > 0 adds mu * b(J) to each tet's energy below det F = jhat
     (IPC's log barrier in the volume ratio, ``energies.neo_hookean``) and keeps every Newton
     iterate at det F > 0 (``nh_kernels.inversion_free_step`` bounds the line search)"""
+    inversion_barrier_stiffness: float = 0.0
+    """[Pa] the inversion barrier's modulus k (energy V k b(J) per tet): 0 (default) is each tet's
+    own effective shear modulus alpha^3 mu, so a soft tet's barrier is as soft as the tet (a
+    crushed 10-Pa layer reaches det F ~ 1e-6 and Newton crawls); a positive value is one modulus for
+    every tet, whatever its stiffness"""
 
     def validate(self) -> None:
         def bad(key, val, rng):
@@ -140,6 +145,8 @@ class SimOptions:
             bad("min_step", self.min_step, f"(0, h = {self.h:g}] s")
         if not (np.isfinite(self.inversion_barrier) and 0 <= self.inversion_barrier < 1):
             bad("inversion_barrier", self.inversion_barrier, "[0, 1) (0: off)")
+        if not (np.isfinite(self.inversion_barrier_stiffness) and self.inversion_barrier_stiffness >= 0):
+            bad("inversion_barrier_stiffness", self.inversion_barrier_stiffness, "[0, inf) Pa (0: each tet's own)")
         if not (np.isfinite(self.contact_window_safety) and self.contact_window_safety > self.dhat):
             bad("contact_window_safety", self.contact_window_safety, f"(dhat = {self.dhat:g}, inf) m")
         if self.gravity is not None:

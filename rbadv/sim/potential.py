@@ -25,7 +25,7 @@ class IncrementalPotential:
 
     def _elastic_energy(self, q: np.ndarray) -> float:
         return float(nh_kernels.energy(q, self.model.tets, self._k_dmi, self._k_scale, self._k_mu, self._k_lam,
-                                       self.opts.inversion_barrier))
+                                       self.opts.inversion_barrier, self._k_bmod))
 
     def _gravity_energy(self, q: np.ndarray) -> float:
         """-sum_i m_i g . q_i [J] (0 without gravity)."""
@@ -84,7 +84,7 @@ class IncrementalPotential:
         """Gradient of inertia + w (strain + gravity) (no contact), (N, 3)."""
         gs = np.zeros_like(q)
         nh_kernels.gradient(q, self.model.tets, self._k_dmi, self._k_scale, self._k_mu, self._k_lam, gs,
-                            self.opts.inversion_barrier)
+                            self.opts.inversion_barrier, self._k_bmod)
         if self._gravity_force is not None:
             gs -= self._gravity_force
         return self.M @ (q - q_tilde) + wgt * gs
@@ -106,7 +106,7 @@ class IncrementalPotential:
         data = np.zeros(pat.nnz + 1)
         nh_kernels.gradient_and_hessian(q, mdl.tets, self._k_dmi, self._k_scale, self._k_mu, self._k_lam, wgt,
                                         pat.block_pos.reshape(-1, 144), gs, data, self._project,
-                                        self.opts.inversion_barrier)
+                                        self.opts.inversion_barrier, self._k_bmod)
         if self._gravity_force is not None:
             gs -= self._gravity_force
         grad = self.M @ (q - ctx["q_tilde"]) + wgt * gs

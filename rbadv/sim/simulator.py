@@ -80,6 +80,9 @@ class Simulator(IncrementalPotential, NewtonSolve, InitialGuess):
         self._k_lam = self.lam.numpy().astype(np.float64)
         self._k_scale = (mdl.volumes * self.a3).numpy().astype(np.float64)
         self._k_dmi = np.ascontiguousarray(mdl.dm_inv.numpy())
+        # the inversion barrier's per-tet modulus before the alpha^3 of the scale (None: mu)
+        kb = self.opts.inversion_barrier_stiffness
+        self._k_bmod = None if kb == 0 else (kb / self.a3).numpy().astype(np.float64)
         self.M = inertia.mass_matrix(mdl.tets, self.w.numpy(), mdl.num_vertices)
         self._lumped_np = self.lumped.numpy()
         self._gravity_force = None if self.g is None else self._lumped_np[:, None] * self.g.numpy()[None, :]

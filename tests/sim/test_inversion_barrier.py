@@ -24,40 +24,42 @@ def _dets(b, q):
     return nh.det3(nh.deformation_gradient(torch.tensor(q), b["tets"], b["dm_inv"])).numpy()
 
 
-def _torch(b, jhat=JHAT):
+def _torch(b, jhat=JHAT, bmod=None):
     def energy(q):
-        return float(nh.energy(torch.tensor(q), b["tets"], b["dm_inv"], b["vol"], b["mu"], b["lam"], b["a3"], jhat))
+        return float(nh.energy(torch.tensor(q), b["tets"], b["dm_inv"], b["vol"], b["mu"], b["lam"], b["a3"], jhat,
+                               bmod))
 
     def gradient(q):
         return nh.gradient(torch.tensor(q), b["tets"], b["dm_inv"], b["vol"], b["mu"], b["lam"], b["a3"], b["N"],
-                           jhat).numpy()
+                           jhat, bmod).numpy()
 
     def hessian(q, project_psd=False):
         pat = _pattern(b)
         blocks = nh.hessian_blocks(torch.tensor(q), b["tets"], b["dm_inv"], b["vol"], b["mu"], b["lam"], b["a3"],
-                                   project_psd=project_psd, jhat=jhat)
+                                   project_psd=project_psd, jhat=jhat, bmod=bmod)
         return pat.matrix(pat.scatter_blocks(blocks.numpy()))
 
     return energy, gradient, hessian
 
 
-def _kernels(b, jhat=JHAT):
+def _kernels(b, jhat=JHAT, bmod=None):
     args = _kernel_args(b)
     pat = _pattern(b)
+    bm = None if bmod is None else bmod.numpy()
 
     def energy(q):
-        return nh_kernels.energy(np.ascontiguousarray(q), *args, jhat)
+        return nh_kernels.energy(np.ascontiguousarray(q), *args, jhat, bm)
 
     def gradient(q):
         out = np.zeros((b["N"], 3))
-        nh_kernels.gradient(np.ascontiguousarray(q), *args, out, jhat)
+        nh_kernels.gradient(np.ascontiguousarray(q), *args, out, jhat, bm)
         return out
 
     def grad_hess(q, weight=1.0, project=False):
         grad = np.zeros((b["N"], 3))
         data = np.zeros(pat.nnz + 1)
         nh_kernels.gradient_and_hessian(np.ascontiguousarray(q), *args, weight, pat.block_pos.reshape(-1, 144), grad,
-                                        data, project, jhat)
+                                        data, project, jhat, bm)
         return grad, pat.matrix(data[:pat.nnz])
 
     return energy, gradient, grad_hess
@@ -70,27 +72,35 @@ def _compressed(seed):
     return b
 
 
+def _bmod(b, own: bool):
+    """None (each tet's own mu) or per-tet moduli 10-1000x mu (SimOptions.inversion_barrier_stiffness / alpha^3)."""
+    return None if own else b["mu"] * torch.tensor(np.random.default_rng(9).uniform(10, 1000, len(b["mu"])))
+
+
+@pytest.mark.parametrize("own", [True, False])
 @pytest.mark.parametrize("seed", [4, 5])
-def test_barrier_energy_gradient_hessian_chain(seed):
+def test_barrier_energy_gradient_hessian_chain(seed, own):
     b = _compressed(seed)
-    e, g, H = _torch(b)
+    e, g, H = _torch(b, bmod=_bmod(b, own))
     check_chain(e, g, H, b["q"], H_FD)
-    ek, gk, ghk = _kernels(b)
+    ek, gk, ghk = _kernels(b, bmod=_bmod(b, own))
     check_chain(ek, gk, lambda q: ghk(q)[1], b["q"], H_FD)
 
 
+@pytest.mark.parametrize("own", [True, False])
 @pytest.mark.parametrize("seed", [4, 5])
-def test_barrier_kernels_match_torch_and_add_energy(seed):
+def test_barrier_kernels_match_torch_and_add_energy(seed, own):
     b = _compressed(seed)
     q = b["q"]
-    e, g, H = _torch(b)
-    ek, gk, ghk = _kernels(b)
+    bmod = _bmod(b, own)
+    e, g, H = _torch(b, bmod=bmod)
+    ek, gk, ghk = _kernels(b, bmod=bmod)
     assert abs(ek(q) - e(q)) <= 1e-12 * abs(e(q))
     assert e(q) > _torch(b, 0.0)[0](q)  # the barrier adds energy where it is on
     assert relative_error(gk(q), g(q)) < 1e-12
     # autograd of the torch energy agrees with its gradient
     qt = torch.tensor(q, requires_grad=True)
-    nh.energy(qt, b["tets"], b["dm_inv"], b["vol"], b["mu"], b["lam"], b["a3"], JHAT).backward()
+    nh.energy(qt, b["tets"], b["dm_inv"], b["vol"], b["mu"], b["lam"], b["a3"], JHAT, bmod).backward()
     assert relative_error(g(q), qt.grad.numpy()) < 1e-12
     for project in (False, True):
         gh, Hk = ghk(q, 0.37, project)
@@ -138,22 +148,24 @@ def test_inversion_free_step_is_the_first_zero_of_det_f(seed):
 
 def test_soft_box_inverts_without_the_barrier_and_not_with_it():
     """A 6-tet box of E = 2 kPa hitting a plane at 8 m/s: plain stable Neo-Hookean inverts tets
-    (its energy is finite there), the barrier keeps every tet at det F > 0 through the impact."""
+    (its energy is finite there), the barrier keeps every tet at det F > 0 through the impact,
+    at a larger det F with a stiffer barrier modulus."""
     from rbadv.sim.model import BodySpec, Plane, SimOptions, build_model
     from rbadv.sim.simulator import Material, Simulator
     from simhelpers import grid_box
 
     dets = {}
-    for jhat in (0.0, 0.5):
+    for jhat, k in ((0.0, 0.0), (0.5, 0.0), (0.5, 1e5)):
         m = grid_box(size=(0.1, 0.1, 0.1), cells=(1, 1, 1), origin=(-0.05, -0.05, 0.0012))
         model = build_model([BodySpec("b", m, velocity=np.array([0.3, 0.0, -8.0]))],
                             planes=[Plane(np.array([0.0, 0.0, 1.0]), np.zeros(3))],
-                            options=SimOptions(h=0.01, inversion_barrier=jhat))
+                            options=SimOptions(h=0.01, inversion_barrier=jhat, inversion_barrier_stiffness=k))
         T = m.num_tets
         f = lambda x: torch.full((T,), float(x), dtype=torch.float64)  # noqa: E731
         tr = Simulator(model, Material(f(2e3), f(0.3), f(1000.0), f(0.9))).rollout(1)
-        dets[jhat] = float(tr.diagnostics["min_det_F"].min())
-    assert dets[0.0] < 0.0 < dets[0.5]
+        dets[jhat, k] = float(tr.diagnostics["min_det_F"].min())
+    # its own modulus (alpha^3 mu = 530 Pa) lets the box crush to det F ~ 1e-6; 100 kPa holds it far from 0
+    assert dets[0.0, 0.0] < 0.0 < dets[0.5, 0.0] < 1e-3 < 0.05 < dets[0.5, 1e5]
 
 
 def test_option_range():
@@ -162,3 +174,6 @@ def test_option_range():
     for bad in (-0.1, 1.0, float("nan")):
         with pytest.raises(ValueError, match="inversion_barrier"):
             SimOptions(inversion_barrier=bad).validate()
+    for bad in (-1.0, float("inf")):
+        with pytest.raises(ValueError, match="inversion_barrier_stiffness"):
+            SimOptions(inversion_barrier_stiffness=bad).validate()

@@ -5,7 +5,7 @@ J = det F, I2 = ||F||_F^2. Energy per tet: V * alpha^3 * Psi (SIMP stiffness sca
 (mu, lam) come from (E, nu) through the Lamé remap of rbadv.sim.material.
 
 Optional inversion barrier (``jhat`` > 0, SimOptions.inversion_barrier): Psi gains
-mu * b(J) with IPC's clamped log barrier in the volume ratio, b(J) = -(J - jhat)^2 ln(J / jhat)
+bmod * b(J) (bmod per tet [Pa], default mu) with IPC's clamped log barrier in the volume ratio, b(J) = -(J - jhat)^2 ln(J / jhat)
 for 0 < J < jhat (0 above, C^2 at jhat, +inf as J -> 0): a tet's stiffness resists its own
 inversion, which stable Neo-Hookean (finite at J <= 0) does not. jhat = 0: the plain energy.
 """
@@ -63,20 +63,20 @@ def volume_barrier(J: torch.Tensor, jhat: float):
     return torch.where(on, b, zero), torch.where(on, b1, zero), torch.where(on, b2, zero)
 
 
-def energy_density(F, mu, lam, jhat: float = 0.0):
+def energy_density(F, mu, lam, jhat: float = 0.0, bmod=None):
     """Psi per tet [Pa], shape (T,) (with the inversion barrier where jhat > 0)."""
     J = det3(F)
     I2 = (F * F).sum((1, 2))
     psi = 0.5 * mu * (I2 - 3.0) - mu * (J - 1.0) + 0.5 * lam * (J - 1.0) ** 2
     if jhat > 0:
-        psi = psi + mu * volume_barrier(J, jhat)[0]
+        psi = psi + (mu if bmod is None else bmod) * volume_barrier(J, jhat)[0]
     return psi
 
 
-def energy(q, tets, dm_inv, vol, mu, lam, stiff_scale, jhat: float = 0.0):
+def energy(q, tets, dm_inv, vol, mu, lam, stiff_scale, jhat: float = 0.0, bmod=None):
     """Total strain energy [J]; stiff_scale = alpha^3 per tet."""
     F = deformation_gradient(q, tets, dm_inv)
-    return (vol * stiff_scale * energy_density(F, mu, lam, jhat)).sum()
+    return (vol * stiff_scale * energy_density(F, mu, lam, jhat, bmod)).sum()
 
 
 def _vertex_matrix(dm_inv: torch.Tensor) -> torch.Tensor:
@@ -84,13 +84,13 @@ def _vertex_matrix(dm_inv: torch.Tensor) -> torch.Tensor:
     return torch.cat([-dm_inv.sum(1, keepdim=True), dm_inv], dim=1)
 
 
-def gradient(q, tets, dm_inv, vol, mu, lam, stiff_scale, num_vertices: int, jhat: float = 0.0):
+def gradient(q, tets, dm_inv, vol, mu, lam, stiff_scale, num_vertices: int, jhat: float = 0.0, bmod=None):
     """d(energy)/dq, shape (N, 3) [N]. Differentiable in mu, lam, stiff_scale, q."""
     F = deformation_gradient(q, tets, dm_inv)
     J = det3(F)
     dpsi_dJ = lam * (J - 1.0) - mu
     if jhat > 0:
-        dpsi_dJ = dpsi_dJ + mu * volume_barrier(J, jhat)[1]
+        dpsi_dJ = dpsi_dJ + (mu if bmod is None else bmod) * volume_barrier(J, jhat)[1]
     P = mu[:, None, None] * F + dpsi_dJ[:, None, None] * cofactor(F)
     P = (vol * stiff_scale)[:, None, None] * P
     D = _vertex_matrix(dm_inv)
@@ -123,11 +123,11 @@ for _n, (_a, _b) in enumerate(((1, 2), (0, 2), (0, 1))):
     _FLIP[_n, _a, _b], _FLIP[_n, _b, _a] = _R, _R
 
 
-def eigensystem(F, mu, lam, jhat: float = 0.0):
+def eigensystem(F, mu, lam, jhat: float = 0.0, bmod=None):
     """Analytic eigen-decomposition of d^2 Psi / dF^2 (Kim & Eberle, Dynamic Deformables §7):
     returns (Q (T, 9, 3, 3) eigenmatrices, eigenvalues (T, 9)), with
     H9 = sum_n lambda_n vec(Q_n) vec(Q_n)^T (row-major vec). Psi's J part f(J) enters through
-    c = f'(J) and f''(J) (stable Neo-Hookean: lam (J - 1) - mu and lam; the barrier adds mu b)."""
+    c = f'(J) and f''(J) (stable Neo-Hookean: lam (J - 1) - mu and lam; the barrier adds bmod b)."""
     T = F.shape[0]
     U, S, V = _rotation_variant_svd(F)
     s0, s1, s2 = S[:, 0], S[:, 1], S[:, 2]
@@ -136,7 +136,8 @@ def eigensystem(F, mu, lam, jhat: float = 0.0):
     f2 = lam
     if jhat > 0:
         _, b1, b2 = volume_barrier(J, jhat)
-        c, f2 = c + mu * b1, f2 + mu * b2
+        bm = mu if bmod is None else bmod
+        c, f2 = c + bm * b1, f2 + bm * b2
     k = c + J * f2
     A = torch.empty(T, 3, 3, dtype=F.dtype)
     A[:, 0, 0] = mu + f2 * (s1 * s2) ** 2
@@ -152,7 +153,8 @@ def eigensystem(F, mu, lam, jhat: float = 0.0):
     return Q, lams
 
 
-def hessian_blocks(q, tets, dm_inv, vol, mu, lam, stiff_scale, *, project_psd: bool = True, jhat: float = 0.0):
+def hessian_blocks(q, tets, dm_inv, vol, mu, lam, stiff_scale, *, project_psd: bool = True, jhat: float = 0.0,
+                   bmod=None):
     """Per-tet 12x12 strain Hessians (T, 12, 12) in (vertex, xyz) order.
 
     ``project_psd``: each tet's Hessian is projected to PSD by clamping the negative
@@ -165,7 +167,7 @@ def hessian_blocks(q, tets, dm_inv, vol, mu, lam, stiff_scale, *, project_psd: b
         D = _vertex_matrix(dm_inv)
         scale = vol * stiff_scale
         if project_psd:
-            Q, lams = eigensystem(F, mu, lam, jhat)
+            Q, lams = eigensystem(F, mu, lam, jhat, bmod)
             G = torch.einsum("tnij,taj->tnai", Q, D).reshape(T, 9, 12)
             w = lams.clamp_min(0.0) * scale[:, None]
             return torch.einsum("tnx,tn,tny->txy", G, w, G)
@@ -175,7 +177,8 @@ def hessian_blocks(q, tets, dm_inv, vol, mu, lam, stiff_scale, *, project_psd: b
         f1, f2 = lam * (J - 1.0) - mu, lam
         if jhat > 0:
             _, b1, b2 = volume_barrier(J, jhat)
-            f1, f2 = f1 + mu * b1, f2 + mu * b2
+            bm = mu if bmod is None else bmod
+            f1, f2 = f1 + bm * b1, f2 + bm * b2
         H = f1[:, None, None] * HJ
         H = H + f2[:, None, None] * g[:, :, None] * g[:, None, :]
         H = H + mu[:, None, None] * torch.eye(9, dtype=q.dtype)[None]

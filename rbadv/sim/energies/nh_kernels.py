@@ -6,7 +6,7 @@ one pass per tet with no temporaries, and scatter the Hessian straight into the 
 array of ``assembly.Pattern``. The projection is the analytic eigensystem of Kim & Eberle
 (Dynamic Deformables §7) from a 3x3 SVD by cyclic Jacobi on F^T F (rotation-variant: U, V
 proper rotations, the sign in the last singular value); negative eigenvalues are clamped.
-The optional inversion barrier (``jhat`` > 0: mu b(J), see ``neo_hookean``) enters the J part
+The optional inversion barrier (``jhat`` > 0: bmod b(J), see ``neo_hookean``) enters the J part
 of Psi, so the same eigensystem carries it; ``inversion_free_step`` is its line-search bound.
 Tested against the torch functions (tests/sim/test_neo_hookean.py).
 """
@@ -156,10 +156,28 @@ def _svd3(F, U, S, V, A, W):
         + U[2, 2] * (F[2, 0] * V[0, 2] + F[2, 1] * V[1, 2] + F[2, 2] * V[2, 2])
 
 
+def energy(q, tets, dm_inv, scale, mu, lam, jhat=0.0, bmod=None):
+    """Sum over tets of scale * Psi(F) [J] (scale = V alpha^3); with the barrier (jhat > 0) Psi
+    gains bmod * b(J), bmod per tet [Pa] (None: mu); inf if the barrier is on and a tet is inverted."""
+    return _energy(q, tets, dm_inv, scale, mu, lam, jhat, mu if bmod is None else bmod)
+
+
+def gradient(q, tets, dm_inv, scale, mu, lam, out, jhat=0.0, bmod=None):
+    """out (N, 3) += d(strain energy)/dq."""
+    _gradient(q, tets, dm_inv, scale, mu, lam, out, jhat, mu if bmod is None else bmod)
+
+
+def gradient_and_hessian(q, tets, dm_inv, scale, mu, lam, weight, block_pos, grad, data, project, jhat=0.0,
+                         bmod=None):
+    """grad (N, 3) += d(strain)/dq; data (nnz + 1,) += weight * (PSD-projected if ``project``)
+    per-tet Hessian blocks, scattered through ``block_pos`` (T, 144) (the Pattern's map; the
+    last slot of data collects pinned entries). Returns the smallest det F."""
+    return _gradient_and_hessian(q, tets, dm_inv, scale, mu, lam, weight, block_pos, grad, data, project, jhat,
+                                 mu if bmod is None else bmod)
+
+
 @njit(cache=True)
-def energy(q, tets, dm_inv, scale, mu, lam, jhat=0.0):
-    """Sum over tets of scale * Psi(F) [J] (scale = V alpha^3); inf if the barrier is on and a
-    tet is inverted."""
+def _energy(q, tets, dm_inv, scale, mu, lam, jhat, bmod):
     F = np.empty((3, 3))
     e = 0.0
     for t in range(tets.shape[0]):
@@ -171,7 +189,7 @@ def energy(q, tets, dm_inv, scale, mu, lam, jhat=0.0):
                 I2 += F[r, c] * F[r, c]
         e += scale[t] * (0.5 * mu[t] * (I2 - 3.0) - mu[t] * (J - 1.0) + 0.5 * lam[t] * (J - 1.0) ** 2)
         if jhat > 0.0:
-            e += scale[t] * mu[t] * _barrier(J, jhat)[0]
+            e += scale[t] * bmod[t] * _barrier(J, jhat)[0]
     return e
 
 
@@ -203,8 +221,7 @@ def _gradient_local(F, C, J, mu_t, lam_t, sc, dmi, t, g, f1):
 
 
 @njit(cache=True)
-def gradient(q, tets, dm_inv, scale, mu, lam, out, jhat=0.0):
-    """out (N, 3) += d(strain energy)/dq."""
+def _gradient(q, tets, dm_inv, scale, mu, lam, out, jhat, bmod):
     F = np.empty((3, 3))
     C = np.empty((3, 3))
     g = np.empty((4, 3))
@@ -214,7 +231,7 @@ def gradient(q, tets, dm_inv, scale, mu, lam, out, jhat=0.0):
         J = _det(F)
         f1 = lam[t] * (J - 1.0) - mu[t]
         if jhat > 0.0:
-            f1 += mu[t] * _barrier(J, jhat)[1]
+            f1 += bmod[t] * _barrier(J, jhat)[1]
         _gradient_local(F, C, J, mu[t], lam[t], scale[t], dm_inv, t, g, f1)
         for a in range(4):
             v = tets[t, a]
@@ -223,10 +240,7 @@ def gradient(q, tets, dm_inv, scale, mu, lam, out, jhat=0.0):
 
 
 @njit(cache=True)
-def gradient_and_hessian(q, tets, dm_inv, scale, mu, lam, weight, block_pos, grad, data, project, jhat=0.0):
-    """grad (N, 3) += d(strain)/dq; data (nnz + 1,) += weight * (PSD-projected if ``project``)
-    per-tet Hessian blocks, scattered through ``block_pos`` (T, 144) (the Pattern's map; the
-    last slot of data collects pinned entries). Returns the smallest det F."""
+def _gradient_and_hessian(q, tets, dm_inv, scale, mu, lam, weight, block_pos, grad, data, project, jhat, bmod):
     F = np.empty((3, 3))
     C = np.empty((3, 3))
     g = np.empty((4, 3))
@@ -250,8 +264,8 @@ def gradient_and_hessian(q, tets, dm_inv, scale, mu, lam, weight, block_pos, gra
         f2 = lt
         if jhat > 0.0:
             _, b1, b2 = _barrier(J, jhat)
-            f1 += mt * b1
-            f2 += mt * b2
+            f1 += bmod[t] * b1
+            f2 += bmod[t] * b2
         _gradient_local(F, C, J, mt, lt, sc, dm_inv, t, g, f1)
         for a in range(4):
             v = tets[t, a]
@@ -266,8 +280,8 @@ def gradient_and_hessian(q, tets, dm_inv, scale, mu, lam, weight, block_pos, gra
         Js = s0 * s1 * s2
         if jhat > 0.0:  # the barrier's derivatives at the SVD's J (the eigensystem's own)
             _, b1, b2 = _barrier(Js, jhat)
-            cc = lt * (Js - 1.0) - mt + mt * b1
-            fs2 = lt + mt * b2
+            cc = lt * (Js - 1.0) - mt + bmod[t] * b1
+            fs2 = lt + bmod[t] * b2
         else:
             cc = lt * (Js - 1.0) - mt
             fs2 = lt
