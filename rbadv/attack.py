@@ -79,6 +79,11 @@ class AttackConfig:
     robust: int = 0
     """K > 0: maximise the mean objective over K perturbed construct starts (``rbadv.robust``,
     seeded by ``seed``; one adjoint each), and evaluate the result over K perturbed demo throws"""
+    inversion_barrier: float | None = None
+    """construct and evaluation with the inversion barrier below this det F (None: the scene's;
+    ``SimOptions.inversion_barrier``)"""
+    inversion_barrier_stiffness: float | None = None
+    """the barrier's modulus [Pa] (None: the scene's; 0: each tet's own)"""
     scene_sha256: str | None = None
     """digest of the scene file and the mesh files it names (:func:`scene_digest`), recorded when
     the run starts; a resumed run refuses a changed scene (None: a run made before it was recorded)"""
@@ -112,6 +117,12 @@ class AttackConfig:
         w = self.orientation_weight
         if w is not None and not (isinstance(w, (int, float)) and math.isfinite(w) and w >= 0):
             bad("orientation_weight", w, "a finite number >= 0 (or unset: the scene's)")
+        j = self.inversion_barrier
+        if j is not None and not (isinstance(j, (int, float)) and 0 <= j < 1):
+            bad("inversion_barrier", j, "a det F threshold in [0, 1) (0: off; unset: the scene's)")
+        k = self.inversion_barrier_stiffness
+        if k is not None and not (isinstance(k, (int, float)) and 0 <= k < math.inf):
+            bad("inversion_barrier_stiffness", k, "a modulus in [0, inf) Pa (0: each tet's own; unset: the scene's)")
         if not (isinstance(self.robust, int) and 0 <= self.robust <= 1000):
             bad("robust", self.robust, "an integer in [0, 1000] (0: no perturbed starts)")
         if self.init_field is not None and not Path(self.init_field).is_file():
@@ -273,7 +284,9 @@ def make_problem(cfg: AttackConfig):
     from .attack_problem import AttackProblem
 
     return AttackProblem(cfg.scene, size=cfg.size, moment_mode=cfg.moment_mode, max_steps=cfg.max_steps,
-                         orientation_weight=cfg.orientation_weight, robust=cfg.robust, robust_seed=cfg.seed)
+                         orientation_weight=cfg.orientation_weight, robust=cfg.robust, robust_seed=cfg.seed,
+                         inversion_barrier=cfg.inversion_barrier,
+                         inversion_barrier_stiffness=cfg.inversion_barrier_stiffness)
 
 
 def default_folder(cfg: AttackConfig) -> Path:

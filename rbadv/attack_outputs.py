@@ -54,7 +54,8 @@ def _evaluation(env, field_path: Path, out: Path, log):
         log("evaluation: rbadv.evaluation is not available; skipped")
         return None
     try:
-        ev = evaluate(env.scene_arg, str(field_path), size=env.size)
+        ev = evaluate(env.scene if getattr(env, "barrier_override", False) else env.scene_arg, str(field_path),
+                      size=env.size)
     except (SimulationError, ValueError) as e:  # the attack's result stays; the failure is reported
         log(f"evaluation failed: {e}")
         return dict(error=str(e))

@@ -124,7 +124,8 @@ class AttackProblem:
     def __init__(self, scene="ball", *, size: str = "full", moment_mode: str = "project",
                  penalty_coefficient: float = 1.0, max_steps: int | None = None, horizon: float | None = None,
                  orientation_weight: float | None = None, newton_tol: float | None = None, linear_solver: str = "auto",
-                 checkpoint: bool = False, robust: int = 0, robust_seed: int = 0):
+                 checkpoint: bool = False, robust: int = 0, robust_seed: int = 0,
+                 inversion_barrier: float | None = None, inversion_barrier_stiffness: float | None = None):
         if moment_mode not in MOMENT_MODES:
             raise ValueError(f"moment_mode: {moment_mode!r} is not one of {MOMENT_MODES}")
         if not (isinstance(penalty_coefficient, (int, float)) and math.isfinite(penalty_coefficient)
@@ -141,7 +142,24 @@ class AttackProblem:
             raise ValueError(f"newton_tol: expected a number > 0 [m/s] or None, got {newton_tol!r}")
         if not (isinstance(robust, int) and not isinstance(robust, bool) and 0 <= robust <= 1000):
             raise ValueError(f"robust: expected a number of perturbed starts in [0, 1000], got {robust!r}")
+        if inversion_barrier is not None and not (isinstance(inversion_barrier, (int, float))
+                                                  and 0 <= inversion_barrier < 1):
+            raise ValueError(f"inversion_barrier: expected a det F threshold in [0, 1) or None, got {inversion_barrier!r}")
+        if inversion_barrier_stiffness is not None and not (isinstance(inversion_barrier_stiffness, (int, float))
+                                                            and 0 <= inversion_barrier_stiffness < math.inf):
+            raise ValueError(f"inversion_barrier_stiffness: expected a modulus in [0, inf) Pa or None, got"
+                             f" {inversion_barrier_stiffness!r}")
         self.scene = load_scene(scene)
+        self.barrier_override = inversion_barrier is not None or inversion_barrier_stiffness is not None
+        """whether the scene's inversion barrier was overridden (the evaluation then runs this scene object)"""
+        if self.barrier_override:
+            from .scenes.schema import with_inversion_barrier
+
+            sc = self.scene
+            jhat = inversion_barrier
+            if jhat is None:
+                jhat = sc.construct.inversion_barrier if sc.construct.inversion_barrier is not None else sc.inversion_barrier
+            self.scene = with_inversion_barrier(sc, jhat, inversion_barrier_stiffness)
         if orientation_weight is None:  # the scene's [objective] orientation_weight, else 1
             orientation_weight = self.scene.objective.get("orientation_weight", 1.0)
         self.orientation_weight = float(orientation_weight)

@@ -92,6 +92,24 @@ def test_cli_rejects_bad_options(scene, tmp_path, capsys):
     assert "init_field" in _one_line(capsys, 2, "attack", scene, "--init-field", str(tmp_path / "missing.npz"),
                                      "--out", str(tmp_path / "y"))
     assert "not a scene file" in _one_line(capsys, 2, "attack", "no-such-scene")
+    assert "inversion_barrier: 1.0 (allowed: a det F threshold in [0, 1)" in _one_line(
+        capsys, 2, "attack", scene, "--inversion-barrier", "1", "--out", str(tmp_path / "w"))
     # --debug: the same mistake raises, with its traceback
     with pytest.raises(ValueError, match="lr"):
         cli(["--debug", "attack", scene, "--lr", "-1", "--out", str(tmp_path / "z")])
+
+
+def test_inversion_barrier_reaches_the_construct_and_the_robust_starts(scene):
+    """``rbadv attack --inversion-barrier J --inversion-barrier-stiffness K`` (AttackConfig fields):
+    the construct's simulator and each perturbed start run with the barrier (the star: its throw
+    tolerates the perturbations); unset: the scene's (off)."""
+    from rbadv.attack import AttackConfig, make_problem
+
+    p = make_problem(AttackConfig(scene="star", size="small", robust=2, inversion_barrier=0.3,
+                                  inversion_barrier_stiffness=1e6))
+    for sm in [p.stage] + [s.stage for s in p.starts]:
+        o = sm.model.options
+        assert (o.inversion_barrier, o.inversion_barrier_stiffness) == (0.3, 1e6)
+    assert p.barrier_override
+    plain = make_problem(AttackConfig(scene=scene, size="small"))
+    assert plain.stage.model.options.inversion_barrier == 0.0 and not plain.barrier_override

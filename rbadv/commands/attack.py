@@ -40,13 +40,19 @@ def add_arguments(p):
     p.add_argument("--robust", type=int, default=None, metavar="K",
                    help="maximise the mean objective over K perturbed construct starts, and evaluate over K"
                         " perturbed demo throws (default 0: the nominal start only)")
+    p.add_argument("--inversion-barrier", type=float, default=None, metavar="JHAT",
+                   help="construct and evaluation with the inversion barrier below det F = JHAT in [0, 1)"
+                        " (default: the scene's integrator.inversion_barrier; 0: off)")
+    p.add_argument("--inversion-barrier-stiffness", type=float, default=None, metavar="PA",
+                   help="the barrier's modulus [Pa] (default: the scene's; 0: each tet's own alpha^3 mu)")
     p.add_argument("--no-evaluate", action="store_true", help="skip the evaluation at the end")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
 
 
 _OPTIONS = {"size": "size", "iterations": "iterations", "lr": "lr", "seed": "seed", "init_noise": "init_noise",
             "checkpoint_every": "checkpoint_every", "max_steps": "max_steps",
-            "orientation_weight": "orientation_weight", "init_field": "init_field", "robust": "robust"}
+            "orientation_weight": "orientation_weight", "init_field": "init_field", "robust": "robust",
+            "inversion_barrier": "inversion_barrier", "inversion_barrier_stiffness": "inversion_barrier_stiffness"}
 
 
 def config_from_args(args):
