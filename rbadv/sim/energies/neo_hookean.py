@@ -134,11 +134,12 @@ def eigensystem(F, mu, lam, jhat: float = 0.0, bmod=None):
     J = s0 * s1 * s2
     c = lam * (J - 1.0) - mu
     f2 = lam
+    k = lam * (2.0 * J - 1.0) - mu  # c + J f2 (so written without the barrier: unchanged to the bit)
     if jhat > 0:
         _, b1, b2 = volume_barrier(J, jhat)
         bm = mu if bmod is None else bmod
         c, f2 = c + bm * b1, f2 + bm * b2
-    k = c + J * f2
+        k = c + J * f2
     A = torch.empty(T, 3, 3, dtype=F.dtype)
     A[:, 0, 0] = mu + f2 * (s1 * s2) ** 2
     A[:, 1, 1] = mu + f2 * (s0 * s2) ** 2

@@ -282,10 +282,11 @@ def _gradient_and_hessian(q, tets, dm_inv, scale, mu, lam, weight, block_pos, gr
             _, b1, b2 = _barrier(Js, jhat)
             cc = lt * (Js - 1.0) - mt + bmod[t] * b1
             fs2 = lt + bmod[t] * b2
-        else:
+            kk = cc + Js * fs2
+        else:  # stable Neo-Hookean alone, in the arithmetic it always had (results unchanged to the bit)
             cc = lt * (Js - 1.0) - mt
             fs2 = lt
-        kk = cc + Js * fs2
+            kk = lt * (2.0 * Js - 1.0) - mt
         A[0, 0] = mt + fs2 * (s1 * s2) ** 2
         A[1, 1] = mt + fs2 * (s0 * s2) ** 2
         A[2, 2] = mt + fs2 * (s0 * s1) ** 2
