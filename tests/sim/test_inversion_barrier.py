@@ -177,3 +177,26 @@ def test_option_range():
     for bad in (-1.0, float("inf")):
         with pytest.raises(ValueError, match="inversion_barrier_stiffness"):
             SimOptions(inversion_barrier_stiffness=bad).validate()
+
+
+def test_an_inverting_newton_start_is_pulled_back():
+    """``Simulator._uninverted_guess``: a start that inverts a tet is moved back along the segment
+    from the step's start to 0.8 of the first det F = 0 (without handles)."""
+    from rbadv.sim.model import BodySpec, SimOptions, build_model
+    from rbadv.sim.simulator import Material, Simulator
+    from simhelpers import grid_box
+
+    m = grid_box(size=(0.1, 0.1, 0.1), cells=(1, 1, 1))
+    model = build_model([BodySpec("b", m)], options=SimOptions(inversion_barrier=0.5, gravity=None))
+    T = m.num_tets
+    f = lambda x: torch.full((T,), float(x), dtype=torch.float64)  # noqa: E731
+    sim = Simulator(model, Material(f(1e6), f(0.3), f(1000.0), f(1.0)))
+    st = sim.initial_state()
+    q = st.q.copy()
+    top = q[:, 2] > 0.05
+    q[top, 2] -= 0.15  # the top face through the bottom: every tet inverted
+    assert sim.min_det_F(q) < 0
+    g = sim._uninverted_guess(st, q)
+    a = nh_kernels.inversion_free_step(st.q, q - st.q, model.tets, sim._k_dmi, 1.0)
+    np.testing.assert_allclose(g, st.q + 0.8 * a * (q - st.q))
+    assert 0 < sim.min_det_F(g) < 1
