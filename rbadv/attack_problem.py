@@ -155,11 +155,7 @@ class AttackProblem:
         if self.barrier_override:
             from .scenes.schema import with_inversion_barrier
 
-            sc = self.scene
-            jhat = inversion_barrier
-            if jhat is None:
-                jhat = sc.construct.inversion_barrier if sc.construct.inversion_barrier is not None else sc.inversion_barrier
-            self.scene = with_inversion_barrier(sc, jhat, inversion_barrier_stiffness)
+            self.scene = with_inversion_barrier(self.scene, inversion_barrier, inversion_barrier_stiffness)
         if orientation_weight is None:  # the scene's [objective] orientation_weight, else 1
             orientation_weight = self.scene.objective.get("orientation_weight", 1.0)
         self.orientation_weight = float(orientation_weight)

@@ -88,10 +88,7 @@ def run(args) -> int:
     if args.inversion_barrier is not None or args.inversion_barrier_stiffness is not None:
         from rbadv.scenes.schema import with_inversion_barrier
 
-        jhat = args.inversion_barrier
-        if jhat is None:
-            jhat = scene.demo.inversion_barrier if scene.demo.inversion_barrier is not None else scene.inversion_barrier
-        scene = with_inversion_barrier(scene, jhat, args.inversion_barrier_stiffness)
+        scene = with_inversion_barrier(scene, args.inversion_barrier, args.inversion_barrier_stiffness)
     default = Path("logs") / f"evaluate-{scene.name}-{args.size}-{timestamp()}"
     out = claim(args.out, default, command="evaluate", force=args.force, log=lambda m: print(m, file=sys.stderr))
     redirect = _stdout_to_stderr() if args.json else contextlib.nullcontext()

@@ -377,14 +377,13 @@ def parse_scene(data: dict, path: str) -> Scene:
                  **integrator, calibration_stage=cal_stage, calibration_restitution=cal_e, calibration_reason=cal_why)
 
 
-def with_inversion_barrier(scene: Scene, jhat: float, stiffness: float | None = None) -> Scene:
-    """A copy of ``scene`` whose stages all run with SimOptions.inversion_barrier = jhat (and
-    inversion_barrier_stiffness = stiffness [Pa] unless None: the scene's)."""
+def with_inversion_barrier(scene: Scene, jhat: float | None = None, stiffness: float | None = None) -> Scene:
+    """A copy of ``scene`` whose stages all run with SimOptions.inversion_barrier = jhat and
+    inversion_barrier_stiffness = stiffness [Pa]; a None keeps the scene's setting."""
     import dataclasses
 
-    keys = dict(inversion_barrier=float(jhat))
-    if stiffness is not None:
-        keys["inversion_barrier_stiffness"] = float(stiffness)
+    keys = {k: float(v) for k, v in (("inversion_barrier", jhat), ("inversion_barrier_stiffness", stiffness))
+            if v is not None}
     none = {k: None for k in keys}
     return dataclasses.replace(scene, **keys, construct=dataclasses.replace(scene.construct, **none),
                                demo=dataclasses.replace(scene.demo, **none))
