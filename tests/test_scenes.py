@@ -59,6 +59,8 @@ def _data(name):
      "outcome.when", "(allowed: end, entered)"),
     (lambda d: d.__setitem__("outcome", dict(rule="in_bin", center=[0, 0, 0], inner_size=[1, 0, 1])),
      "outcome.inner_size", "positive"),
+    (lambda d: d.__setitem__("outcome", dict(rule="stack_standing", body="x", max_tilt_deg=20, min_height=0.1,
+                                             max_speed=0.0)), "outcome.max_speed", "(0, inf]"),
     (lambda d: d.__setitem__("colour", "red"), "colour", "unknown key"),
     (lambda d: d["physics"].__setitem__("eps_v", 0.0), "physics.eps_v", "outside"),
     (lambda d: d["demo"].__setitem__("eps_v", -1.0), "demo.eps_v", "outside"),
@@ -171,7 +173,8 @@ def _rt(com):
 
 
 def test_outcome_rules():
-    """Hoop: crossing the rim plane downward inside the rim; bin: ending inside; direction."""
+    """Hoop: crossing the rim plane downward inside the rim; bin: ending inside; a stack standing
+    (upright, high and, with max_speed, at rest); direction."""
     hoop = dict(rule="through_hoop", center=[0, -0.381, 3.048], inner_radius=0.2286)
     through = _rt([[0.0, -0.38, 3.3], [0.0, -0.38, 3.0], [0.0, -0.38, 2.5]])
     beside = _rt([[0.5, -0.38, 3.3], [0.5, -0.38, 3.0], [0.5, -0.38, 2.5]])
@@ -189,6 +192,16 @@ def test_outcome_rules():
     assert o["success"] and not o["inside_at_end"] and o["first_inside_t"] == pytest.approx(0.01)
     over = {"x": _rt([[0, 0, 1], [0, -13.0, 1.5], [0, -17.0, 0.5]])}  # above the rim, then beyond
     assert not evaluate_outcome(dict(b, when="entered"), over)["success"]
+    st = dict(rule="stack_standing", body="top", max_tilt_deg=20.0, min_height=0.1)
+    up = _rt([[0, 0, 0.128], [0, 0, 0.29]])
+    up.lin_vel[-1] = [0.0, 0.0, 1.1]  # upright and high, but flying
+    assert evaluate_outcome(st, {"top": up})["success"]  # without max_speed: only tilt and height
+    o = evaluate_outcome(dict(st, max_speed=0.25), {"top": up})
+    assert not o["success"] and o["label"] == "top cube still moving" and o["final_speed"] == pytest.approx(1.1)
+    up.lin_vel[-1] = [0.0, 0.05, 0.0]
+    assert evaluate_outcome(dict(st, max_speed=0.25), {"top": up})["label"] == "stack stands"
+    low = _rt([[0, 0, 0.128], [0, 0, 0.05]])
+    assert evaluate_outcome(dict(st, max_speed=0.25), {"top": low})["label"] == "top cube fell"
     d = evaluate_outcome(dict(rule="direction", body="x", after=0.0), {"x": _rt([[0, 0, 0], [1, 1, 0]])})
     assert np.allclose(d["direction"], [2**-0.5, 2**-0.5, 0])
 

@@ -9,7 +9,9 @@ Rules (``scene.outcome.rule``):
   the default) or at some sample (``when = "entered"``: it went into the bin, whatever it
   did after — a bouncy frictionless body leaves any bin of plausible size again).
 - ``stack_standing``: the named body's tilt (angle between its rest z axis and world z)
-  stays below ``max_tilt_deg`` and its centre above ``min_height`` at the end.
+  stays below ``max_tilt_deg`` and its centre above ``min_height`` at the end; with
+  ``max_speed`` its centre also moves slower than that at the end (a cube thrown upright into
+  the air is not standing).
 - ``direction``: the direction of the body's centre-of-mass motion after ``after`` seconds
   from the stage start (for angle comparisons; no pass/fail).
 """
@@ -94,9 +96,12 @@ def evaluate_outcome(outcome: dict, motions: dict[str, RigidTrajectory]) -> dict
     if rule == "stack_standing":
         rt = motions[outcome["body"]]
         tilt = float(tilt_deg(rt.quat)[-1])
-        ok = tilt < float(outcome["max_tilt_deg"]) and rt.com[-1, 2] > float(outcome["min_height"])
-        return dict(rule=rule, success=bool(ok), label="stack stands" if ok else "top cube fell", tilt_deg=tilt,
-                    final_height=float(rt.com[-1, 2]))
+        speed = float(np.linalg.norm(rt.lin_vel[-1]))
+        fell = not (tilt < float(outcome["max_tilt_deg"]) and rt.com[-1, 2] > float(outcome["min_height"]))
+        moving = "max_speed" in outcome and not speed < float(outcome["max_speed"])
+        label = "top cube fell" if fell else "top cube still moving" if moving else "stack stands"
+        return dict(rule=rule, success=not (fell or moving), label=label, tilt_deg=tilt,
+                    final_height=float(rt.com[-1, 2]), final_speed=speed)
     rt = motions[outcome["body"]]
     d = motion_direction(rt, float(outcome.get("after", 0.0)))
     return dict(rule=rule, success=None, label="direction", direction=d.tolist())

@@ -441,10 +441,12 @@ def _check_outcome(o: _Reader, rule: str):
             o.err("inner_size", "must be positive [m]")
         o.str("when", "end", choices=("end", "entered"))
     elif rule == "stack_standing":
-        o.unknown(["rule", "body", "max_tilt_deg", "min_height"])
+        o.unknown(["rule", "body", "max_tilt_deg", "min_height", "max_speed"])
         o.str("body")
         o.num("max_tilt_deg", lo=0, hi=180, lo_open=True)
         o.num("min_height", lo=-math.inf)
+        if "max_speed" in o.data:  # [m/s]: standing also means at rest
+            o.num("max_speed", lo=0, lo_open=True)
     else:
         o.unknown(["rule", "body", "after", "effect_deg"])
         o.str("body")
