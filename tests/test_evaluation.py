@@ -228,10 +228,9 @@ def test_calibration_on_the_demo_stage(tmp_path):
 
 def test_calibration_to_a_stated_restitution(tmp_path):
     """[calibration] restitution: no FEM run, the engines are tuned to the stated e (the record's
-    target says the scene stated it, and why); the cubes' scene states e = 0."""
+    target says the scene stated it, and why)."""
     import dataclasses
 
-    assert load_scene("cubes").calibration_restitution == 0.0
     ball = dataclasses.replace(load_scene("ball"), calibration_restitution=0.5, calibration_reason="a test")
     cal = calibrate_scene(ball, "small", cache_dir=tmp_path)
     t = cal["target"]
@@ -241,7 +240,8 @@ def test_calibration_to_a_stated_restitution(tmp_path):
     assert "stated by the scene e = 0.5000" in _calibration_line(cal)
     # e = 0: each engine's dissipative end, not the first setting whose slow rebound rounds to 0
     # (PyBullet's 0.1 m/s drop gives e = 0 from restitution 0.25 down; the struck stack then tips)
-    cubes = calibrate_scene(load_scene("cubes"), "small", cache_dir=tmp_path)
+    cubes = calibrate_scene(dataclasses.replace(load_scene("cubes"), calibration_restitution=0.0,
+                                                calibration_reason="a test"), "small", cache_dir=tmp_path)
     assert cubes["pybullet"]["value"] == 0.0 and cubes["mujoco"]["value"] == knob_params("mujoco", 1.0).damping
 
 
