@@ -75,6 +75,7 @@ def _throw(scene, size: str, field, calib: dict, steps: int, progress: bool) -> 
     direction per run (None where a run failed)."""
     from rbadv.errors import SimulationError
     from rbadv.evaluation import ENGINES, _run_fem, _run_rigid, angle_rule, direction_after, params_from_dict
+    from rbadv.evaluation.runs import is_reference_material
     from rbadv.rigid.from_scene import rigid_scene_from_stage
     from rbadv.scenes.build import build_stage
     from rbadv.scenes.outcome import evaluate_outcome
@@ -88,7 +89,11 @@ def _throw(scene, size: str, field, calib: dict, steps: int, progress: bool) -> 
             mo, _ = _run_rigid(engine, rigid_scene_from_stage(sm, which, f), params)
             out[f"{engine}_{which}"] = dict(outcome=evaluate_outcome(scene.outcome, mo),
                                             direction=direction_after(mo[body], after or 0.0).tolist())
+    same = is_reference_material(sm, field)
     for which in ("reference", "adversarial"):
+        if which == "adversarial" and same and out["fem_reference"]["outcome"] is not None:
+            out["fem_adversarial"] = dict(out["fem_reference"], wall_s=0.0, same_as="fem_reference")
+            continue
         try:
             _, mo, wall = _run_fem(scene, size, which, field, steps, progress)
         except SimulationError as e:

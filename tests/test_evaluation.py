@@ -310,6 +310,29 @@ def test_evaluate_json_with_short_fem_run(tmp_path, capfd):
     assert (out / "evaluation.rrd").exists() and (out / "evaluation.mcap").exists()
 
 
+def test_the_reference_material_reuses_the_reference_fem_run(tmp_path, capfd):
+    """--material reference: the adversarial FEM run is the reference's (marked ``same_as``, no
+    second rollout); a field that differs in one tet is simulated on its own."""
+    from rbadv.cli import main
+    from rbadv.evaluation.runs import is_reference_material
+    from rbadv.scenes.build import build_stage
+
+    rc = main(["evaluate", "star", "--size", "small", "--duration", "0.03", "--no-calibration", "--no-logs",
+               "--json", "--out", str(tmp_path / "run")])
+    cap = capfd.readouterr()
+    assert rc == 0, cap.err
+    runs = json.loads(cap.out)["runs"]
+    assert runs["fem_adversarial"]["same_as"] == "fem_reference" and runs["fem_adversarial"]["wall_s"] == 0.0
+    assert "same_as" not in runs["fem_reference"] and runs["fem_reference"]["wall_s"] > 0
+    assert runs["fem_adversarial"]["final_com"] == runs["fem_reference"]["final_com"]
+    scene = load_scene("star")
+    sm = build_stage(scene, "demo", size="small")
+    fld = resolve_material(scene, "reference", "small").field
+    assert is_reference_material(sm, fld)
+    fld.E[0] *= 1.0 + 1e-12
+    assert not is_reference_material(sm, fld)
+
+
 def test_bad_material_spec_is_rejected(stages):
     """An unknown --material, a bad seed, or a field of another size raise ValueError naming it."""
     scene = stages["ball"].scene

@@ -5,7 +5,9 @@ and sampled every stage step h from 0 (:data:`RUN_NAMES`):
   ``pybullet_adversarial``: the rigid engines (``rbadv.rigid.from_scene``), bodies given the
   ten moments of the reference material or of the adversarial field;
 - ``fem_stiff`` (E = 1e13 Pa baseline), ``fem_reference``, ``fem_adversarial``: the FEM, read
-  as rigid motions by ``rbadv.scenes.outcome.rigid_motion``.
+  as rigid motions by ``rbadv.scenes.outcome.rigid_motion``. When the adversarial field is
+  the reference material tet for tet, ``fem_adversarial`` is the reference's run (its entry
+  says ``same_as``), not a second rollout.
 
 Every run's entry records its status, wall time and energy check (``rbadv.rigid.energy``).
 """
@@ -189,6 +191,15 @@ def run_fem(demo: DemoStage, fld, runs: Runs, say, *, skip: bool = False, progre
         if skip:
             runs.entries[name] = dict(status="skipped", outcome=None)
             continue
+        if which == "adversarial" and _is_reference(demo, fld) and runs.entries["fem_reference"]["status"] == "ok":
+            # the same material, model and start: the reference's run, not a second one
+            runs.fem[name] = traj = runs.fem["fem_reference"]
+            runs.motions[name] = {n: rigid_motion(traj, n, source=name) for n in traj.body_names}
+            runs.entries[name] = dict(runs.entries["fem_reference"], wall_s=0.0, s_per_step=0.0,
+                                      same_as="fem_reference")
+            runs.energies[name] = runs.energies["fem_reference"]
+            say(f"[{scene.name}] {name}: the reference material, so the fem_reference run")
+            continue
         say(f"[{scene.name}] {name}: {steps} steps of h = {scene.demo.h} s ...")
         t1 = time.perf_counter()
         try:
@@ -213,6 +224,23 @@ def run_fem(demo: DemoStage, fld, runs: Runs, say, *, skip: bool = False, progre
         rs = demo.rigid[which] if which in demo.rigid else demo.rigid_scene(which)
         runs.energies[name] = _record_energy(runs.entries[name], mo, rs, demo.kinematic)
         say(f"[{scene.name}] {name}: {wall:.1f} s ({wall / steps:.3f} s/step)" + _energy_words(runs.entries[name]))
+
+
+def is_reference_material(sm, fld) -> bool:
+    """Whether the adversarial field gives every tet of stage model ``sm`` exactly the
+    reference's material (then its FEM run is the reference's)."""
+    import torch
+
+    if fld is None:
+        return False
+    a, r = sm.material("adversarial", fld), sm.material("reference")
+    return all(torch.equal(getattr(a, k), getattr(r, k)) for k in ("E", "nu", "rho", "alpha"))
+
+
+def _is_reference(demo: DemoStage, fld) -> bool:
+    from rbadv.scenes.build import build_stage
+
+    return is_reference_material(build_stage(demo.scene, "demo", size=demo.size), fld)
 
 
 def record_outcomes(scene, runs: Runs) -> None:
