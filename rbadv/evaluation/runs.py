@@ -191,7 +191,8 @@ def run_fem(demo: DemoStage, fld, runs: Runs, say, *, skip: bool = False, progre
         if skip:
             runs.entries[name] = dict(status="skipped", outcome=None)
             continue
-        if which == "adversarial" and _is_reference(demo, fld) and runs.entries["fem_reference"]["status"] == "ok":
+        if (which == "adversarial" and runs.entries["fem_reference"]["status"] == "ok"
+                and is_reference_material(demo.stage_model, fld)):
             # the same material, model and start: the reference's run, not a second one
             runs.fem[name] = traj = runs.fem["fem_reference"]
             runs.motions[name] = {n: rigid_motion(traj, n, source=name) for n in traj.body_names}
@@ -235,12 +236,6 @@ def is_reference_material(sm, fld) -> bool:
         return False
     a, r = sm.material("adversarial", fld), sm.material("reference")
     return all(torch.equal(getattr(a, k), getattr(r, k)) for k in ("E", "nu", "rho", "alpha"))
-
-
-def _is_reference(demo: DemoStage, fld) -> bool:
-    from rbadv.scenes.build import build_stage
-
-    return is_reference_material(build_stage(demo.scene, "demo", size=demo.size), fld)
 
 
 def record_outcomes(scene, runs: Runs) -> None:
