@@ -112,7 +112,8 @@ class AttackProblem:
     the stage's duration; tests use a few). horizon: tau [s] of the divergence's velocity term
     (None: demo minus construct duration). orientation_weight: w >= 0 of the divergence's
     non-centre-of-mass part (None: the scene's ``[objective] orientation_weight``, else 1).
-    newton_tol: override of the scene's Newton tolerance [m/s].
+    newton_tol: override of the scene's Newton tolerance [m/s]. factor_reuse_cg: override of
+    ``SimOptions.factor_reuse_cg`` (0: factorise every Newton iteration).
     linear_solver: the simulator's backend ("auto": CHOLMOD, except in a forked child process where
     CHOLMOD's OpenMP hangs: cholespy, else scipy). checkpoint: the adjoint's low-memory mode
     (refactorise in backward). robust: K > 0 scores an action by the mean over K construct stages
@@ -125,7 +126,8 @@ class AttackProblem:
                  penalty_coefficient: float = 1.0, max_steps: int | None = None, horizon: float | None = None,
                  orientation_weight: float | None = None, newton_tol: float | None = None, linear_solver: str = "auto",
                  checkpoint: bool = False, robust: int = 0, robust_seed: int = 0,
-                 inversion_barrier: float | None = None, inversion_barrier_stiffness: float | None = None):
+                 inversion_barrier: float | None = None, inversion_barrier_stiffness: float | None = None,
+                 factor_reuse_cg: int | None = None):
         if moment_mode not in MOMENT_MODES:
             raise ValueError(f"moment_mode: {moment_mode!r} is not one of {MOMENT_MODES}")
         if not (isinstance(penalty_coefficient, (int, float)) and math.isfinite(penalty_coefficient)
@@ -170,6 +172,8 @@ class AttackProblem:
         opts = dict(linear_solver=linear_solver)
         if newton_tol is not None:
             opts["newton_tol"] = float(newton_tol)
+        if factor_reuse_cg is not None:
+            opts["factor_reuse_cg"] = int(factor_reuse_cg)
         self._options = opts
         self.stage = build_stage(self.scene, "construct", size=size, linear_solver=linear_solver, options=opts)
         self.steps = self.stage.steps if max_steps is None else min(self.stage.steps, max_steps)
@@ -214,7 +218,8 @@ class AttackProblem:
             self.starts = [AttackProblem(perturbed_scene(self.scene, rng, "construct"), size=size,
                                          moment_mode=moment_mode, penalty_coefficient=penalty_coefficient,
                                          max_steps=max_steps, horizon=horizon, orientation_weight=orientation_weight,
-                                         newton_tol=newton_tol, linear_solver=linear_solver, checkpoint=checkpoint)
+                                         newton_tol=newton_tol, linear_solver=linear_solver, checkpoint=checkpoint,
+                                         factor_reuse_cg=factor_reuse_cg)
                            for _ in range(self.robust)]
 
     @property
@@ -358,7 +363,8 @@ class AttackProblem:
         mean = lambda key: float(np.mean([getattr(e, key) for e in evs]))  # noqa: E731
         e0 = evs[0]
         diag = {k: sum(e.diagnostics[k] for e in evs)
-                for k in ("newton_iterations", "internal_steps", "retries", "rejected_steps") if k in e0.diagnostics}
+                for k in ("newton_iterations", "internal_steps", "retries", "rejected_steps", "factorizations",
+                          "newton_cg_iterations") if k in e0.diagnostics}
         diag.update(steps=e0.diagnostics["steps"], starts=len(evs), min_det_F=min(e.diagnostics["min_det_F"] for e in evs),
                     start_objectives=[e.objective for e in evs])
         timings = {k: sum(e.timings[k] for e in evs) for k in e0.timings}
@@ -427,6 +433,8 @@ class AttackProblem:
                     max_step_newton_iterations=int(max((d["newton_iterations"] for d in fw), default=0)),
                     forward_s=float(sum(d["wall_s"] for d in fw)), backward_s=backward_s,
                     cg_iterations=int(sum(max(d.get("cg_iterations", 0), 0) for d in bw)),
+                    factorizations=int(sum(d.get("factorizations", 0) for d in fw)),
+                    newton_cg_iterations=int(sum(d.get("cg_iterations", 0) for d in fw)),
                     min_det_F=self._min_det_F(qn), internal_steps=len(fw), schedule=rec["schedule"])
         return qn, vn, float(penalty_t.detach()), grad, diag, None
 

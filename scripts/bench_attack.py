@@ -11,7 +11,8 @@ on this machine. Writes JSON:
 
 ``--profile PATH`` writes a pyinstrument profile of the timed evaluation (needs pyinstrument).
 ``scenes.<scene>.{tets, steps, substeps, newton_iterations, forward_s, backward_s, iteration_s,
-factorizations, factorization_ms_median, peak_rss_mb}`` and ``bench_sim``.
+factorizations, factorization_ms_median, peak_rss_mb, factor_reuse_cg, newton_cg_iterations}`` and
+``bench_sim``. ``--factor-reuse-cg 0`` times the factorise-every-iteration Newton.
 """
 from __future__ import annotations
 
@@ -28,24 +29,25 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 
 
-def _one(scene: str, size: str, seed: int, threads: int | None, profile: str | None, q) -> None:
+def _one(scene: str, size: str, seed: int, threads: int | None, profile: str | None, reuse: int | None, q) -> None:
     try:
         from rbadv.threads import apply_thread_policy
 
         apply_thread_policy(threads)
-        q.put(_measure(scene, size, seed, profile))
+        q.put(_measure(scene, size, seed, profile, reuse))
     except Exception as e:  # noqa: BLE001 - reported as the scene's row
         q.put(dict(failed=f"{type(e).__name__}: {e}"[:400]))
 
 
-def _measure(scene: str, size: str, seed: int, profile: str | None = None) -> dict:
+def _measure(scene: str, size: str, seed: int, profile: str | None = None, reuse: int | None = None) -> dict:
     import torch
 
-    from rbadv.attack import AttackConfig, initial_field, make_problem
+    from rbadv.attack import AttackConfig, initial_field
+    from rbadv.attack_problem import AttackProblem
     from rbadv.sim import linear
 
     cfg = AttackConfig(scene, size=size, seed=seed)
-    env = make_problem(cfg)
+    env = AttackProblem(cfg.scene, size=size, factor_reuse_cg=reuse)
     x = initial_field(env, cfg)
     env.evaluate(x, gradients=True)  # warm-up
     times = []
@@ -77,17 +79,19 @@ def _measure(scene: str, size: str, seed: int, profile: str | None = None) -> di
                 substeps=int(d.get("internal_steps", d["steps"])), newton_iterations=int(d["newton_iterations"]),
                 forward_s=float(ev.timings["forward_s"]), backward_s=float(ev.timings["backward_s"]),
                 iteration_s=wall, backward_over_forward=float(ev.timings["backward_s"] / ev.timings["forward_s"]),
+                factor_reuse_cg=int(env.stage.model.options.factor_reuse_cg),
+                newton_cg_iterations=int(d.get("newton_cg_iterations", 0)),
                 factorizations=len(times), factorization_ms_median=float(np.median(times) * 1e3) if times else None,
                 peak_rss_mb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
                 torch_threads=torch.get_num_threads(), objective=float(ev.objective))
 
 
-def _bench_sim(tets: int) -> dict:
+def _bench_sim(tets: int, reuse: int | None) -> dict:
     sys.path.insert(0, str(REPO / "scripts"))
     import bench_sim
 
     out = REPO / "logs" / "bench_attack_sim.json"
-    bench_sim.main(["--tets", str(tets), "--json", str(out)])
+    bench_sim.main(["--tets", str(tets), "--json", str(out)] + ([] if reuse is None else ["--factor-reuse-cg", str(reuse)]))
     return json.loads(out.read_text())
 
 
@@ -99,6 +103,8 @@ def main(argv=None) -> int:
     ap.add_argument("--threads", type=int, default=None)
     ap.add_argument("--sim-tets", type=int, default=2000, help="bench_sim's drop in the same run (0: skip)")
     ap.add_argument("--json", type=Path, default=REPO / "logs" / "bench_attack.json")
+    ap.add_argument("--factor-reuse-cg", type=int, default=None, metavar="K",
+                    help="SimOptions.factor_reuse_cg for the attack and the drop (default: the simulator's; 0: off)")
     ap.add_argument("--profile", default=None, metavar="PATH",
                     help="pyinstrument profile of the timed iteration, as text ({scene} in PATH: the scene)")
     args = ap.parse_args(argv)
@@ -108,7 +114,7 @@ def main(argv=None) -> int:
     ctx = mp.get_context("spawn")
     for s in [x for x in args.scenes.split(",") if x]:
         q = ctx.Queue()
-        p = ctx.Process(target=_one, args=(s, args.size, args.seed, args.threads, args.profile, q))
+        p = ctx.Process(target=_one, args=(s, args.size, args.seed, args.threads, args.profile, args.factor_reuse_cg, q))
         p.start()
         row = q.get()
         p.join()
@@ -116,7 +122,7 @@ def main(argv=None) -> int:
         print(f"[{s}] {row}", file=sys.stderr, flush=True)
         write_json(args.json, result)
     if args.sim_tets:
-        result["bench_sim"] = _bench_sim(args.sim_tets)
+        result["bench_sim"] = _bench_sim(args.sim_tets, args.factor_reuse_cg)
     write_json(args.json, result)
     print(f"wrote {args.json}", file=sys.stderr)
     return 0

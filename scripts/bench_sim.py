@@ -23,6 +23,8 @@ def main(argv=None) -> int:
     ap.add_argument("--steps", type=int, default=25)
     ap.add_argument("--h", type=float, default=0.01)
     ap.add_argument("--linear-solver", default="auto")
+    ap.add_argument("--factor-reuse-cg", type=int, default=None, metavar="K",
+                    help="SimOptions.factor_reuse_cg (default: the simulator's; 0: factorise every Newton iteration)")
     ap.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
     args = ap.parse_args(argv)
     import torch
@@ -32,7 +34,8 @@ def main(argv=None) -> int:
     from rbadv.sim.drop import drop_simulator
     from rbadv.sim.model import SimOptions
 
-    sim = drop_simulator(target_tets=args.tets, options=SimOptions(h=args.h, linear_solver=args.linear_solver))
+    kw = {} if args.factor_reuse_cg is None else dict(factor_reuse_cg=args.factor_reuse_cg)
+    sim = drop_simulator(target_tets=args.tets, options=SimOptions(h=args.h, linear_solver=args.linear_solver, **kw))
     mdl = sim.model
     fact_ms = []
     solver = sim.solver
@@ -57,6 +60,8 @@ def main(argv=None) -> int:
     out = dict(
         tets=mdl.num_tets, vertices=mdl.num_vertices, dofs=3 * mdl.num_vertices, steps=args.steps,
         newton_iterations=iters, wall_s=wall, linear_solver=solver.name,
+        factor_reuse_cg=int(mdl.options.factor_reuse_cg), factorizations=len(fact_ms),
+        cg_iterations=int(np.nansum(d["cg_iterations"])),
         torch_threads=torch.get_num_threads(),
         factorization_ms_median=float(np.median(fact_ms)),
         per_iteration_ms_median=float(np.median(per_iter)),
@@ -69,6 +74,11 @@ def main(argv=None) -> int:
         nan_seen=bool(not np.isfinite(tr.positions).all()),
     )
     out["per_iteration_over_factorization"] = out["per_iteration_ms_median"] / out["factorization_ms_median"]
+    # with factor reuse most iterations factorise nothing: the time per iteration against the
+    # factorisations the run needed, and the assembly's and line search's share of them
+    out["factorizations_per_iteration"] = len(fact_ms) / max(iters, 1)
+    out["assembly_over_factorization"] = split["assembly"] / max(split["factorization"], 1e-12)
+    out["line_search_over_factorization"] = split["line_search"] / max(split["factorization"], 1e-12)
     args.json.parent.mkdir(parents=True, exist_ok=True)
     args.json.write_text(json.dumps(out, indent=2))
     for k, v in out.items():

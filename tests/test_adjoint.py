@@ -135,8 +135,10 @@ def _scene(name):
 class _Check:
     """A scene, a random loss and its adjoint gradient, with FD along random directions."""
 
-    def __init__(self, name, friction_lag="differentiate", seed=0, checkpoint=False):
+    def __init__(self, name, friction_lag="differentiate", seed=0, checkpoint=False, factor_reuse_cg=None):
         self.model, self.m0, self.steps, vscale = _scene(name)
+        if factor_reuse_cg is not None:
+            self.model.options.factor_reuse_cg = factor_reuse_cg
         self.lag, self.checkpoint = friction_lag, checkpoint
         self.seed = seed
         self.rng = np.random.default_rng(seed)
@@ -315,6 +317,22 @@ def test_checkpoint_mode_gives_the_same_gradient():
         for s in st:  # an exact factor makes CG converge at once; a reused one within its budget
             assert s["preconditioner"] in ("refactorised", "reused")
             assert s["cg_iterations"] <= (2 if s["preconditioner"] == "refactorised" else 15)
+
+
+def test_factor_reuse_gives_the_same_gradient():
+    """SimOptions.factor_reuse_cg (on by default, so every FD test here runs with it): Newton's
+    solves by CG on the last factorisation, each tape still keeping its own final matrix's
+    factor. The gradients equal those of factorising every Newton iteration to 1e-6 relative, on
+    a plane impact and on a sliding block with friction, and the forward factorised less often."""
+    for name in ("impact", "friction"):
+        a = _Check(name, factor_reuse_cg=0)
+        b = _check(name)
+        assert b.model.options.factor_reuse_cg > 0
+        ga = torch.cat([g.reshape(-1) for g in a.grads])
+        gb = torch.cat([g.reshape(-1) for g in b.grads])
+        assert float((ga - gb).norm() / ga.norm()) < 1e-6, name
+        nf = lambda c: sum(d["factorizations"] for d in c.record["forward"])  # noqa: E731
+        assert 0 < nf(b) < nf(a), (name, nf(a), nf(b))
 
 
 def test_bdf1_rollout():

@@ -313,6 +313,46 @@ def test_linear_backends_agree(backend):
     assert np.abs(out[0] - out[1]).max() < 1e-10
 
 
+def test_factor_reuse_gives_the_factorised_answer_with_fewer_factorisations():
+    """SimOptions.factor_reuse_cg: a bounce with the last factorisation as a CG preconditioner
+    ends where factorising every Newton iteration ends (to 1e-9 m; CG stops at 1e-10), with the
+    same Newton iterations, and factorises less than half as often."""
+    m = ball(radius=0.05, center=(0, 0, 0.06))
+    out = {}
+    for k in (0, 10):
+        sim = _sim([BodySpec("b", m, velocity=np.array([0.3, 0, -2.0]))], planes=[Plane(Z, np.zeros(3))], h=0.005,
+                   factor_reuse_cg=k)
+        out[k] = sim.rollout(12)
+    d0, d1 = out[0].diagnostics, out[10].diagnostics
+    assert np.abs(out[0].positions - out[10].positions).max() < 1e-9
+    assert d0["newton_iterations"].sum() == d1["newton_iterations"].sum()
+    assert d0["factorizations"].sum() >= d0["newton_iterations"].sum()
+    assert 0 < d1["factorizations"].sum() < 0.5 * d0["factorizations"].sum()
+    assert d1["cg_iterations"].sum() > 0 and d0["cg_iterations"].sum() == 0
+    assert out[0].diagnostics["min_distance_m"].min() < 1e-3  # it touched the plane
+
+
+def test_lagged_solve_converges_or_declines():
+    """rbadv.sim.newton.lagged_solve: CG on A preconditioned by a nearby matrix's factor reaches
+    the relative residual asked for; with too few iterations, or A indefinite, it returns None."""
+    import scipy.sparse as sp
+
+    from rbadv.sim.linear import make_solver
+    from rbadv.sim.newton import lagged_solve
+
+    rng = np.random.default_rng(0)
+    B = sp.random(300, 300, density=0.03, random_state=rng, format="csc")
+    A0 = (B @ B.T + sp.identity(300)).tocsc()
+    s = make_solver("auto")
+    s.factorize(A0, 0)
+    A = (A0 + 0.05 * sp.diags(rng.random(300))).tocsc()
+    b = rng.standard_normal(300)
+    x, k = lagged_solve(A, b, s.solve, 50)
+    assert 1 < k <= 50 and np.linalg.norm(A @ x - b) < 1e-8 * np.linalg.norm(b)
+    assert lagged_solve(A, b, s.solve, 1) is None
+    assert lagged_solve((A - 10.0 * sp.identity(300)).tocsc(), b, s.solve, 50) is None
+
+
 def test_line_search_checks_the_slope_within_round_off():
     """Along e(a) = c a (a - 1/2) (the full Newton step overshoots the line minimum 4x) a
     round-off slack larger than the decrease lets a = 1/2 pass with no decrease at all; its

@@ -262,7 +262,8 @@ def differentiable_rollout(sim_or_model, material: Material | None = None, steps
     refactorise in backward. friction_lag: "differentiate" (default) or "frozen".
     schedule: the internal step sizes per output step to replay (``record["schedule"]`` of an
     earlier run; None: the plan chooses). record: a dict that receives "schedule", "forward"
-    (per internal step: h, wall_s, newton_iterations, min_distance_m) and "backward" per-step
+    (per internal step: h, wall_s, newton_iterations, factorizations, cg_iterations (Newton's
+    lagged-factor CG), min_distance_m) and "backward" per-step
     statistics in backward order: cg_iterations, projected_rel_residual, residual_N (largest
     residual force left by the forward [N]), contact_pairs, preconditioner, refactor_s, wall_s.
     """
@@ -310,7 +311,8 @@ def differentiable_rollout(sim_or_model, material: Material | None = None, steps
             q_prev, v_prev, q, v = q, v, q1, v1
             d = r.diagnostics
             runner.forward_stats.append(dict(h=d["h"], wall_s=d["wall_s"], newton_iterations=d["newton_iterations"],
-                                             min_distance_m=d["min_distance_m"], bdf_order=d["bdf_order"]))
+                                             factorizations=d.get("factorizations", 0),
+                                             cg_iterations=d.get("cg_iterations", 0), min_distance_m=d["min_distance_m"], bdf_order=d["bdf_order"]))
         st = iv.state
         qs.append(q)
         vs.append(v)

@@ -61,6 +61,11 @@ class CholmodSolver:
             self._factor = analyze(A, mode="supernodal", ordering_method="metis")
             self._version = pattern_version
         self._factor.cholesky_inplace(A)
+        self._n = A.shape[0]
+
+    def has_factor(self, n: int) -> bool:
+        """a factorisation of an n x n matrix is held (usable as a preconditioner)"""
+        return self._factor is not None and getattr(self, "_n", None) == n
 
     def solve(self, b: np.ndarray) -> np.ndarray:
         return self._factor(b)
@@ -75,6 +80,10 @@ class CholespySolver:
         A = sp.tril(A, format="csc")  # cholespy reads the lower triangle
         self._s = CholeskySolverD(A.shape[0], A.indptr.astype(np.int32), A.indices.astype(np.int32),
                                   A.data.astype(np.float64), MatrixType.CSC)
+        self._n = A.shape[0]
+
+    def has_factor(self, n: int) -> bool:
+        return getattr(self, "_n", None) == n
 
     def solve(self, b: np.ndarray) -> np.ndarray:
         x = np.zeros_like(b)
@@ -90,6 +99,10 @@ class ScipySolver:
 
         self._lu = splu(A, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
                         options=dict(SymmetricMode=True))
+        self._n = A.shape[0]
+
+    def has_factor(self, n: int) -> bool:
+        return getattr(self, "_n", None) == n
 
     def solve(self, b: np.ndarray) -> np.ndarray:
         return self._lu.solve(b)

@@ -86,6 +86,11 @@ class SimOptions:
     max_newton_iterations: int = 300
     """Newton budget per step (a failed step is retried with half the step)"""
     linear_solver: str = "auto"
+    factor_reuse_cg: int = 20
+    """Newton's linear solves: k > 0 first runs up to k CG iterations on the iteration's matrix,
+    preconditioned by the last factorisation (of an earlier iteration or step), to relative
+    residual 1e-10 (the direct solve's answer to that accuracy), and factorises only when CG
+    needs more; 0 factorises every iteration's matrix"""
     adaptive: bool = True
     """adaptive contact stepping (``rbadv.sim.stepping``): internal steps shrink while a
     contact is being resolved (local-error control of each body's external force and torque,
@@ -135,6 +140,9 @@ class SimOptions:
             bad("newton_tol", self.newton_tol, "(0, inf) m/s")
         if not (isinstance(self.max_newton_iterations, int) and self.max_newton_iterations >= 1):
             bad("max_newton_iterations", self.max_newton_iterations, "integers >= 1")
+        if not (isinstance(self.factor_reuse_cg, (int, np.integer)) and not isinstance(self.factor_reuse_cg, bool)
+                and 0 <= self.factor_reuse_cg <= 1000):
+            bad("factor_reuse_cg", self.factor_reuse_cg, "integers in [0, 1000] (0: off)")
         if self.linear_solver not in LINEAR_SOLVERS:
             bad("linear_solver", self.linear_solver, str(LINEAR_SOLVERS))
         if not isinstance(self.adaptive, (bool, np.bool_)):

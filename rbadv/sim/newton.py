@@ -42,13 +42,49 @@ def backtracking_line_search(trial, e0: float, slope: float, e_round: float, alp
     return None
 
 
+LAGGED_CG_RTOL = 1e-10
+"""lagged-factor CG stops when sqrt(r^T P^-1 r / b^T P^-1 b) is below this (the direction then
+equals the direct solve's to this relative accuracy)"""
+
+
+def lagged_solve(A, b: np.ndarray, precond, max_iter: int, rtol: float = LAGGED_CG_RTOL):
+    """Solve A x = b (A SPD, sparse) by CG preconditioned with an earlier factorisation's solve
+    ``precond``; returns (x, iterations), or None when CG needs more than ``max_iter``
+    iterations (or meets non-positive curvature): the caller then factorises A."""
+    x = np.zeros_like(b)
+    r = b.copy()
+    z = precond(r)
+    rz0 = rz = float(r @ z)
+    if not rz0 > 0:
+        return (x, 0) if rz0 == 0 else None
+    p = z.copy()
+    for k in range(1, max_iter + 1):
+        Ap = A @ p
+        pAp = float(p @ Ap)
+        if not pAp > 0:
+            return None
+        a = rz / pAp
+        x += a * p
+        r -= a * Ap
+        z = precond(r)
+        rz_new = float(r @ z)
+        if not np.isfinite(rz_new):
+            return None
+        if np.sqrt(max(rz_new, 0.0) / rz0) < rtol:
+            return x, k
+        p = z + (rz_new / rz) * p
+        rz = rz_new
+    return None
+
+
 class NewtonSolve:
     """The Newton loop of a step: mixed into ``rbadv.sim.simulator.Simulator``."""
 
     def _newton(self, st: State, q: np.ndarray, ctx: dict, timer: dict, rec: dict | None):
         """Projected Newton from q; returns (q, info). rec (when recording) receives the final
-        iterate's barrier, collisions and collision vertices (the solver then holds the factor
-        of exactly that iterate's matrix)."""
+        iterate's barrier, collisions and collision vertices; with rec["keep_factor"] the solver
+        then holds the factor of exactly that iterate's matrix (factorised for it when
+        ``SimOptions.factor_reuse_cg`` had solved it by CG)."""
         mdl, o = self.model, self.opts
         c = mdl.contact
         bdf = ctx["bdf"]
@@ -56,6 +92,7 @@ class NewtonSolve:
         free = mdl.free_index >= 0
         it, res, min_d, prev_min_d = 0, np.inf, np.inf, np.inf
         alphas = []
+        factorizations = cg_iterations = 0
         converged = False
         col = V = None
         q_scale = float(np.abs(q).max()) + mdl.bbox_diagonal
@@ -69,15 +106,31 @@ class NewtonSolve:
             grad, Hdata = self._grad_hess(q, ctx, col, V, timer)
             tc0 = time.perf_counter()
             A = mdl.pattern.matrix(Hdata)
-            try:
-                self.solver.factorize(A, mdl.pattern.version)
-            except Exception as exc:  # not SPD: should not happen with the PSD policy
-                raise SimulationError(f"step {st.step}: factorisation failed: {exc}",
-                                      diagnostics=dict(iteration=it, cause="factorisation")) from exc
-            timer["factorization"] += time.perf_counter() - tc0
-            tc0 = time.perf_counter()
-            dq_free = -self.solver.solve(grad.reshape(-1)[free])
-            timer["solve"] += time.perf_counter() - tc0
+            rhs = grad.reshape(-1)[free]
+            dq_free, factored = None, False
+            if o.factor_reuse_cg > 0 and self.solver.has_factor(len(rhs)):
+                # the last factorisation as a CG preconditioner on this iteration's matrix
+                tc1 = time.perf_counter()
+                sol = lagged_solve(A, rhs, self.solver.solve, o.factor_reuse_cg)
+                timer["solve"] += time.perf_counter() - tc1
+                if sol is not None:
+                    dq_free, k = -sol[0], sol[1]
+                    cg_iterations += k
+                else:
+                    cg_iterations += o.factor_reuse_cg
+            if dq_free is None:
+                tc0 = time.perf_counter()
+                try:
+                    self.solver.factorize(A, mdl.pattern.version)
+                except Exception as exc:  # not SPD: should not happen with the PSD policy
+                    raise SimulationError(f"step {st.step}: factorisation failed: {exc}",
+                                          diagnostics=dict(iteration=it, cause="factorisation")) from exc
+                factorizations += 1
+                factored = True
+                timer["factorization"] += time.perf_counter() - tc0
+                tc0 = time.perf_counter()
+                dq_free = -self.solver.solve(rhs)
+                timer["solve"] += time.perf_counter() - tc0
             if not np.isfinite(dq_free).all():
                 raise SimulationError(f"step {st.step}: Newton direction is not finite (NaN/Inf)",
                                       diagnostics=dict(iteration=it, cause="nan"))
@@ -149,12 +202,19 @@ class NewtonSolve:
                         ctx["kappa_ip"] = k_new
                         ctx["pot"] = c.barrier(k_new)
                 prev_min_d = d_new
-        info = dict(newton_iterations=it, residual=res, min_distance_m=min_d, converged=converged, alphas=alphas)
+        info = dict(newton_iterations=it, residual=res, min_distance_m=min_d, converged=converged, alphas=alphas,
+                    factorizations=factorizations, cg_iterations=cg_iterations)
         if not converged:
             raise SimulationError(f"step {st.step} (t = {st.t + h:.4g} s, h = {h:.3g} s): Newton did not converge in"
                                   f" {o.max_newton_iterations} iterations (residual {res:.3g} m/s, tol {o.newton_tol:g})",
                                   diagnostics=dict(info, cause="newton", **self._stall_report(q, ctx, col, V, None)))
         if rec is not None:
+            if rec.get("keep_factor") and not factored:  # the adjoint's preconditioner: this matrix's factor
+                tc0 = time.perf_counter()
+                self.solver.factorize(A, mdl.pattern.version)
+                factorizations += 1
+                info["factorizations"] = factorizations
+                timer["factorization"] += time.perf_counter() - tc0
             rec.update(pot=ctx["pot"], col=col, V=V)
         return q, info
 

@@ -161,7 +161,7 @@ class Simulator(IncrementalPotential, NewtonSolve, InitialGuess):
             if o.friction > 0:
                 ctx["fric"] = self._lagged_friction(q_lag, obstacle, ctx["pot"], h)
             timer["contact"] += time.perf_counter() - tc0
-        rec = {} if record else None
+        rec = dict(keep_factor=keep_factor) if record else None
         q, info = self._newton(st, q, ctx, timer, rec)
         lag_tape = None
         if c is not None and o.friction > 0 and ctx["fric"] is None and info["min_distance_m"] < o.dhat:
@@ -172,9 +172,10 @@ class Simulator(IncrementalPotential, NewtonSolve, InitialGuess):
                     lag_tape = self._tape(st, q, bdf, ctx, rec, keep_factor, info)
                 q_lag = q
                 ctx = dict(ctx, fric=fric, pot=c.barrier(ctx["kappa_ip"]))
-                rec = {} if record else None
+                rec = dict(keep_factor=keep_factor) if record else None
                 q, info2 = self._newton(st, q, ctx, timer, rec)
-                info2["newton_iterations"] += info["newton_iterations"]
+                for k in ("newton_iterations", "factorizations", "cg_iterations"):
+                    info2[k] += info[k]
                 info2["alphas"] = info["alphas"] + info2["alphas"]
                 info = info2
                 info["friction_lag"] = "solution"
@@ -262,7 +263,7 @@ class Simulator(IncrementalPotential, NewtonSolve, InitialGuess):
     def _trajectory(self, ts, qs, vs, diags) -> Trajectory:
         mdl = self.model
         keys = ("newton_iterations", "residual", "min_distance_m", "min_det_F", "energy_J", "wall_s", "kappa",
-                "substeps", "rejected", "retries", "h_min")
+                "substeps", "rejected", "retries", "h_min", "factorizations", "cg_iterations")
         dg = {k: np.array([d.get(k, np.nan) for d in diags], float) for k in keys} if diags else {k: np.zeros(0) for k in keys}
         if diags:
             for ph in PHASES:

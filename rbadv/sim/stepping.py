@@ -221,6 +221,8 @@ class StepPlan:
         out = dict(last)
         out.update(
             newton_iterations=sum(int(d.get("newton_iterations", d.get("iteration", 0)) or 0) for d in ds + spent),
+            factorizations=sum(int(d.get("factorizations", 0) or 0) for d in ds + spent),
+            cg_iterations=sum(int(d.get("cg_iterations", 0) or 0) for d in ds + spent),
             residual=max(d["residual"] for d in ds), min_distance_m=min(d["min_distance_m"] for d in ds),
             min_det_F=min(d["min_det_F"] for d in ds), converged=all(d["converged"] for d in ds),
             alphas=[a for d in ds for a in d.get("alphas", [])],

@@ -69,3 +69,4 @@ def snapshot_solve(solver):
     if name == "scipy" and getattr(solver, "_lu", None) is not None:
         return solver._lu.solve
     return None
+
