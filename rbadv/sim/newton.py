@@ -82,9 +82,9 @@ class NewtonSolve:
 
     def _newton(self, st: State, q: np.ndarray, ctx: dict, timer: dict, rec: dict | None):
         """Projected Newton from q; returns (q, info). rec (when recording) receives the final
-        iterate's barrier, collisions and collision vertices; with rec["keep_factor"] the solver
-        then holds the factor of exactly that iterate's matrix (factorised for it when
-        ``SimOptions.factor_reuse_cg`` had solved it by CG)."""
+        iterate's barrier, collisions and collision vertices. The solver then holds the factor of
+        exactly that iterate's matrix (factorised for it when ``SimOptions.factor_reuse_cg`` had
+        solved it by CG)."""
         mdl, o = self.model, self.opts
         c = mdl.contact
         bdf = ctx["bdf"]
@@ -208,13 +208,15 @@ class NewtonSolve:
             raise SimulationError(f"step {st.step} (t = {st.t + h:.4g} s, h = {h:.3g} s): Newton did not converge in"
                                   f" {o.max_newton_iterations} iterations (residual {res:.3g} m/s, tol {o.newton_tol:g})",
                                   diagnostics=dict(info, cause="newton", **self._stall_report(q, ctx, col, V, None)))
+        if not factored:
+            # a step ends with its converged matrix factorised, recorded or not: the adjoint's exact
+            # preconditioner, the next step's CG preconditioner, and one arithmetic for both runs
+            tc0 = time.perf_counter()
+            self.solver.factorize(A, mdl.pattern.version)
+            factorizations += 1
+            info["factorizations"] = factorizations
+            timer["factorization"] += time.perf_counter() - tc0
         if rec is not None:
-            if rec.get("keep_factor") and not factored:  # the adjoint's preconditioner: this matrix's factor
-                tc0 = time.perf_counter()
-                self.solver.factorize(A, mdl.pattern.version)
-                factorizations += 1
-                info["factorizations"] = factorizations
-                timer["factorization"] += time.perf_counter() - tc0
             rec.update(pot=ctx["pot"], col=col, V=V)
         return q, info
 

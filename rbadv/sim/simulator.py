@@ -161,7 +161,7 @@ class Simulator(IncrementalPotential, NewtonSolve, InitialGuess):
             if o.friction > 0:
                 ctx["fric"] = self._lagged_friction(q_lag, obstacle, ctx["pot"], h)
             timer["contact"] += time.perf_counter() - tc0
-        rec = dict(keep_factor=keep_factor) if record else None
+        rec = {} if record else None
         q, info = self._newton(st, q, ctx, timer, rec)
         lag_tape = None
         if c is not None and o.friction > 0 and ctx["fric"] is None and info["min_distance_m"] < o.dhat:
@@ -172,7 +172,7 @@ class Simulator(IncrementalPotential, NewtonSolve, InitialGuess):
                     lag_tape = self._tape(st, q, bdf, ctx, rec, keep_factor, info)
                 q_lag = q
                 ctx = dict(ctx, fric=fric, pot=c.barrier(ctx["kappa_ip"]))
-                rec = dict(keep_factor=keep_factor) if record else None
+                rec = {} if record else None
                 q, info2 = self._newton(st, q, ctx, timer, rec)
                 for k in ("newton_iterations", "factorizations", "cg_iterations"):
                     info2[k] += info[k]
