@@ -349,8 +349,9 @@ def test_lagged_solve_converges_or_declines():
     b = rng.standard_normal(300)
     x, k = lagged_solve(A, b, s.solve, 50)
     assert 1 < k <= 50 and np.linalg.norm(A @ x - b) < 1e-8 * np.linalg.norm(b)
-    assert lagged_solve(A, b, s.solve, 1) is None
-    assert lagged_solve((A - 10.0 * sp.identity(300)).tocsc(), b, s.solve, 50) is None
+    assert lagged_solve(A, b, s.solve, 1) == (None, 1)
+    x, k = lagged_solve((A - 10.0 * sp.identity(300)).tocsc(), b, s.solve, 50)
+    assert x is None and k < 50
 
 
 def test_line_search_checks_the_slope_within_round_off():

@@ -49,32 +49,32 @@ equals the direct solve's to this relative accuracy)"""
 
 def lagged_solve(A, b: np.ndarray, precond, max_iter: int, rtol: float = LAGGED_CG_RTOL):
     """Solve A x = b (A SPD, sparse) by CG preconditioned with an earlier factorisation's solve
-    ``precond``; returns (x, iterations), or None when CG needs more than ``max_iter``
+    ``precond``; returns (x, iterations), x None when CG needs more than ``max_iter``
     iterations (or meets non-positive curvature): the caller then factorises A."""
     x = np.zeros_like(b)
     r = b.copy()
     z = precond(r)
     rz0 = rz = float(r @ z)
     if not rz0 > 0:
-        return (x, 0) if rz0 == 0 else None
+        return (x, 0) if rz0 == 0 else (None, 0)
     p = z.copy()
     for k in range(1, max_iter + 1):
         Ap = A @ p
         pAp = float(p @ Ap)
         if not pAp > 0:
-            return None
+            return None, k
         a = rz / pAp
         x += a * p
         r -= a * Ap
         z = precond(r)
         rz_new = float(r @ z)
         if not np.isfinite(rz_new):
-            return None
+            return None, k
         if np.sqrt(max(rz_new, 0.0) / rz0) < rtol:
             return x, k
         p = z + (rz_new / rz) * p
         rz = rz_new
-    return None
+    return None, max_iter
 
 
 class NewtonSolve:
@@ -106,28 +106,21 @@ class NewtonSolve:
             grad, Hdata = self._grad_hess(q, ctx, col, V, timer)
             tc0 = time.perf_counter()
             A = mdl.pattern.matrix(Hdata)
+            timer["assembly"] += time.perf_counter() - tc0
             rhs = grad.reshape(-1)[free]
             dq_free, factored = None, False
             if o.factor_reuse_cg > 0 and self.solver.has_factor(len(rhs)):
                 # the last factorisation as a CG preconditioner on this iteration's matrix
                 tc1 = time.perf_counter()
-                sol = lagged_solve(A, rhs, self.solver.solve, o.factor_reuse_cg)
+                x, k = lagged_solve(A, rhs, self.solver.solve, o.factor_reuse_cg)
                 timer["solve"] += time.perf_counter() - tc1
-                if sol is not None:
-                    dq_free, k = -sol[0], sol[1]
-                    cg_iterations += k
-                else:
-                    cg_iterations += o.factor_reuse_cg
+                cg_iterations += k
+                if x is not None:
+                    dq_free = -x
             if dq_free is None:
-                tc0 = time.perf_counter()
-                try:
-                    self.solver.factorize(A, mdl.pattern.version)
-                except Exception as exc:  # not SPD: should not happen with the PSD policy
-                    raise SimulationError(f"step {st.step}: factorisation failed: {exc}",
-                                          diagnostics=dict(iteration=it, cause="factorisation")) from exc
+                self._factorize(A, st, it, timer)
                 factorizations += 1
                 factored = True
-                timer["factorization"] += time.perf_counter() - tc0
                 tc0 = time.perf_counter()
                 dq_free = -self.solver.solve(rhs)
                 timer["solve"] += time.perf_counter() - tc0
@@ -211,14 +204,21 @@ class NewtonSolve:
         if not factored:
             # a step ends with its converged matrix factorised, recorded or not: the adjoint's exact
             # preconditioner, the next step's CG preconditioner, and one arithmetic for both runs
-            tc0 = time.perf_counter()
-            self.solver.factorize(A, mdl.pattern.version)
+            self._factorize(A, st, it, timer)
             factorizations += 1
             info["factorizations"] = factorizations
-            timer["factorization"] += time.perf_counter() - tc0
         if rec is not None:
             rec.update(pot=ctx["pot"], col=col, V=V)
         return q, info
+
+    def _factorize(self, A, st: State, it: int, timer: dict) -> None:
+        tc0 = time.perf_counter()
+        try:
+            self.solver.factorize(A, self.model.pattern.version)
+        except Exception as exc:  # not SPD: should not happen with the PSD policy
+            raise SimulationError(f"step {st.step}: factorisation failed: {exc}",
+                                  diagnostics=dict(iteration=it, cause="factorisation")) from exc
+        timer["factorization"] += time.perf_counter() - tc0
 
     def _stall_report(self, q, ctx, col, V, dq) -> dict:
         """Where a failed solve stalls: the vertex with the largest residual force, its body, and
