@@ -148,12 +148,20 @@ class StepBackward:
         return g_qn, g_qp, g_lag
 
 
+class CGFailure(np.linalg.LinAlgError):
+    """``pcg`` stopped without a solution; ``iterations`` it had done"""
+
+    def __init__(self, message: str, iterations: int):
+        super().__init__(message)
+        self.iterations = iterations
+
+
 def pcg(b: np.ndarray, precond, matvec, rtol: float = CG_RTOL, max_iter: int = CG_MAX_ITERATIONS):
     """Preconditioned CG on the exact H; matvec(p) -> (H p, extra) and the solution's
     extra = sum_k alpha_k extra_k (the fused parameter VJPs) is returned with x.
 
-    Returns (x, extra, iterations, rel_residual_after_one_iteration) or raises
-    np.linalg.LinAlgError on negative curvature (H not SPD) or no convergence.
+    Returns (x, extra, iterations, rel_residual_after_one_iteration) or raises ``CGFailure``
+    (a np.linalg.LinAlgError) on negative curvature (H not SPD) or no convergence.
     """
     x = np.zeros_like(b)
     extra = None
@@ -169,7 +177,7 @@ def pcg(b: np.ndarray, precond, matvec, rtol: float = CG_RTOL, max_iter: int = C
         Hp, ex = matvec(p)
         pHp = float(p @ Hp)
         if not (pHp > 0):
-            raise np.linalg.LinAlgError(f"CG: non-positive curvature p^T H p = {pHp:.3g}")
+            raise CGFailure(f"CG: non-positive curvature p^T H p = {pHp:.3g}", k)
         a = rz / pHp
         x += a * p
         extra = [a * e for e in ex] if extra is None else [acc + a * e for acc, e in zip(extra, ex)]
@@ -183,7 +191,7 @@ def pcg(b: np.ndarray, precond, matvec, rtol: float = CG_RTOL, max_iter: int = C
             return x, extra, k, first
         p = z + (rz_new / rz) * p
         rz = rz_new
-    raise np.linalg.LinAlgError(f"CG: no convergence in {max_iter} iterations (relative residual {rel:.3g})")
+    raise CGFailure(f"CG: no convergence in {max_iter} iterations (relative residual {rel:.3g})", max_iter)
 
 
 def gmres(b, precond, matvec, why):

@@ -10,6 +10,7 @@ import time
 import numpy as np
 
 from ..errors import SimulationError
+from .adjoint_solve import CGFailure, pcg
 from .energies import nh_kernels
 from .state import State
 
@@ -48,33 +49,15 @@ equals the direct solve's to this relative accuracy)"""
 
 
 def lagged_solve(A, b: np.ndarray, precond, max_iter: int, rtol: float = LAGGED_CG_RTOL):
-    """Solve A x = b (A SPD, sparse) by CG preconditioned with an earlier factorisation's solve
-    ``precond``; returns (x, iterations), x None when CG needs more than ``max_iter``
-    iterations (or meets non-positive curvature): the caller then factorises A."""
-    x = np.zeros_like(b)
-    r = b.copy()
-    z = precond(r)
-    rz0 = rz = float(r @ z)
-    if not rz0 > 0:
-        return (x, 0) if rz0 == 0 else (None, 0)
-    p = z.copy()
-    for k in range(1, max_iter + 1):
-        Ap = A @ p
-        pAp = float(p @ Ap)
-        if not pAp > 0:
-            return None, k
-        a = rz / pAp
-        x += a * p
-        r -= a * Ap
-        z = precond(r)
-        rz_new = float(r @ z)
-        if not np.isfinite(rz_new):
-            return None, k
-        if np.sqrt(max(rz_new, 0.0) / rz0) < rtol:
-            return x, k
-        p = z + (rz_new / rz) * p
-        rz = rz_new
-    return None, max_iter
+    """Solve A x = b (A SPD, sparse) by CG (``adjoint_solve.pcg``) preconditioned with an
+    earlier factorisation's solve ``precond``; returns (x, iterations), x None when CG needs
+    more than ``max_iter`` iterations (or meets non-positive curvature): the caller then
+    factorises A."""
+    try:
+        x, _, k, _ = pcg(b, precond, lambda p: (A @ p, []), rtol, max_iter)
+    except CGFailure as exc:
+        return None, exc.iterations
+    return x, k
 
 
 class NewtonSolve:

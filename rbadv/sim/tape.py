@@ -69,4 +69,3 @@ def snapshot_solve(solver):
     if name == "scipy" and getattr(solver, "_lu", None) is not None:
         return solver._lu.solve
     return None
-
