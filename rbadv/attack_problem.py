@@ -24,6 +24,8 @@ Reward (the attack's objective, ``scene.objective.kind``; the terms are ``rbadv.
   construct stage's); ``orientation_weight`` w scales its non-centre-of-mass part (w = 0: the
   centre of mass's path and velocity alone, the direction of travel).
 - ``target_x`` (directed) [m^2]: -(x_c(S) - target)^2, x_c the tracked body's final centre of mass x.
+- ``target_velocity`` (directed) [m^2]: -tau^2 |v_c(S) - velocity|^2, v_c the tracked body's
+  final centre-of-mass velocity (its exit velocity once it has left the ground).
 The tracked body is the objective's ``body`` when the scene names one, else the attacked body.
 
 ``evaluate`` raises ``rbadv.errors.SimulationError`` when a simulation fails after the
@@ -204,6 +206,7 @@ class AttackProblem:
         else:
             self.tracked = self.attacked_bodies[0]
         self.target = float(obj.get("target", 0.0))
+        self.target_velocity = tuple(float(c) for c in obj.get("velocity", (0.0, 0.0, 0.0)))
         self._ref = None
         self.last_timings: dict = {}
         """wall times [s] of the last evaluation: forward_s, backward_s, wall_s"""
@@ -240,7 +243,7 @@ class AttackProblem:
             m = self._ref.vertex_masses[s:e]
             self.objective = Objective(self.objective_kind, s, e, torch.from_numpy(self._ref.positions[:, s:e]),
                                        torch.from_numpy(self._ref.velocities[:, s:e]), torch.from_numpy(m / m.sum()),
-                                       self.horizon, self.orientation_weight, self.target)
+                                       self.horizon, self.orientation_weight, self.target, self.target_velocity)
             self._ref_motion = rigid_motion(self._ref, self.tracked)
         return self._ref
 
@@ -252,7 +255,7 @@ class AttackProblem:
 
     def reference_reward(self) -> float:
         """The reward of the reference field itself (no attack): 0 for ``divergence`` scenes,
-        -(x_c^ref(S) - target)^2 for ``target_x`` ones (its moment penalty is 0); with ``robust``,
+        minus the reference's target cost for directed ones (its moment penalty is 0); with ``robust``,
         the mean over the perturbed starts."""
         if self.starts:
             return float(np.mean([p.reference_reward() for p in self.starts]))
@@ -336,7 +339,7 @@ class AttackProblem:
                        wall_s=time.perf_counter() - t0)
         self.last_timings = timings
         div, target_cost = (float(v) for v in self.objective.terms(torch.from_numpy(qs), torch.from_numpy(vs)))
-        target_cost = target_cost if self.objective_kind == "target_x" else None
+        target_cost = None if self.objective_kind == "divergence" else target_cost
         objective = div if target_cost is None else -target_cost
         rigid, rot_deg, dir_deg = self._rigid_differences(qs, vs, fld)
         ev = Evaluation(reward=objective - penalty, objective=objective, divergence=div, target_cost=target_cost,

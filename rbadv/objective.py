@@ -12,6 +12,9 @@ construct steps, and the reference run's q_ref, v_ref of the same shape:
   terms that is not the centre of mass's (sum_a w_a |d_a - d_c|^2, d_c = sum_a w_a d_a): w = 1 is
   D as written, w = 0 the centre of mass's path and velocity alone.
 - :func:`target_cost` (directed) [m^2]: (x_c(S) - target)^2, x_c the final centre of mass's x.
+- :func:`velocity_cost` (directed) [m^2]: tau^2 |v_c(S) - v_target|^2, v_c the final centre of
+  mass's velocity: once the body has left the ground, v_c is its ballistic exit velocity, which
+  decides where a thrown body lands (the bunny's rebound: what reaches the bin is v_c's z).
 
 They are what the attack problem (``rbadv.attack_problem``, wrapped by ``rbadv.gym.env``) scores
 and what the attack (``rbadv.attack``) differentiates through the adjoint; :class:`Objective`
@@ -23,8 +26,9 @@ from dataclasses import dataclass
 
 import torch
 
-OBJECTIVE_KINDS = ("divergence", "target_x")
-"""``scene.objective.kind``: undirected divergence, or a directed target of the final com x"""
+OBJECTIVE_KINDS = ("divergence", "target_x", "target_velocity")
+"""``scene.objective.kind``: undirected divergence, or a directed target of the final com x or
+of the final com velocity"""
 
 
 def divergence(q: torch.Tensor, v: torch.Tensor, q_ref: torch.Tensor, v_ref: torch.Tensor, weights: torch.Tensor,
@@ -47,6 +51,12 @@ def target_cost(q: torch.Tensor, weights: torch.Tensor, target: float) -> torch.
     return (xc - target) ** 2
 
 
+def velocity_cost(v: torch.Tensor, weights: torch.Tensor, target: torch.Tensor, horizon: float) -> torch.Tensor:
+    """tau^2 |v_c(S) - target|^2 [m^2], a torch scalar; v (S+1, n, 3), weights (n,), target (3,) [m/s]."""
+    d = torch.einsum("n,nk->k", weights, v[-1]) - target
+    return horizon**2 * (d * d).sum()
+
+
 @dataclass
 class Objective:
     """One scene's objective on its tracked body: vertices ``start:stop`` of the model, the
@@ -67,18 +77,24 @@ class Objective:
     orientation_weight: float = 1.0
     target: float = 0.0
     """[m] (``target_x``)"""
+    target_velocity: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    """[m/s] (``target_velocity``)"""
 
     def __post_init__(self):
         if self.kind not in OBJECTIVE_KINDS:
             raise ValueError(f"objective kind: {self.kind!r} (allowed: {OBJECTIVE_KINDS})")
 
     def terms(self, qs: torch.Tensor, vs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """(divergence [m^2], target cost [m^2]) as torch scalars; qs, vs (S+1, N, 3) of all vertices."""
+        """(divergence [m^2], target cost [m^2]) as torch scalars; qs, vs (S+1, N, 3) of all vertices.
+        The target cost is the velocity cost for ``target_velocity``, else (x_c - target)^2."""
         q, v = qs[:, self.start:self.stop], vs[:, self.start:self.stop]
         div = divergence(q, v, self.q_ref, self.v_ref, self.weights, self.horizon, self.orientation_weight)
+        if self.kind == "target_velocity":
+            vt = torch.tensor(self.target_velocity, dtype=v.dtype)
+            return div, velocity_cost(v, self.weights, vt, self.horizon)
         return div, target_cost(q, self.weights, self.target)
 
     def value(self, qs: torch.Tensor, vs: torch.Tensor) -> torch.Tensor:
-        """The objective the attack maximises: D, or -(x_c - target)^2."""
+        """The objective the attack maximises: D, or minus the target cost."""
         div, tc = self.terms(qs, vs)
         return div if self.kind == "divergence" else -tc

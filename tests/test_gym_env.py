@@ -75,10 +75,15 @@ after = 0.0
 """
 
 
-def write_tiny_scene(folder, *, alpha: bool = True, directed: bool = False) -> str:
-    """Write the tiny test scene into ``folder``; returns its path."""
-    objective = 'kind = "target_x"\nbody = "ball"\ntarget = 0.0' if directed else 'kind = "divergence"'
-    name = f"tiny-{'a' if alpha else 'na'}-{'dir' if directed else 'div'}.toml"
+OBJECTIVE_TABLES = {False: 'kind = "divergence"', True: 'kind = "target_x"\nbody = "ball"\ntarget = 0.0',
+                    "velocity": 'kind = "target_velocity"\nvelocity = [0.5, 0.0, 0.0]'}
+
+
+def write_tiny_scene(folder, *, alpha: bool = True, directed: bool | str = False) -> str:
+    """Write the tiny test scene into ``folder``; returns its path. directed: False (divergence),
+    True (target_x) or "velocity" (target_velocity)."""
+    objective = OBJECTIVE_TABLES[directed]
+    name = f"tiny-{'a' if alpha else 'na'}-{ {False: 'div', True: 'dir', 'velocity': 'vel'}[directed]}.toml"
     path = folder / name
     path.write_text(TINY_SCENE.format(alpha="true" if alpha else "false", objective=objective))
     return str(path)
@@ -88,7 +93,7 @@ def write_tiny_scene(folder, *, alpha: bool = True, directed: bool = False) -> s
 def scenes(tmp_path_factory):
     d = tmp_path_factory.mktemp("scenes")
     return dict(alpha=write_tiny_scene(d), no_alpha=write_tiny_scene(d, alpha=False),
-                directed=write_tiny_scene(d, directed=True))
+                directed=write_tiny_scene(d, directed=True), velocity=write_tiny_scene(d, directed="velocity"))
 
 
 def _env(path, **kw):
@@ -163,7 +168,8 @@ def test_make_vec(mode):
         envs.close()
 
 
-@pytest.mark.parametrize("mode,fields", [("project", "alpha"), ("project", "no_alpha"), ("penalty", "alpha")])
+@pytest.mark.parametrize("mode,fields", [("project", "alpha"), ("project", "no_alpha"), ("penalty", "alpha"),
+                                         ("project", "velocity")])
 def test_gradient_matches_central_differences(scenes, mode, fields):
     """d reward / d action from the adjoint (through the moment projection) against central
     finite differences of the reward in a random direction, on the same internal steps."""
@@ -274,6 +280,20 @@ def test_directed_objective(scenes):
     ev = env.evaluate(env.reference_field.to_normalised(env.bounds))
     assert ev.target_cost == pytest.approx(x_ref**2, rel=1e-10)
     assert ev.reward == pytest.approx(-x_ref**2, rel=1e-10)
+
+
+def test_velocity_objective(scenes):
+    """A target_velocity scene's reward is -tau^2 |v_c(S) - velocity|^2 of the tracked body's final
+    centre-of-mass velocity (tau: the demo's duration beyond the construct's)."""
+    env = _env(scenes["velocity"])
+    ref = env.reference()
+    m = ref.vertex_masses
+    vc = m @ ref.velocities[-1] / m.sum()
+    cost = env.horizon**2 * float(((vc - [0.5, 0.0, 0.0]) ** 2).sum())
+    assert abs(vc[2]) > 0.1  # the rebound's vertical velocity is in the cost
+    ev = env.evaluate(env.reference_field.to_normalised(env.bounds))
+    assert ev.target_cost == pytest.approx(cost, rel=1e-10)
+    assert ev.reward == pytest.approx(-cost, rel=1e-10) == pytest.approx(env.reference_reward(), rel=1e-12)
 
 
 @pytest.mark.parametrize("bad,msg", [

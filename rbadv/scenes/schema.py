@@ -36,7 +36,7 @@ INTEGRATOR_DEFAULTS = {"newton_tol": 1e-5, "max_newton_iterations": 300, "adapti
 """the overridable settings read from [integrator] (eps_v is read from [physics]), with their defaults
 (those of ``rbadv.sim.model.SimOptions``)"""
 OUTCOME_RULES = ("through_hoop", "in_bin", "stack_standing", "direction")
-OBJECTIVES = ("divergence", "target_x")
+OBJECTIVES = ("divergence", "target_x", "target_velocity")
 
 
 class SceneError(ValueError):
@@ -371,6 +371,8 @@ def parse_scene(data: dict, path: str) -> Scene:
     if kind == "target_x":
         obj.str("body")
         obj.num("target", 0.0)
+    if kind == "target_velocity":  # the tracked body's final centre-of-mass velocity [m/s]
+        objective["velocity"] = obj.vec("velocity").tolist()
     return Scene(name=name, path=path, description=str(data.get("description", "")), templates=templates,
                  gravity=gravity, dhat=dhat, kappa=kappa, bdf_order=bdf, bounds=bounds,
                  construct=stages["construct"], demo=stages["demo"], outcome=outcome, objective=objective, eps_v=eps_v,
