@@ -58,6 +58,9 @@ class AttackConfig:
     """Adam updates in total (a resumed run continues up to this count)"""
     lr: float = 0.05
     """Adam step size in normalised units (the box is [-1, 1])"""
+    lr_final: float | None = None
+    """the step size at the last iteration, reached on a cosine from ``lr`` (:func:`step_size`);
+    None: constant ``lr``"""
     beta1: float = 0.7
     beta2: float = 0.95
     eps: float = 1e-8
@@ -78,7 +81,8 @@ class AttackConfig:
     (``rattle[:ALPHA[:SKIN]]``, ``porous[:E]``: ``rbadv.structured_fields``) instead of the noisy reference"""
     robust: int = 0
     """K > 0: maximise the mean objective over K perturbed construct starts (``rbadv.robust``,
-    seeded by ``seed``; one adjoint each), and evaluate the result over K perturbed demo throws"""
+    seeded by ``seed``; one adjoint each), and evaluate the result over K perturbed demo throws
+    seeded by ``seed + 1`` (held out: other perturbations than the starts')"""
     inversion_barrier: float | None = None
     """construct and evaluation with the inversion barrier below this det F (None: the scene's;
     ``SimOptions.inversion_barrier``)"""
@@ -102,6 +106,9 @@ class AttackConfig:
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 bad(name, v, "a finite number > 0")
+        f = self.lr_final
+        if f is not None and not (isinstance(f, (int, float)) and math.isfinite(f) and f > 0):
+            bad("lr_final", f, "a finite number > 0 (or unset: constant lr)")
         for name in ("beta1", "beta2"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and 0 <= v < 1):
@@ -133,6 +140,16 @@ class AttackConfig:
             except ValueError:
                 bad("init_field", self.init_field,
                     "an existing .npz material field, rattle[:ALPHA[:SKIN]] or porous[:E]")
+
+
+def step_size(cfg: AttackConfig, k: int) -> float:
+    """Adam's step size at iteration k of ``cfg.iterations``: ``lr``, or with ``lr_final`` the
+    cosine lr_final + (lr - lr_final) (1 + cos(pi k / (N - 1))) / 2 (lr at k = 0, lr_final at
+    the last iteration k = N - 1)."""
+    if cfg.lr_final is None or cfg.iterations <= 1:
+        return cfg.lr
+    c = 0.5 * (1.0 + math.cos(math.pi * min(k, cfg.iterations - 1) / (cfg.iterations - 1)))
+    return cfg.lr_final + (cfg.lr - cfg.lr_final) * c
 
 
 class Adam:
@@ -379,6 +396,7 @@ def run_attack(cfg: AttackConfig, out: Path | None, *, resume: bool = False, for
         if ev.reward > best_reward:
             best_reward, best_x = ev.reward, ev.normalised.copy()
         x_good = ev.normalised
+        adam.lr = history[-1]["lr"] = step_size(cfg, k)
         last_step = adam.step(ev.gradient, cfg.eps)
         x = np.clip(x_good + last_step, -1.0, 1.0)
         k += 1

@@ -62,9 +62,9 @@ def _evaluation(env, field_path: Path, out: Path, log):
     if env.robust:
         from .robust import robust_evaluation
 
-        try:
+        try:  # held-out throws: seed + 1 draws other perturbations than the K starts it was trained on
             ev.report["robust"] = robust_evaluation(env.scene, str(field_path), size=env.size, k=env.robust,
-                                                    seed=env.robust_seed, calibration=ev.report["calibration"],
+                                                    seed=env.robust_seed + 1, calibration=ev.report["calibration"],
                                                     log=log)
         except (SimulationError, ValueError) as e:
             log(f"robust evaluation failed: {e}")

@@ -10,7 +10,7 @@ import json
 import numpy as np
 import pytest
 
-from rbadv.attack import Adam, AttackConfig, run_attack
+from rbadv.attack import Adam, AttackConfig, run_attack, step_size
 from rbadv.cli import main as cli
 from rbadv.material_field import load_material
 from test_gym_env import write_tiny_scene
@@ -32,6 +32,20 @@ def test_adam_ascends_a_concave_quadratic():
     for _ in range(400):
         x = np.clip(x + opt.step(-2.0 * (x - c), 1e-8), -1, 1)
     assert np.abs(x - c).max() < 0.02
+
+
+def test_step_size_schedule(scene, tmp_path):
+    """lr_final decays the step on a cosine from lr (first iteration) to lr_final (last); without
+    it the step is constant; the attack records the step it took in each history entry."""
+    cfg = AttackConfig(scene=scene, iterations=5, lr=0.2, lr_final=0.02)
+    lrs = [step_size(cfg, k) for k in range(5)]
+    assert lrs[0] == 0.2 and lrs[-1] == pytest.approx(0.02, rel=1e-12)
+    assert lrs[2] == pytest.approx(0.11, rel=1e-12) and all(a > b for a, b in zip(lrs, lrs[1:]))
+    assert {step_size(AttackConfig(scene=scene, iterations=5, lr=0.2), k) for k in range(5)} == {0.2}
+    run_attack(AttackConfig(scene=scene, iterations=2, lr=0.2, lr_final=0.05), tmp_path / "run", progress=False,
+               evaluate=False)
+    hist = json.loads((tmp_path / "run" / "history.json").read_text())
+    assert [h["lr"] for h in hist if h["kind"] == "gradient"] == [0.2, pytest.approx(0.05, rel=1e-12)]
 
 
 def test_attack_writes_everything_and_resumes(scene, tmp_path, capsys):
@@ -85,6 +99,8 @@ def test_cli_rejects_bad_options(scene, tmp_path, capsys):
     assert "lr: -1.0 (allowed: a finite number > 0)" in _one_line(capsys, 2, "attack", scene, "--lr", "-1",
                                                                    "--out", str(tmp_path / "x"))
     assert not (tmp_path / "x").exists()
+    assert "lr_final: -0.1 (allowed: a finite number > 0" in _one_line(capsys, 2, "attack", scene, "--lr-final",
+                                                                        "-0.1", "--out", str(tmp_path / "v"))
     assert "config.json" in _one_line(capsys, 2, "attack", "--resume", str(tmp_path))
     (tmp_path / "config.json").write_text(json.dumps(dict(scene=scene)))
     assert "only --iterations" in _one_line(capsys, 2, "attack", "--resume", str(tmp_path), "--lr", "0.1")

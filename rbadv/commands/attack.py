@@ -19,6 +19,8 @@ def add_arguments(p):
     p.add_argument("--size", choices=SIZES, default=None, help="mesh size (default full)")
     p.add_argument("--iterations", type=int, default=None, help="Adam updates in total (default 20)")
     p.add_argument("--lr", type=float, default=None, help="Adam step in normalised units (default 0.05)")
+    p.add_argument("--lr-final", type=float, default=None, metavar="LR",
+                   help="decay the step from --lr to this by the last iteration, on a cosine (default: constant)")
     p.add_argument("--seed", type=int, default=None, help="seed of the initial field's noise (default 0)")
     p.add_argument("--init-noise", type=float, default=None,
                    help="amplitude of the initial noise around the reference field, normalised (default 0.5)")
@@ -39,7 +41,7 @@ def add_arguments(p):
     p.add_argument("--force", action="store_true", help="--out holds an earlier run: move it aside (DIR.old-<time>)")
     p.add_argument("--robust", type=int, default=None, metavar="K",
                    help="maximise the mean objective over K perturbed construct starts, and evaluate over K"
-                        " perturbed demo throws (default 0: the nominal start only)")
+                        " perturbed demo throws, held out (seed + 1) (default 0: the nominal start only)")
     p.add_argument("--inversion-barrier", type=float, default=None, metavar="JHAT",
                    help="construct and evaluation with the inversion barrier below det F = JHAT in [0, 1)"
                         " (default: the scene's integrator.inversion_barrier; 0: off)")
@@ -49,7 +51,7 @@ def add_arguments(p):
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
 
 
-_OPTIONS = {"size": "size", "iterations": "iterations", "lr": "lr", "seed": "seed", "init_noise": "init_noise",
+_OPTIONS = {"size": "size", "iterations": "iterations", "lr": "lr", "lr_final": "lr_final", "seed": "seed", "init_noise": "init_noise",
             "checkpoint_every": "checkpoint_every", "max_steps": "max_steps",
             "orientation_weight": "orientation_weight", "init_field": "init_field", "robust": "robust",
             "inversion_barrier": "inversion_barrier", "inversion_barrier_stiffness": "inversion_barrier_stiffness"}
