@@ -9,7 +9,8 @@ four-plus busy threads each, several times slower (docs/threads.md).
 loaded later, and by child processes), ``OMP_WAIT_POLICY=PASSIVE`` and ``OPENBLAS_THREAD_TIMEOUT=4``
 unless set (spinning OpenMP and OpenBLAS threads hold cores their partners need), ``threadpoolctl`` for the libraries
 already loaded, ``torch.set_num_threads`` and, while torch still allows it, its inter-op pool,
-and ``ipctk.set_num_threads`` (TBB reads no variable; threadpoolctl does not see it).
+``ipctk.set_num_threads`` (TBB reads no variable; threadpoolctl does not see it) and
+``numba.set_num_threads`` (the elastic kernel's parallel pass, ``nh_kernels``).
 
 N, first match wins: the ``threads`` argument (``rbadv --threads N``), ``$RBADV_THREADS``, the
 CPUs Ray assigned to this process's task (a sweep trial: 1 by default), else the cores this
@@ -65,6 +66,8 @@ class ThreadPolicy:
     """False when torch had already started its inter-op pool (it can be set only once, early)"""
     ipctk_threads: int | None = None
     """ipctk's TBB limit (None: ipctk not installed, or not imported by a light process)"""
+    numba_threads: int | None = None
+    """numba's threads for the calling thread (None: not imported by a light process)"""
     libraries: list = field(default_factory=list)
     """threadpoolctl's view after the limit: [(internal_api, num_threads, filepath)]; empty if
     threadpoolctl is not installed"""
@@ -220,6 +223,14 @@ def apply_thread_policy(threads: int | None = None, *, register: bool = False, i
             ipctk.set_num_threads(n)
             pol.ipctk_threads = ipctk.get_num_threads()
         except (ImportError, AttributeError):
+            pass
+    if import_torch or "numba" in sys.modules:
+        try:
+            import numba
+
+            numba.set_num_threads(min(n, numba.config.NUMBA_NUM_THREADS))
+            pol.numba_threads = numba.get_num_threads()
+        except ImportError:
             pass
     if not import_torch and "torch" not in sys.modules:
         if verbose:

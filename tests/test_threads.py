@@ -28,9 +28,10 @@ from sksparse.cholmod import cholesky  # loads the system OpenBLAS after the pol
 A = sp.random(400, 400, density=0.01, random_state=0)
 A = (A @ A.T + 10 * sp.identity(400)).tocsc()
 cholesky(A)(np.ones(400))
-import torch, threadpoolctl, ipctk
+import torch, threadpoolctl, ipctk, numba
 import os
 print(json.dumps(dict(torch=torch.get_num_threads(), interop=torch.get_num_interop_threads(), ipctk=ipctk.get_num_threads(),
+                      numba=numba.get_num_threads(),
                       wait=os.environ.get("OMP_WAIT_POLICY"), blas_timeout=os.environ.get("OPENBLAS_THREAD_TIMEOUT"),
                       libs=[(i["internal_api"], i["num_threads"], i["filepath"]) for i in threadpoolctl.threadpool_info()])))
 """
@@ -49,7 +50,7 @@ def _probe(apply: str, env=None) -> dict:
 
 
 def _assert_all(info: dict, n: int) -> None:
-    assert info["torch"] == n and info["ipctk"] == n
+    assert info["torch"] == n and info["ipctk"] == n and info["numba"] == n
     apis = {api for api, _, _ in info["libs"]}
     assert {"openblas", "openmp"} <= apis, info["libs"]
     assert any("libopenblasp" in path or "openblas-pthread" in path for _, _, path in info["libs"]), \
@@ -59,7 +60,7 @@ def _assert_all(info: dict, n: int) -> None:
 
 def test_cli_flag_and_environment_variable(tmp_path):
     """``RBADV_THREADS=1 rbadv ...`` and ``rbadv --threads 1 ...`` (over RBADV_THREADS=2) reach torch's
-    intra- and inter-op pools, ipctk's TBB, OpenMP and every OpenBLAS, including the one CHOLMOD
+    intra- and inter-op pools, ipctk's TBB, numba, OpenMP and every OpenBLAS, including the one CHOLMOD
     loads after the policy ran (1: this machine's default is its core count, so the check can fail); --threads 0 is
     refused with exit code 2."""
     if available_cores() < 2:

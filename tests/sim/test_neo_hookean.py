@@ -143,3 +143,40 @@ def test_projected_hessian_is_psd_and_exact_where_the_exact_one_is():
     assert psd.any() and not psd.all()
     for t in torch.nonzero(psd).ravel():
         assert relative_error(proj[t].numpy(), exact[t].numpy()) < 1e-9
+
+
+@pytest.mark.parametrize("project,jhat", [(True, 0.0), (False, 0.0), (True, 0.5)])
+def test_parallel_kernel_equals_the_serial_one_bit_for_bit(project, jhat):
+    """With numba's threads > 1 a mesh of at least PARALLEL_MIN_TETS tets computes its blocks in
+    parallel and scatters them in tet order: gradient, Hessian data and min det F equal the serial
+    kernel's exactly (a deformed 2,688-tet box, per-tet materials, with and without projection
+    and barrier)."""
+    import numba
+
+    if numba.config.NUMBA_NUM_THREADS < 2:
+        pytest.skip("numba has one thread here")
+    rng = np.random.default_rng(7)
+    mesh = grid_box(cells=(8, 8, 7))
+    tets = torch.tensor(mesh.tets)
+    dm_inv, vol = nh.rest_shape_inverse(torch.tensor(mesh.vertices), tets)
+    T = mesh.num_tets
+    assert T >= nh_kernels.PARALLEL_MIN_TETS
+    mu, lam = stable_neo_hookean_params(torch.tensor(rng.uniform(1e6, 1e8, T)), torch.tensor(rng.uniform(0.2, 0.45, T)))
+    b = dict(tets=tets, dm_inv=dm_inv, vol=vol, mu=mu, lam=lam, a3=torch.tensor(rng.uniform(0.3, 1.0, T)) ** 3,
+             N=len(mesh.vertices))
+    q = mesh.vertices + 0.15 * (mesh.vertices.max() / 8) * rng.uniform(-1, 1, mesh.vertices.shape)
+    pat = _pattern(b)
+    out = []
+    before = numba.get_num_threads()
+    try:
+        for threads in (1, 2):
+            numba.set_num_threads(threads)
+            grad, data = np.zeros((b["N"], 3)), np.zeros(pat.nnz + 1)
+            md = nh_kernels.gradient_and_hessian(np.ascontiguousarray(q), *_kernel_args(b), 0.7,
+                                                 pat.block_pos.reshape(-1, 144), grad, data, project, jhat=jhat)
+            out.append((grad, data[:pat.nnz], md))
+    finally:
+        numba.set_num_threads(before)
+    (g1, d1, m1), (g2, d2, m2) = out
+    assert 0.0 < m1 < 1.0 and np.abs(d1).max() > 0
+    assert np.array_equal(g1, g2) and np.array_equal(d1, d2) and m1 == m2

@@ -15,9 +15,12 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit
+from numba import get_num_threads, njit, prange
 
 _R = 1.0 / math.sqrt(2.0)
+PARALLEL_MIN_TETS = 2000
+"""with numba's threads > 1 (the thread policy's count), meshes from this size compute their tets'
+blocks in parallel and scatter them in tet order: the same sums as the serial pass, bit for bit"""
 
 
 @njit(cache=True, inline="always")
@@ -172,8 +175,16 @@ def gradient_and_hessian(q, tets, dm_inv, scale, mu, lam, weight, block_pos, gra
     """grad (N, 3) += d(strain)/dq; data (nnz + 1,) += weight * (PSD-projected if ``project``)
     per-tet Hessian blocks, scattered through ``block_pos`` (T, 144) (the Pattern's map; the
     last slot of data collects pinned entries). Returns the smallest det F."""
+    bmod = mu if bmod is None else bmod
+    threads = get_num_threads()
+    if threads > 1 and tets.shape[0] >= PARALLEL_MIN_TETS:
+        T = tets.shape[0]
+        gbuf, hbuf = np.empty((T, 4, 3)), np.empty((T, 12, 12))
+        md = _blocks_parallel(q, tets, dm_inv, scale, mu, lam, weight, project, jhat, bmod, gbuf, hbuf, threads)
+        _scatter(tets, block_pos, gbuf, hbuf, grad, data)
+        return md
     return _gradient_and_hessian(q, tets, dm_inv, scale, mu, lam, weight, block_pos, grad, data, project, jhat,
-                                 mu if bmod is None else bmod)
+                                 bmod)
 
 
 @njit(cache=True)
@@ -239,6 +250,86 @@ def _gradient(q, tets, dm_inv, scale, mu, lam, out, jhat, bmod):
                 out[v, i] += g[a, i]
 
 
+@njit(cache=True, inline="always")
+def _tet_block(q, tets, dm_inv, scale, mu, lam, weight, project, jhat, bmod, t, F, C, g, U, S, V, A, W, Q, G, H,
+               lams):
+    """Tet t's gradient g (4, 3) of scale Psi and its Hessian H (12, 12) times ``weight``
+    (PSD-projected if ``project``); the rest are 3x3 / 3 / 12 / 9 scratch. Returns det F."""
+    _deformation(q, tets, dm_inv, t, F)
+    _cofactor(F, C)
+    J = _det(F)
+    mt, lt, sc = mu[t], lam[t], scale[t]
+    f1 = lt * (J - 1.0) - mt  # dPsi/dJ and d2Psi/dJ2 of Psi's J part
+    f2 = lt
+    if jhat > 0.0:
+        _, b1, b2 = _barrier(J, jhat)
+        f1 += bmod[t] * b1
+        f2 += bmod[t] * b2
+    _gradient_local(F, C, J, mt, lt, sc, dm_inv, t, g, f1)
+    # D (4, 3): dF_ij / dx_{a,i} = D[a, j]
+    for r in range(12):
+        for c in range(12):
+            H[r, c] = 0.0
+    _svd3(F, U, S, V, A, W)
+    s0, s1, s2 = S[0], S[1], S[2]
+    Js = s0 * s1 * s2
+    if jhat > 0.0:  # the barrier's derivatives at the SVD's J (the eigensystem's own)
+        _, b1, b2 = _barrier(Js, jhat)
+        cc = lt * (Js - 1.0) - mt + bmod[t] * b1
+        fs2 = lt + bmod[t] * b2
+        kk = cc + Js * fs2
+    else:  # stable Neo-Hookean alone, in the arithmetic it always had (results unchanged to the bit)
+        cc = lt * (Js - 1.0) - mt
+        fs2 = lt
+        kk = lt * (2.0 * Js - 1.0) - mt
+    A[0, 0] = mt + fs2 * (s1 * s2) ** 2
+    A[1, 1] = mt + fs2 * (s0 * s2) ** 2
+    A[2, 2] = mt + fs2 * (s0 * s1) ** 2
+    A[0, 1] = A[1, 0] = s2 * kk
+    A[0, 2] = A[2, 0] = s1 * kk
+    A[1, 2] = A[2, 1] = s0 * kk
+    _jacobi_eig(A, W)
+    lams[0], lams[1], lams[2] = A[0, 0], A[1, 1], A[2, 2]
+    for n in range(3):
+        lams[3 + n] = mt + cc * S[n]
+        lams[6 + n] = mt - cc * S[n]
+    for n in range(9):
+        lv = lams[n]
+        if project and lv <= 0.0:
+            continue
+        # eigenmatrix Q = U M V^T
+        for r in range(3):
+            for c in range(3):
+                Q[r, c] = 0.0
+        if n < 3:
+            for k in range(3):
+                w = W[k, n]
+                for r in range(3):
+                    for c in range(3):
+                        Q[r, c] += w * U[r, k] * V[c, k]
+        else:
+            m = (n - 3) % 3
+            a_, b_ = (1, 2) if m == 0 else ((0, 2) if m == 1 else (0, 1))
+            sgn = -1.0 if n < 6 else 1.0  # twist: (e_b e_a^T - e_a e_b^T); flip: symmetric
+            for r in range(3):
+                for c in range(3):
+                    Q[r, c] = _R * (sgn * U[r, a_] * V[c, b_] + U[r, b_] * V[c, a_])
+        # G[(a, i)] = sum_j Q[i, j] D[a, j]
+        for i in range(3):
+            s = 0.0
+            for a in range(3):
+                v = Q[i, 0] * dm_inv[t, a, 0] + Q[i, 1] * dm_inv[t, a, 1] + Q[i, 2] * dm_inv[t, a, 2]
+                G[3 * (a + 1) + i] = v
+                s += v
+            G[i] = -s
+        f = weight * sc * lv
+        for r in range(12):
+            gr = f * G[r]
+            for c in range(12):
+                H[r, c] += gr * G[c]
+    return J
+
+
 @njit(cache=True)
 def _gradient_and_hessian(q, tets, dm_inv, scale, mu, lam, weight, block_pos, grad, data, project, jhat, bmod):
     F = np.empty((3, 3))
@@ -255,87 +346,58 @@ def _gradient_and_hessian(q, tets, dm_inv, scale, mu, lam, weight, block_pos, gr
     lams = np.empty(9)
     min_det = np.inf
     for t in range(tets.shape[0]):
-        _deformation(q, tets, dm_inv, t, F)
-        _cofactor(F, C)
-        J = _det(F)
+        J = _tet_block(q, tets, dm_inv, scale, mu, lam, weight, project, jhat, bmod, t, F, C, g, U, S, V, A, W, Q,
+                       G, H, lams)
         min_det = min(min_det, J)
-        mt, lt, sc = mu[t], lam[t], scale[t]
-        f1 = lt * (J - 1.0) - mt  # dPsi/dJ and d2Psi/dJ2 of Psi's J part
-        f2 = lt
-        if jhat > 0.0:
-            _, b1, b2 = _barrier(J, jhat)
-            f1 += bmod[t] * b1
-            f2 += bmod[t] * b2
-        _gradient_local(F, C, J, mt, lt, sc, dm_inv, t, g, f1)
         for a in range(4):
             v = tets[t, a]
             for i in range(3):
                 grad[v, i] += g[a, i]
-        # D (4, 3): dF_ij / dx_{a,i} = D[a, j]
-        for r in range(12):
-            for c in range(12):
-                H[r, c] = 0.0
-        _svd3(F, U, S, V, A, W)
-        s0, s1, s2 = S[0], S[1], S[2]
-        Js = s0 * s1 * s2
-        if jhat > 0.0:  # the barrier's derivatives at the SVD's J (the eigensystem's own)
-            _, b1, b2 = _barrier(Js, jhat)
-            cc = lt * (Js - 1.0) - mt + bmod[t] * b1
-            fs2 = lt + bmod[t] * b2
-            kk = cc + Js * fs2
-        else:  # stable Neo-Hookean alone, in the arithmetic it always had (results unchanged to the bit)
-            cc = lt * (Js - 1.0) - mt
-            fs2 = lt
-            kk = lt * (2.0 * Js - 1.0) - mt
-        A[0, 0] = mt + fs2 * (s1 * s2) ** 2
-        A[1, 1] = mt + fs2 * (s0 * s2) ** 2
-        A[2, 2] = mt + fs2 * (s0 * s1) ** 2
-        A[0, 1] = A[1, 0] = s2 * kk
-        A[0, 2] = A[2, 0] = s1 * kk
-        A[1, 2] = A[2, 1] = s0 * kk
-        _jacobi_eig(A, W)
-        lams[0], lams[1], lams[2] = A[0, 0], A[1, 1], A[2, 2]
-        for n in range(3):
-            lams[3 + n] = mt + cc * S[n]
-            lams[6 + n] = mt - cc * S[n]
-        for n in range(9):
-            lv = lams[n]
-            if project and lv <= 0.0:
-                continue
-            # eigenmatrix Q = U M V^T
-            for r in range(3):
-                for c in range(3):
-                    Q[r, c] = 0.0
-            if n < 3:
-                for k in range(3):
-                    w = W[k, n]
-                    for r in range(3):
-                        for c in range(3):
-                            Q[r, c] += w * U[r, k] * V[c, k]
-            else:
-                m = (n - 3) % 3
-                a_, b_ = (1, 2) if m == 0 else ((0, 2) if m == 1 else (0, 1))
-                sgn = -1.0 if n < 6 else 1.0  # twist: (e_b e_a^T - e_a e_b^T); flip: symmetric
-                for r in range(3):
-                    for c in range(3):
-                        Q[r, c] = _R * (sgn * U[r, a_] * V[c, b_] + U[r, b_] * V[c, a_])
-            # G[(a, i)] = sum_j Q[i, j] D[a, j]
-            for i in range(3):
-                s = 0.0
-                for a in range(3):
-                    v = Q[i, 0] * dm_inv[t, a, 0] + Q[i, 1] * dm_inv[t, a, 1] + Q[i, 2] * dm_inv[t, a, 2]
-                    G[3 * (a + 1) + i] = v
-                    s += v
-                G[i] = -s
-            f = weight * sc * lv
-            for r in range(12):
-                gr = f * G[r]
-                for c in range(12):
-                    H[r, c] += gr * G[c]
         for r in range(12):
             for c in range(12):
                 data[block_pos[t, 12 * r + c]] += H[r, c]
     return min_det
+
+
+
+
+@njit(cache=True, parallel=True)
+def _blocks_parallel(q, tets, dm_inv, scale, mu, lam, weight, project, jhat, bmod, gbuf, hbuf, chunks):
+    """Every tet's g and H into gbuf (T, 4, 3) and hbuf (T, 12, 12), ``chunks`` tet ranges in
+    parallel; returns the smallest det F."""
+    T = tets.shape[0]
+    mins = np.full(chunks, np.inf)
+    for k in prange(chunks):
+        F = np.empty((3, 3))
+        C = np.empty((3, 3))
+        U = np.empty((3, 3))
+        S = np.empty(3)
+        V = np.empty((3, 3))
+        A = np.empty((3, 3))
+        W = np.empty((3, 3))
+        Q = np.empty((3, 3))
+        G = np.empty(12)
+        lams = np.empty(9)
+        m = np.inf
+        for t in range(k * T // chunks, (k + 1) * T // chunks):
+            J = _tet_block(q, tets, dm_inv, scale, mu, lam, weight, project, jhat, bmod, t, F, C, gbuf[t], U, S,
+                           V, A, W, Q, G, hbuf[t], lams)
+            m = min(m, J)
+        mins[k] = m
+    return mins.min()
+
+
+@njit(cache=True)
+def _scatter(tets, block_pos, gbuf, hbuf, grad, data):
+    """grad += the tets' g and data += their H, in tet order (the serial kernel's sums, bit for bit)."""
+    for t in range(tets.shape[0]):
+        for a in range(4):
+            v = tets[t, a]
+            for i in range(3):
+                grad[v, i] += gbuf[t, a, i]
+        for r in range(12):
+            for c in range(12):
+                data[block_pos[t, 12 * r + c]] += hbuf[t, r, c]
 
 
 @njit(cache=True, inline="always")
