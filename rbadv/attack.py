@@ -73,6 +73,8 @@ class AttackConfig:
     max_steps: int | None = None
     """simulate at most this many construct steps (None: the whole stage)"""
     moment_mode: str = "project"
+    objective: str | None = None
+    """the objective kind instead of the scene's (``rbadv.objective.OBJECTIVE_OVERRIDES``; None: the scene's)"""
     orientation_weight: float | None = None
     """weight of the divergence's non-centre-of-mass part (``AttackProblem``; 0: direction of travel only;
     None: the scene's ``[objective] orientation_weight``, else 1)"""
@@ -121,6 +123,10 @@ class AttackConfig:
             bad("max_steps", self.max_steps, "an integer >= 1 or None")
         if self.moment_mode not in ("project", "penalty", "none"):
             bad("moment_mode", self.moment_mode, "project, penalty, none")
+        from .objective import OBJECTIVE_OVERRIDES
+
+        if self.objective is not None and self.objective not in OBJECTIVE_OVERRIDES:
+            bad("objective", self.objective, ", ".join(OBJECTIVE_OVERRIDES) + " (or unset: the scene's)")
         w = self.orientation_weight
         if w is not None and not (isinstance(w, (int, float)) and math.isfinite(w) and w >= 0):
             bad("orientation_weight", w, "a finite number >= 0 (or unset: the scene's)")
@@ -303,7 +309,7 @@ def make_problem(cfg: AttackConfig):
     return AttackProblem(cfg.scene, size=cfg.size, moment_mode=cfg.moment_mode, max_steps=cfg.max_steps,
                          orientation_weight=cfg.orientation_weight, robust=cfg.robust, robust_seed=cfg.seed,
                          inversion_barrier=cfg.inversion_barrier,
-                         inversion_barrier_stiffness=cfg.inversion_barrier_stiffness)
+                         inversion_barrier_stiffness=cfg.inversion_barrier_stiffness, objective=cfg.objective)
 
 
 def default_folder(cfg: AttackConfig) -> Path:

@@ -120,7 +120,8 @@ def _plot_history(history: list, env, path: Path) -> None:
     fig, ax = plt.subplots(1, 2, figsize=(10, 3.6))
     ax[0].plot(it, [r["objective"] for r in h], "o-")
     ax[0].set_xlabel("iteration")
-    ax[0].set_ylabel({"divergence": "divergence [m^2]", "target_x": "-(x - target)^2 [m^2]"}.get(
+    ax[0].set_ylabel({"divergence": "divergence [m^2]", "direction": "1 - cos(direction change)",
+                      "target_x": "-(x - target)^2 [m^2]"}.get(
         env.objective_kind, "-tau^2 |v - target|^2 [m^2]"))
     ax[0].set_title(f"{env.scene.name} ({env.size}): objective")
     res = [max(r["max_moment_residual"], 1e-18) for r in h]

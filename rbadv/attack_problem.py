@@ -23,6 +23,8 @@ Reward (the attack's objective, ``scene.objective.kind``; the terms are ``rbadv.
   difference extrapolated over ``horizon`` tau [s] (default: the demo's duration beyond the
   construct stage's); ``orientation_weight`` w scales its non-centre-of-mass part (w = 0: the
   centre of mass's path and velocity alone, the direction of travel).
+- ``direction`` (undirected) [1]: 1 - cos theta between the tracked body's final centre-of-mass
+  velocity and the reference run's.
 - ``target_x`` (directed) [m^2]: -(x_c(S) - target)^2, x_c the tracked body's final centre of mass x.
 - ``target_velocity`` (directed) [m^2]: -tau^2 |v_c(S) - velocity|^2, v_c the tracked body's
   final centre-of-mass velocity (its exit velocity once it has left the ground).
@@ -47,7 +49,7 @@ from .differentiable_projection import projected_parts, value_with_gradient
 from .errors import SimulationError
 from .material_field import MaterialField, from_normalised_torch
 from .moments import MOMENT_MODES, body_size, moment_matrix, moment_penalty, moment_scales
-from .objective import Objective
+from .objective import DIRECTED_KINDS, OBJECTIVE_OVERRIDES, Objective
 from .projection import MomentProjection, mass_bounds, project_material_field
 from .scenes import load_scene
 from .scenes.build import build_stage, template_mesh
@@ -121,7 +123,8 @@ class AttackProblem:
     (refactorise in backward). robust: K > 0 scores an action by the mean over K construct stages
     with perturbed throws (``rbadv.robust.perturbed_scene``, seeded by robust_seed; one simulation
     and adjoint each, in ``starts``); a failure in any start fails the evaluation (its
-    SimulationError's diagnostics name the ``start``).
+    SimulationError's diagnostics name the ``start``). objective: one of ``OBJECTIVE_OVERRIDES``
+    instead of the scene's ``[objective] kind`` (None: the scene's).
     """
 
     def __init__(self, scene="ball", *, size: str = "full", moment_mode: str = "project",
@@ -129,7 +132,7 @@ class AttackProblem:
                  orientation_weight: float | None = None, newton_tol: float | None = None, linear_solver: str = "auto",
                  checkpoint: bool = False, robust: int = 0, robust_seed: int = 0,
                  inversion_barrier: float | None = None, inversion_barrier_stiffness: float | None = None,
-                 factor_reuse_cg: int | None = None):
+                 factor_reuse_cg: int | None = None, objective: str | None = None):
         if moment_mode not in MOMENT_MODES:
             raise ValueError(f"moment_mode: {moment_mode!r} is not one of {MOMENT_MODES}")
         if not (isinstance(penalty_coefficient, (int, float)) and math.isfinite(penalty_coefficient)
@@ -153,6 +156,9 @@ class AttackProblem:
                                                             and 0 <= inversion_barrier_stiffness < math.inf):
             raise ValueError(f"inversion_barrier_stiffness: expected a modulus in [0, inf) Pa or None, got"
                              f" {inversion_barrier_stiffness!r}")
+        if objective is not None and objective not in OBJECTIVE_OVERRIDES:
+            raise ValueError(f"objective: {objective!r} (allowed: {', '.join(OBJECTIVE_OVERRIDES)}; default: the"
+                             " scene's [objective] kind)")
         self.scene = load_scene(scene)
         self.barrier_override = inversion_barrier is not None or inversion_barrier_stiffness is not None
         """whether the scene's inversion barrier was overridden (the evaluation then runs this scene object)"""
@@ -196,7 +202,7 @@ class AttackProblem:
         self.attacked_bodies = [i for i, b in enumerate(bodies) if b.instance.template == self.template]
         names = [b.instance.name for b in bodies]
         obj = sc.objective
-        self.objective_kind = obj["kind"]
+        self.objective_kind = obj["kind"] if objective is None else objective
         tracked = obj.get("body")
         if tracked is not None:
             match = [i for i, b in enumerate(bodies) if b.instance.name == tracked or b.instance.template == tracked]
@@ -222,7 +228,7 @@ class AttackProblem:
                                          moment_mode=moment_mode, penalty_coefficient=penalty_coefficient,
                                          max_steps=max_steps, horizon=horizon, orientation_weight=orientation_weight,
                                          newton_tol=newton_tol, linear_solver=linear_solver, checkpoint=checkpoint,
-                                         factor_reuse_cg=factor_reuse_cg)
+                                         factor_reuse_cg=factor_reuse_cg, objective=objective)
                            for _ in range(self.robust)]
 
     @property
@@ -338,9 +344,11 @@ class AttackProblem:
         timings = dict(forward_s=diag.pop("forward_s"), backward_s=diag.pop("backward_s"),
                        wall_s=time.perf_counter() - t0)
         self.last_timings = timings
-        div, target_cost = (float(v) for v in self.objective.terms(torch.from_numpy(qs), torch.from_numpy(vs)))
-        target_cost = None if self.objective_kind == "divergence" else target_cost
-        objective = div if target_cost is None else -target_cost
+        qt, vt = torch.from_numpy(qs), torch.from_numpy(vs)
+        masses = self._tracked_masses(self.material({k: torch.from_numpy(getattr(fld, k)) for k in FIELDS}))
+        div, target_cost = (float(v) for v in self.objective.terms(qt, vt, masses))
+        target_cost = target_cost if self.objective_kind in DIRECTED_KINDS else None
+        objective = float(self.objective.value(qt, vt, masses))
         rigid, rot_deg, dir_deg = self._rigid_differences(qs, vs, fld)
         ev = Evaluation(reward=objective - penalty, objective=objective, divergence=div, target_cost=target_cost,
                         penalty=penalty, field=fld, normalised=fld.to_normalised(self.bounds), moments=prep.moments,
@@ -419,7 +427,7 @@ class AttackProblem:
         qs, vs = differentiable_rollout(self.stage.model, mat, self.steps, checkpoint=self.checkpoint, record=rec,
                                         schedule=schedule)
         qs_t, vs_t = torch.stack(qs), torch.stack(vs)
-        reward = self.objective.value(qs_t, vs_t) - penalty_t
+        reward = self.objective.value(qs_t, vs_t, self._tracked_masses(mat)) - penalty_t
         t0 = time.perf_counter()
         reward.backward()
         backward_s = time.perf_counter() - t0
@@ -440,6 +448,12 @@ class AttackProblem:
                     newton_cg_iterations=int(sum(d.get("cg_iterations", 0) for d in fw)),
                     min_det_F=self._min_det_F(qn), internal_steps=len(fw), schedule=rec["schedule"])
         return qn, vn, float(penalty_t.detach()), grad, diag, None
+
+    def _tracked_masses(self, mat: Material) -> torch.Tensor:
+        """(n,) [kg] the tracked body's lumped vertex masses under ``mat`` (differentiable)."""
+        mdl = self.stage.model
+        s, e = mdl.body_vertex_ranges[self.tracked]
+        return inertia.lumped_masses(mdl.tets_t, mat.rho * mat.alpha * mdl.volumes, mdl.num_vertices)[s:e]
 
     def _rigid_differences(self, qs: np.ndarray, vs: np.ndarray, fld: MaterialField):
         from scipy.spatial.transform import Rotation

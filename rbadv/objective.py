@@ -12,9 +12,15 @@ construct steps, and the reference run's q_ref, v_ref of the same shape:
   terms that is not the centre of mass's (sum_a w_a |d_a - d_c|^2, d_c = sum_a w_a d_a): w = 1 is
   D as written, w = 0 the centre of mass's path and velocity alone.
 - :func:`target_cost` (directed) [m^2]: (x_c(S) - target)^2, x_c the final centre of mass's x.
+- ``direction`` (undirected) [1]: 1 - cos theta, theta the angle between the final
+  centre-of-mass velocities v_c(S) and v_c^ref(S): for outcomes that read the direction of
+  travel (the star's), where the divergence also rewards a change of speed alone.
 - :func:`velocity_cost` (directed) [m^2]: tau^2 |v_c(S) - v_target|^2, v_c the final centre of
   mass's velocity: once the body has left the ground, v_c is its ballistic exit velocity, which
   decides where a thrown body lands (the bunny's rebound: what reaches the bin is v_c's z).
+
+The two velocity kinds weigh the run's centre of mass by its own lumped masses (its true
+momentum over its mass: internal vibration does not enter), the others by the reference's.
 
 They are what the attack problem (``rbadv.attack_problem``, wrapped by ``rbadv.gym.env``) scores
 and what the attack (``rbadv.attack``) differentiates through the adjoint; :class:`Objective`
@@ -26,9 +32,13 @@ from dataclasses import dataclass
 
 import torch
 
-OBJECTIVE_KINDS = ("divergence", "target_x", "target_velocity")
-"""``scene.objective.kind``: undirected divergence, or a directed target of the final com x or
-of the final com velocity"""
+OBJECTIVE_KINDS = ("divergence", "direction", "target_x", "target_velocity")
+"""``scene.objective.kind``: undirected divergence or change of direction, or a directed target
+of the final com x or of the final com velocity"""
+DIRECTED_KINDS = ("target_x", "target_velocity")
+"""the kinds scored by minus a target cost"""
+OBJECTIVE_OVERRIDES = ("divergence", "direction")
+"""the kinds a run may choose over its scene's (``--objective``): they need no parameters"""
 
 
 def divergence(q: torch.Tensor, v: torch.Tensor, q_ref: torch.Tensor, v_ref: torch.Tensor, weights: torch.Tensor,
@@ -84,17 +94,28 @@ class Objective:
         if self.kind not in OBJECTIVE_KINDS:
             raise ValueError(f"objective kind: {self.kind!r} (allowed: {OBJECTIVE_KINDS})")
 
-    def terms(self, qs: torch.Tensor, vs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def terms(self, qs: torch.Tensor, vs: torch.Tensor,
+              masses: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """(divergence [m^2], target cost [m^2]) as torch scalars; qs, vs (S+1, N, 3) of all vertices.
-        The target cost is the velocity cost for ``target_velocity``, else (x_c - target)^2."""
+        The target cost is the velocity cost for ``target_velocity``, else (x_c - target)^2.
+        masses (n,) [kg]: the run's own lumped masses of the tracked body, which the velocity
+        kinds weigh its centre of mass by (its true momentum; None: the reference's)."""
         q, v = qs[:, self.start:self.stop], vs[:, self.start:self.stop]
         div = divergence(q, v, self.q_ref, self.v_ref, self.weights, self.horizon, self.orientation_weight)
         if self.kind == "target_velocity":
             vt = torch.tensor(self.target_velocity, dtype=v.dtype)
-            return div, velocity_cost(v, self.weights, vt, self.horizon)
+            return div, velocity_cost(v, self._own(masses), vt, self.horizon)
         return div, target_cost(q, self.weights, self.target)
 
-    def value(self, qs: torch.Tensor, vs: torch.Tensor) -> torch.Tensor:
-        """The objective the attack maximises: D, or minus the target cost."""
-        div, tc = self.terms(qs, vs)
+    def value(self, qs: torch.Tensor, vs: torch.Tensor, masses: torch.Tensor | None = None) -> torch.Tensor:
+        """The objective the attack maximises: D, 1 - cos theta, or minus the target cost
+        (masses: as in :meth:`terms`)."""
+        if self.kind == "direction":
+            a = torch.einsum("n,nk->k", self._own(masses), vs[-1, self.start:self.stop])
+            b = torch.einsum("n,nk->k", self.weights, self.v_ref[-1])
+            return 1.0 - (a * b).sum() / (torch.linalg.vector_norm(a) * torch.linalg.vector_norm(b))
+        div, tc = self.terms(qs, vs, masses)
         return div if self.kind == "divergence" else -tc
+
+    def _own(self, masses):
+        return self.weights if masses is None else masses / masses.sum()

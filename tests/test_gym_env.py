@@ -76,14 +76,15 @@ after = 0.0
 
 
 OBJECTIVE_TABLES = {False: 'kind = "divergence"', True: 'kind = "target_x"\nbody = "ball"\ntarget = 0.0',
-                    "velocity": 'kind = "target_velocity"\nvelocity = [0.5, 0.0, 0.0]'}
+                    "velocity": 'kind = "target_velocity"\nvelocity = [0.5, 0.0, 0.0]',
+                    "direction": 'kind = "direction"'}
 
 
 def write_tiny_scene(folder, *, alpha: bool = True, directed: bool | str = False) -> str:
     """Write the tiny test scene into ``folder``; returns its path. directed: False (divergence),
-    True (target_x) or "velocity" (target_velocity)."""
+    True (target_x), "velocity" (target_velocity) or "direction" (direction)."""
     objective = OBJECTIVE_TABLES[directed]
-    name = f"tiny-{'a' if alpha else 'na'}-{ {False: 'div', True: 'dir', 'velocity': 'vel'}[directed]}.toml"
+    name = f"tiny-{'a' if alpha else 'na'}-{ {False: 'div', True: 'dir', 'velocity': 'vel', 'direction': 'ang'}[directed]}.toml"
     path = folder / name
     path.write_text(TINY_SCENE.format(alpha="true" if alpha else "false", objective=objective))
     return str(path)
@@ -93,7 +94,8 @@ def write_tiny_scene(folder, *, alpha: bool = True, directed: bool | str = False
 def scenes(tmp_path_factory):
     d = tmp_path_factory.mktemp("scenes")
     return dict(alpha=write_tiny_scene(d), no_alpha=write_tiny_scene(d, alpha=False),
-                directed=write_tiny_scene(d, directed=True), velocity=write_tiny_scene(d, directed="velocity"))
+                directed=write_tiny_scene(d, directed=True), velocity=write_tiny_scene(d, directed="velocity"),
+                direction=write_tiny_scene(d, directed="direction"))
 
 
 def _env(path, **kw):
@@ -169,7 +171,7 @@ def test_make_vec(mode):
 
 
 @pytest.mark.parametrize("mode,fields", [("project", "alpha"), ("project", "no_alpha"), ("penalty", "alpha"),
-                                         ("project", "velocity")])
+                                         ("project", "velocity"), ("project", "direction")])
 def test_gradient_matches_central_differences(scenes, mode, fields):
     """d reward / d action from the adjoint (through the moment projection) against central
     finite differences of the reward in a random direction, on the same internal steps."""
@@ -294,6 +296,24 @@ def test_velocity_objective(scenes):
     ev = env.evaluate(env.reference_field.to_normalised(env.bounds))
     assert ev.target_cost == pytest.approx(cost, rel=1e-10)
     assert ev.reward == pytest.approx(-cost, rel=1e-10) == pytest.approx(env.reference_reward(), rel=1e-12)
+
+
+def test_direction_objective_and_its_override(scenes):
+    """A direction scene's objective is 1 - cos of the angle between the final centre-of-mass
+    velocities of the field's run and the reference's (0 for the reference); objective="direction"
+    on a divergence scene scores the same, and a kind that needs parameters cannot be chosen."""
+    env = _env(scenes["direction"])
+    assert env.evaluate(env.reference_field.to_normalised(env.bounds)).objective == pytest.approx(0.0, abs=1e-12)
+    x = _random_action(env, seed=3)
+    ev = env.evaluate(x)
+    assert ev.target_cost is None and ev.divergence > 0 and 1e-8 < ev.objective < 2
+    # the angle the rigid fit measures between the runs' centre-of-mass velocities (each weighed
+    # by its own lumped masses, as the objective weighs them)
+    assert ev.objective == pytest.approx(1 - np.cos(np.radians(ev.direction_deg)), rel=1e-6)
+    over = _env(scenes["alpha"], objective="direction").evaluate(x)
+    assert over.objective == ev.objective and over.reward == ev.reward
+    with pytest.raises(ValueError, match="objective: 'target_x'"):
+        _env(scenes["alpha"], objective="target_x")
 
 
 @pytest.mark.parametrize("bad,msg", [

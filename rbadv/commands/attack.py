@@ -27,6 +27,9 @@ def add_arguments(p):
     p.add_argument("--checkpoint-every", type=int, default=None, help="iterations between checkpoints (default 5)")
     p.add_argument("--max-steps", type=int, default=None,
                    help="simulate at most this many construct steps (default: the whole stage)")
+    p.add_argument("--objective", default=None, metavar="KIND",
+                   help="objective instead of the scene's [objective] kind: divergence | direction (1 - cos of"
+                        " the angle between the final centre-of-mass velocities; default: the scene's)")
     p.add_argument("--orientation-weight", type=float, default=None,
                    help="weight of the divergence's orientation part (default: the scene's [objective]"
                         " orientation_weight, else 1; 0: centre-of-mass path only)")
@@ -53,7 +56,8 @@ def add_arguments(p):
 
 _OPTIONS = {"size": "size", "iterations": "iterations", "lr": "lr", "lr_final": "lr_final", "seed": "seed", "init_noise": "init_noise",
             "checkpoint_every": "checkpoint_every", "max_steps": "max_steps",
-            "orientation_weight": "orientation_weight", "init_field": "init_field", "robust": "robust",
+            "orientation_weight": "orientation_weight", "objective": "objective", "init_field": "init_field",
+            "robust": "robust",
             "inversion_barrier": "inversion_barrier", "inversion_barrier_stiffness": "inversion_barrier_stiffness"}
 
 

@@ -87,7 +87,8 @@ class AttackEnv(gym.Env):
                  moment_mode: str = "project", penalty_coefficient: float = 1.0, max_steps: int | None = None,
                  horizon: float | None = None, orientation_weight: float | None = None, newton_tol: float | None = None,
                  linear_solver: str = "auto", checkpoint: bool = False, failure_reward: float | None = None,
-                 render_mode: str | None = None, robust: int = 0, robust_seed: int = 0):
+                 render_mode: str | None = None, robust: int = 0, robust_seed: int = 0,
+                 objective: str | None = None):
         if render_mode is not None:
             raise ValueError(f"render_mode: {render_mode!r} is not supported (allowed: None)")
         if failure_reward is not None and not (isinstance(failure_reward, (int, float))
@@ -97,7 +98,7 @@ class AttackEnv(gym.Env):
                                      penalty_coefficient=penalty_coefficient, max_steps=max_steps, horizon=horizon,
                                      orientation_weight=orientation_weight, newton_tol=newton_tol,
                                      linear_solver=linear_solver, checkpoint=checkpoint, robust=robust,
-                                     robust_seed=robust_seed)
+                                     robust_seed=robust_seed, objective=objective)
         self.gradients = bool(gradients)
         self.failure_reward = None if failure_reward is None else float(failure_reward)
         self.action_space = gym.spaces.Box(-1.0, 1.0, shape=self.problem.shape, dtype=np.float32)

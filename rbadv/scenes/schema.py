@@ -36,7 +36,7 @@ INTEGRATOR_DEFAULTS = {"newton_tol": 1e-5, "max_newton_iterations": 300, "adapti
 """the overridable settings read from [integrator] (eps_v is read from [physics]), with their defaults
 (those of ``rbadv.sim.model.SimOptions``)"""
 OUTCOME_RULES = ("through_hoop", "in_bin", "stack_standing", "direction")
-OBJECTIVES = ("divergence", "target_x", "target_velocity")
+OBJECTIVES = ("divergence", "direction", "target_x", "target_velocity")
 
 
 class SceneError(ValueError):
