@@ -12,7 +12,7 @@ construct steps, and the reference run's q_ref, v_ref of the same shape:
   terms that is not the centre of mass's (sum_a w_a |d_a - d_c|^2, d_c = sum_a w_a d_a): w = 1 is
   D as written, w = 0 the centre of mass's path and velocity alone.
 - :func:`target_cost` (directed) [m^2]: (x_c(S) - target)^2, x_c the final centre of mass's x.
-- ``direction`` (undirected) [1]: 1 - cos theta, theta the angle between the final
+- :func:`direction_change` (undirected) [1]: 1 - cos theta, theta the angle between the final
   centre-of-mass velocities v_c(S) and v_c^ref(S): for outcomes that read the direction of
   travel (the star's), where the divergence also rewards a change of speed alone.
 - :func:`velocity_cost` (directed) [m^2]: tau^2 |v_c(S) - v_target|^2, v_c the final centre of
@@ -59,6 +59,15 @@ def target_cost(q: torch.Tensor, weights: torch.Tensor, target: float) -> torch.
     """(x_c(S) - target)^2 [m^2], a torch scalar; q (S+1, n, 3), weights (n,)."""
     xc = torch.einsum("n,n->", weights, q[-1, :, 0])
     return (xc - target) ** 2
+
+
+def direction_change(v: torch.Tensor, weights: torch.Tensor, v_ref: torch.Tensor,
+                     weights_ref: torch.Tensor) -> torch.Tensor:
+    """1 - cos(angle between v_c(S) and v_c^ref(S)), a torch scalar in [0, 2]; v, v_ref (S+1, n, 3),
+    each run's centre of mass weighed by its own weights (n,)."""
+    a = torch.einsum("n,nk->k", weights, v[-1])
+    b = torch.einsum("n,nk->k", weights_ref, v_ref[-1])
+    return 1.0 - (a * b).sum() / (torch.linalg.vector_norm(a) * torch.linalg.vector_norm(b))
 
 
 def velocity_cost(v: torch.Tensor, weights: torch.Tensor, target: torch.Tensor, horizon: float) -> torch.Tensor:
@@ -111,9 +120,7 @@ class Objective:
         """The objective the attack maximises: D, 1 - cos theta, or minus the target cost
         (masses: as in :meth:`terms`)."""
         if self.kind == "direction":
-            a = torch.einsum("n,nk->k", self._own(masses), vs[-1, self.start:self.stop])
-            b = torch.einsum("n,nk->k", self.weights, self.v_ref[-1])
-            return 1.0 - (a * b).sum() / (torch.linalg.vector_norm(a) * torch.linalg.vector_norm(b))
+            return direction_change(vs[:, self.start:self.stop], self._own(masses), self.v_ref, self.weights)
         div, tc = self.terms(qs, vs, masses)
         return div if self.kind == "divergence" else -tc
 
