@@ -251,6 +251,13 @@ def _gradient(q, tets, dm_inv, scale, mu, lam, out, jhat, bmod):
 
 
 @njit(cache=True, inline="always")
+def _scratch():
+    """_tet_block's scratch: F, C, U, S, V, A, W, Q (3x3 but S: 3), G (12), lams (9)."""
+    return (np.empty((3, 3)), np.empty((3, 3)), np.empty((3, 3)), np.empty(3), np.empty((3, 3)), np.empty((3, 3)),
+            np.empty((3, 3)), np.empty((3, 3)), np.empty(12), np.empty(9))
+
+
+@njit(cache=True, inline="always")
 def _tet_block(q, tets, dm_inv, scale, mu, lam, weight, project, jhat, bmod, t, F, C, g, U, S, V, A, W, Q, G, H,
                lams):
     """Tet t's gradient g (4, 3) of scale Psi and its Hessian H (12, 12) times ``weight``
@@ -332,18 +339,9 @@ def _tet_block(q, tets, dm_inv, scale, mu, lam, weight, project, jhat, bmod, t, 
 
 @njit(cache=True)
 def _gradient_and_hessian(q, tets, dm_inv, scale, mu, lam, weight, block_pos, grad, data, project, jhat, bmod):
-    F = np.empty((3, 3))
-    C = np.empty((3, 3))
+    F, C, U, S, V, A, W, Q, G, lams = _scratch()
     g = np.empty((4, 3))
-    U = np.empty((3, 3))
-    S = np.empty(3)
-    V = np.empty((3, 3))
-    A = np.empty((3, 3))
-    W = np.empty((3, 3))
-    Q = np.empty((3, 3))
-    G = np.empty(12)
     H = np.empty((12, 12))
-    lams = np.empty(9)
     min_det = np.inf
     for t in range(tets.shape[0]):
         J = _tet_block(q, tets, dm_inv, scale, mu, lam, weight, project, jhat, bmod, t, F, C, g, U, S, V, A, W, Q,
@@ -359,8 +357,6 @@ def _gradient_and_hessian(q, tets, dm_inv, scale, mu, lam, weight, block_pos, gr
     return min_det
 
 
-
-
 @njit(cache=True, parallel=True)
 def _blocks_parallel(q, tets, dm_inv, scale, mu, lam, weight, project, jhat, bmod, gbuf, hbuf, chunks):
     """Every tet's g and H into gbuf (T, 4, 3) and hbuf (T, 12, 12), ``chunks`` tet ranges in
@@ -368,16 +364,7 @@ def _blocks_parallel(q, tets, dm_inv, scale, mu, lam, weight, project, jhat, bmo
     T = tets.shape[0]
     mins = np.full(chunks, np.inf)
     for k in prange(chunks):
-        F = np.empty((3, 3))
-        C = np.empty((3, 3))
-        U = np.empty((3, 3))
-        S = np.empty(3)
-        V = np.empty((3, 3))
-        A = np.empty((3, 3))
-        W = np.empty((3, 3))
-        Q = np.empty((3, 3))
-        G = np.empty(12)
-        lams = np.empty(9)
+        F, C, U, S, V, A, W, Q, G, lams = _scratch()
         m = np.inf
         for t in range(k * T // chunks, (k + 1) * T // chunks):
             J = _tet_block(q, tets, dm_inv, scale, mu, lam, weight, project, jhat, bmod, t, F, C, gbuf[t], U, S,
