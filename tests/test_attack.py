@@ -101,6 +101,8 @@ def test_cli_rejects_bad_options(scene, tmp_path, capsys):
     assert not (tmp_path / "x").exists()
     assert "lr_final: -0.1 (allowed: a finite number > 0" in _one_line(capsys, 2, "attack", scene, "--lr-final",
                                                                         "-0.1", "--out", str(tmp_path / "v"))
+    assert "objective: 'target_x' (allowed: divergence, direction" in _one_line(
+        capsys, 2, "attack", scene, "--objective", "target_x", "--out", str(tmp_path / "u"))
     assert "config.json" in _one_line(capsys, 2, "attack", "--resume", str(tmp_path))
     (tmp_path / "config.json").write_text(json.dumps(dict(scene=scene)))
     assert "only --iterations" in _one_line(capsys, 2, "attack", "--resume", str(tmp_path), "--lr", "0.1")

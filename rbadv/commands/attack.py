@@ -54,7 +54,8 @@ def add_arguments(p):
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
 
 
-_OPTIONS = {"size": "size", "iterations": "iterations", "lr": "lr", "lr_final": "lr_final", "seed": "seed", "init_noise": "init_noise",
+_OPTIONS = {"size": "size", "iterations": "iterations", "lr": "lr", "lr_final": "lr_final", "seed": "seed",
+            "init_noise": "init_noise",
             "checkpoint_every": "checkpoint_every", "max_steps": "max_steps",
             "orientation_weight": "orientation_weight", "objective": "objective", "init_field": "init_field",
             "robust": "robust",

@@ -76,7 +76,7 @@ class AttackEnv(gym.Env):
     step whose simulation fails (None: the reference's reward minus the action's moment penalty;
     module docstring, "Failures"). Every other argument is ``AttackProblem``'s (scene, size,
     moment_mode, penalty_coefficient, max_steps, horizon, orientation_weight, newton_tol,
-    linear_solver, checkpoint, robust, robust_seed); the problem is ``env.problem``, and its
+    linear_solver, checkpoint, robust, robust_seed, objective); the problem is ``env.problem``, and its
     attributes and methods (``evaluate``, ``reference``, ``bounds``, ``scene``, ``stage``,
     ``num_tets``, ``steps``, ``starts``, ...) are the env's too.
     """
