@@ -49,7 +49,7 @@ from .differentiable_projection import projected_parts, value_with_gradient
 from .errors import SimulationError
 from .material_field import MaterialField, from_normalised_torch
 from .moments import MOMENT_MODES, body_size, moment_matrix, moment_penalty, moment_scales
-from .objective import DIRECTED_KINDS, OBJECTIVE_OVERRIDES, Objective
+from .objective import OBJECTIVE_OVERRIDES, Objective
 from .projection import MomentProjection, mass_bounds, project_material_field
 from .scenes import load_scene
 from .scenes.build import build_stage, template_mesh
@@ -344,12 +344,10 @@ class AttackProblem:
         timings = dict(forward_s=diag.pop("forward_s"), backward_s=diag.pop("backward_s"),
                        wall_s=time.perf_counter() - t0)
         self.last_timings = timings
-        qt, vt = torch.from_numpy(qs), torch.from_numpy(vs)
-        masses = self._tracked_masses(self.material({k: torch.from_numpy(getattr(fld, k)) for k in FIELDS}))
-        div, target_cost = (float(v) for v in self.objective.terms(qt, vt, masses))
-        target_cost = target_cost if self.objective_kind in DIRECTED_KINDS else None
-        objective = float(self.objective.value(qt, vt, masses))
-        rigid, rot_deg, dir_deg = self._rigid_differences(qs, vs, fld)
+        masses = self._lumped_masses(self.material({k: torch.from_numpy(getattr(fld, k)) for k in FIELDS}))
+        scores = self.objective.scores(torch.from_numpy(qs), torch.from_numpy(vs), masses)
+        objective, div, target_cost = (None if v is None else float(v) for v in scores)
+        rigid, rot_deg, dir_deg = self._rigid_differences(qs, vs, masses.numpy())
         ev = Evaluation(reward=objective - penalty, objective=objective, divergence=div, target_cost=target_cost,
                         penalty=penalty, field=fld, normalised=fld.to_normalised(self.bounds), moments=prep.moments,
                         moment_residuals=prep.residuals, rigid=rigid, rotation_deg=rot_deg, direction_deg=dir_deg,
@@ -427,7 +425,7 @@ class AttackProblem:
         qs, vs = differentiable_rollout(self.stage.model, mat, self.steps, checkpoint=self.checkpoint, record=rec,
                                         schedule=schedule)
         qs_t, vs_t = torch.stack(qs), torch.stack(vs)
-        reward = self.objective.value(qs_t, vs_t, self._tracked_masses(mat)) - penalty_t
+        reward = self.objective.value(qs_t, vs_t, self._lumped_masses(mat)) - penalty_t
         t0 = time.perf_counter()
         reward.backward()
         backward_s = time.perf_counter() - t0
@@ -449,19 +447,17 @@ class AttackProblem:
                     min_det_F=self._min_det_F(qn), internal_steps=len(fw), schedule=rec["schedule"])
         return qn, vn, float(penalty_t.detach()), grad, diag, None
 
-    def _tracked_masses(self, mat: Material) -> torch.Tensor:
-        """(n,) [kg] the tracked body's lumped vertex masses under ``mat`` (differentiable)."""
+    def _lumped_masses(self, mat: Material) -> torch.Tensor:
+        """(N,) [kg] the model's lumped vertex masses under ``mat`` (differentiable)."""
         mdl = self.stage.model
-        s, e = mdl.body_vertex_ranges[self.tracked]
-        return inertia.lumped_masses(mdl.tets_t, mat.rho * mat.alpha * mdl.volumes, mdl.num_vertices)[s:e]
+        return inertia.lumped_masses(mdl.tets_t, mat.rho * mat.alpha * mdl.volumes, mdl.num_vertices)
 
-    def _rigid_differences(self, qs: np.ndarray, vs: np.ndarray, fld: MaterialField):
+    def _rigid_differences(self, qs: np.ndarray, vs: np.ndarray, masses: np.ndarray):
+        """The tracked body's rigid motion under the field (lumped vertex masses ``masses`` (N,))
+        against the reference's at the last sample."""
         from scipy.spatial.transform import Rotation
 
         ref = self.reference()
-        mdl = self.stage.model
-        mat = self.material({k: torch.from_numpy(getattr(fld, k)) for k in FIELDS})
-        masses = inertia.lumped_masses(mdl.tets_t, mat.rho * mat.alpha * mdl.volumes, mdl.num_vertices).numpy()
         last = slice(len(qs) - 1, len(qs))
         first = np.concatenate([qs[:1], qs[last]])
         tr = Trajectory(times=ref.times[[0, -1]], positions=first, velocities=np.concatenate([vs[:1], vs[last]]),

@@ -107,8 +107,8 @@ class Objective:
               masses: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """(divergence [m^2], target cost [m^2]) as torch scalars; qs, vs (S+1, N, 3) of all vertices.
         The target cost is the velocity cost for ``target_velocity``, else (x_c - target)^2.
-        masses (n,) [kg]: the run's own lumped masses of the tracked body, which the velocity
-        kinds weigh its centre of mass by (its true momentum; None: the reference's)."""
+        masses (N,) [kg]: the run's own lumped vertex masses, which the velocity kinds weigh the
+        tracked body's centre of mass by (its true momentum; None: the reference's)."""
         q, v = qs[:, self.start:self.stop], vs[:, self.start:self.stop]
         div = divergence(q, v, self.q_ref, self.v_ref, self.weights, self.horizon, self.orientation_weight)
         if self.kind == "target_velocity":
@@ -116,13 +116,23 @@ class Objective:
             return div, velocity_cost(v, self._own(masses), vt, self.horizon)
         return div, target_cost(q, self.weights, self.target)
 
-    def value(self, qs: torch.Tensor, vs: torch.Tensor, masses: torch.Tensor | None = None) -> torch.Tensor:
-        """The objective the attack maximises: D, 1 - cos theta, or minus the target cost
-        (masses: as in :meth:`terms`)."""
-        if self.kind == "direction":
-            return direction_change(vs[:, self.start:self.stop], self._own(masses), self.v_ref, self.weights)
+    def scores(self, qs: torch.Tensor, vs: torch.Tensor, masses: torch.Tensor | None = None):
+        """(objective, divergence, target cost or None) as torch scalars, each computed once: the
+        objective the attack maximises is D, 1 - cos theta, or minus the target cost (the target
+        cost is None for the undirected kinds); masses as in :meth:`terms`."""
         div, tc = self.terms(qs, vs, masses)
-        return div if self.kind == "divergence" else -tc
+        if self.kind == "direction":
+            obj = direction_change(vs[:, self.start:self.stop], self._own(masses), self.v_ref, self.weights)
+        else:
+            obj = div if self.kind == "divergence" else -tc
+        return obj, div, tc if self.kind in DIRECTED_KINDS else None
+
+    def value(self, qs: torch.Tensor, vs: torch.Tensor, masses: torch.Tensor | None = None) -> torch.Tensor:
+        """The objective the attack maximises (:meth:`scores`' first)."""
+        return self.scores(qs, vs, masses)[0]
 
     def _own(self, masses):
-        return self.weights if masses is None else masses / masses.sum()
+        if masses is None:
+            return self.weights
+        m = masses[self.start:self.stop]
+        return m / m.sum()
