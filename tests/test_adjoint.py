@@ -135,10 +135,13 @@ def _scene(name):
 class _Check:
     """A scene, a random loss and its adjoint gradient, with FD along random directions."""
 
-    def __init__(self, name, friction_lag="differentiate", seed=0, checkpoint=False, factor_reuse_cg=None):
+    def __init__(self, name, friction_lag="differentiate", seed=0, checkpoint=False, factor_reuse_cg=None,
+                 step_end_factorization=None):
         self.model, self.m0, self.steps, vscale = _scene(name)
         if factor_reuse_cg is not None:
             self.model.options.factor_reuse_cg = factor_reuse_cg
+        if step_end_factorization is not None:
+            self.model.options.step_end_factorization = step_end_factorization
         self.lag, self.checkpoint = friction_lag, checkpoint
         self.seed = seed
         self.rng = np.random.default_rng(seed)
@@ -321,8 +324,8 @@ def test_checkpoint_mode_gives_the_same_gradient():
 
 def test_factor_reuse_gives_the_same_gradient():
     """SimOptions.factor_reuse_cg (on by default, so every FD test here runs with it): Newton's
-    solves by CG on the last factorisation, each tape still keeping its own final matrix's
-    factor. The gradients equal those of factorising every Newton iteration to 1e-6 relative, on
+    solves by CG on the last factorisation, which is also the tapes' adjoint preconditioner.
+    The gradients equal those of factorising every Newton iteration to 1e-6 relative, on
     a plane impact and on a sliding block with friction, and the forward factorised less often."""
     for name in ("impact", "friction"):
         a = _Check(name, factor_reuse_cg=0)
@@ -333,6 +336,43 @@ def test_factor_reuse_gives_the_same_gradient():
         assert float((ga - gb).norm() / ga.norm()) < 1e-6, name
         nf = lambda c: sum(d["factorizations"] for d in c.record["forward"])  # noqa: E731
         assert 0 < nf(b) < nf(a), (name, nf(a), nf(b))
+
+
+def test_step_end_factorization_gives_the_same_gradient():
+    """SimOptions.step_end_factorization (off by default): factorising every step's converged
+    matrix makes each tape's adjoint preconditioner exact where the PSD projection changed nothing
+(CG in one to three iterations); without
+    it the tapes share the last factorisation (one snapshot per factorisation, not per step) and
+    the adjoint's CG runs longer on the assembled exact Hessian. The gradients agree to 1e-6
+    relative on a plane impact and a sliding block with friction, and the default factorises
+    less often."""
+    for name in ("impact", "friction"):
+        a = _Check(name, step_end_factorization=True)
+        b = _check(name)
+        assert not b.model.options.step_end_factorization
+        ga = torch.cat([g.reshape(-1) for g in a.grads])
+        gb = torch.cat([g.reshape(-1) for g in b.grads])
+        assert float((ga - gb).norm() / ga.norm()) < 1e-6, name
+        nf = lambda c: sum(d["factorizations"] for d in c.record["forward"])  # noqa: E731
+        assert 0 < nf(b) < nf(a), (name, nf(a), nf(b))
+        cg = lambda c: [s["cg_iterations"] for s in c.record["backward"]]  # noqa: E731
+        assert np.median(cg(a)) < np.median(cg(b)), (name, cg(a), cg(b))
+
+
+def test_steps_without_a_factorisation_share_one_factor_snapshot():
+    """A taped step that factorised nothing keeps the snapshot of the factor it solved with (one
+    copy per factorisation): on a free flight with factor reuse, far fewer distinct
+    preconditioners than tapes, and each distinct one was a factorisation."""
+    model, m0, _, _ = _scene("free")
+    sim = AdjointSimulator(model, Material(*m0))
+    st = sim.initial_state()
+    tapes = []
+    for _ in range(6):
+        st, diag, tape = sim.taped_step(st)
+        tapes.append((tape, diag["factorizations"]))
+    distinct = {id(t.precond) for t, _ in tapes}
+    assert all(t.precond is not None for t, _ in tapes)
+    assert len(distinct) <= sim.solver.count == sum(n for _, n in tapes) < len(tapes), (len(distinct), sim.solver.count)
 
 
 def test_bdf1_rollout():

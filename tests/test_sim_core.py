@@ -332,6 +332,26 @@ def test_factor_reuse_gives_the_factorised_answer_with_fewer_factorisations():
     assert out[0].diagnostics["min_distance_m"].min() < 1e-3  # it touched the plane
 
 
+def test_step_end_factorization_changes_no_trajectory():
+    """SimOptions.step_end_factorization: factorising each step's converged matrix (the next
+    step's preconditioner) or keeping the last factorisation ends the bounce at the same positions
+    (to 1e-9 m; CG stops at 1e-10) with the same Newton iterations; the default (off) factorises
+    fewer times. A non-boolean value is refused, naming the field."""
+    m = ball(radius=0.05, center=(0, 0, 0.06))
+    out = {}
+    for flag in (True, False):
+        sim = _sim([BodySpec("b", m, velocity=np.array([0.3, 0, -2.0]))], planes=[Plane(Z, np.zeros(3))], h=0.005,
+                   step_end_factorization=flag)
+        out[flag] = sim.rollout(12)
+    d1, d0 = out[True].diagnostics, out[False].diagnostics
+    assert np.abs(out[True].positions - out[False].positions).max() < 1e-9
+    assert d0["newton_iterations"].sum() == d1["newton_iterations"].sum()
+    assert 0 < d0["factorizations"].sum() < d1["factorizations"].sum()
+    assert d1["factorizations"].sum() >= len(d1["factorizations"])  # at least one per step
+    with pytest.raises(ValueError, match="step_end_factorization"):
+        SimOptions(step_end_factorization="yes").validate()
+
+
 def test_lagged_solve_converges_or_declines():
     """rbadv.sim.newton.lagged_solve: CG on A preconditioned by a nearby matrix's factor reaches
     the relative residual asked for; with too few iterations, or A indefinite, it returns None."""

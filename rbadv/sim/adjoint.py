@@ -20,7 +20,8 @@ Held constant (not differentiated), so the gradient is that of the discretisatio
   friction is lagged at that step's frictionless solution, itself a taped step.
 - Pinned (Dirichlet) DOFs and kinematic obstacles follow prescribed motions.
 
-Memory: by default each step keeps a copy of its factor as the CG preconditioner.
+Memory: by default each step keeps the last factorisation as its CG preconditioner (one copy
+per factorisation, shared by the steps that solved with it: ``Simulator._factor_snapshot``).
 ``checkpoint=True`` keeps only states and contact sets; backward then factorises the exact
 Hessian of a step and keeps using that factor for earlier steps while CG converges within
 CHECKPOINT_REUSE_ITERATIONS, refactorising when it does not.
@@ -118,7 +119,7 @@ class TapedStep(torch.autograd.Function):
         need = [ctx.needs_input_grad[2 + i] and x is not None and name != "q_lag" and
                 (order2 or name not in ("q_prev", "v_prev")) for i, (name, x) in enumerate(zip(_INPUTS, inputs))]
         with torch.enable_grad():
-            q1 = torch.from_numpy(tape.q_new).requires_grad_(True)
+            q1 = torch.from_numpy(tape.q_new)  # H comes assembled (``exact_matrix``), not from the graph
             leaves = [None if x is None else x.detach().requires_grad_(nd) for x, nd in zip(inputs, need)]
             qn_, vn_, qp_, vp_, E_, nu_, rho_, al_, _ = leaves
             r = smooth_residual(mdl, bdf, sim.g, q1, qn_, vn_, qp_ if order2 else None, vp_ if order2 else None,
@@ -127,20 +128,15 @@ class TapedStep(torch.autograd.Function):
         res_full = r.detach().numpy() + pieces.contact_gradient()  # how well the forward converged [kg m]
         stats["residual_N"] = float(np.abs(res_full.reshape(-1)[free]).max()) / bdf.weight
 
+        H = pieces.exact_matrix()
+
         def matvec(p):
-            y = np.zeros(3 * N)
-            y[free] = p
-            gs = torch.autograd.grad(r, targets, grad_outputs=torch.from_numpy(y.reshape(N, 3)), retain_graph=True,
-                                     allow_unused=True)
-            Hp = gs[0].numpy().reshape(-1)[free]
-            if pieces.Hc is not None:
-                Hp = Hp + pieces.Hc @ p
-            return Hp, [torch.zeros_like(t) if g is None else g for t, g in zip(targets[1:], gs[1:])]
+            return H @ p, []
 
         lam, stats["refactor_s"] = None, 0.0
         if tape.precond is None and runner.reuse is not None:
             try:
-                lam, extra, iters, first = pcg(b, runner.reuse, matvec, max_iter=CHECKPOINT_REUSE_ITERATIONS)
+                lam, _, iters, first = pcg(b, runner.reuse, matvec, max_iter=CHECKPOINT_REUSE_ITERATIONS)
                 stats["preconditioner"] = "reused"
             except np.linalg.LinAlgError:
                 stats["cg_iterations_discarded"] = CHECKPOINT_REUSE_ITERATIONS
@@ -149,21 +145,25 @@ class TapedStep(torch.autograd.Function):
             stats["preconditioner"] = "forward"
             if precond is None:
                 tf = time.perf_counter()
-                precond, exact = _refactorise(runner, pieces, inputs)
+                precond, exact = _refactorise(runner, pieces, inputs, H)
                 runner.reuse = precond if exact else None
                 stats["preconditioner"] = "refactorised" if exact else "refactorised-projected"
                 stats["refactor_s"] = time.perf_counter() - tf
             try:
-                lam, extra, iters, first = pcg(b, precond, matvec)
+                lam, _, iters, first = pcg(b, precond, matvec)
             except np.linalg.LinAlgError as exc:
-                lam, extra, iters, first = gmres(b, precond, matvec, exc)
+                lam, _, iters, first = gmres(b, precond, matvec, exc)
         if not np.isfinite(lam).all():
             raise SimulationError(f"adjoint step at t = {tape.t:.4g} s: the adjoint solution is not finite")
         stats.update(cg_iterations=iters, projected_rel_residual=first)
-        if extra is None:
-            extra = [torch.zeros_like(t) for t in targets[1:]]
-        res_grads = iter(extra)  # -lambda^T dr/dy = -(sum_k alpha_k p_k^T dr/dy)
         y = np.zeros(3 * N)
+        y[free] = lam
+        extra = [torch.zeros_like(t) for t in targets[1:]]
+        if len(targets) > 1:  # lambda^T dr/dy for the smooth residual's inputs, one VJP
+            gs = torch.autograd.grad(r, targets[1:], grad_outputs=torch.from_numpy(y.reshape(N, 3)),
+                                     allow_unused=True)
+            extra = [torch.zeros_like(t) if g is None else g for t, g in zip(targets[1:], gs)]
+        res_grads = iter(extra)  # -lambda^T dr/dy
         y[free] = -lam
         f_qn, f_qp, f_lag = pieces.friction_vjp(y.reshape(N, 3))
         if f_lag is not None and tape.lag_tape is None:  # lagged at q_n
@@ -189,13 +189,13 @@ class TapedStep(torch.autograd.Function):
         return (None, None, *out)
 
 
-def _refactorise(runner: _Runner, pieces: StepBackward, inputs):
+def _refactorise(runner: _Runner, pieces: StepBackward, inputs, H):
     """Checkpoint mode: factorise the exact H at q_{n+1} (or, should it not be SPD, the
     forward's projected matrix); returns (its solve, whether it is the exact H)."""
     mdl = runner.sim.model
     solver = runner.bwd_solver()
     try:
-        solver.factorize(pieces.exact_matrix(), mdl.pattern.version)
+        solver.factorize(H, mdl.pattern.version)
         return solver.solve, True
     except Exception:
         solver.factorize(pieces.projected_matrix(_np(inputs[1]), _np(inputs[3])), mdl.pattern.version)

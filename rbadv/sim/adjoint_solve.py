@@ -7,10 +7,12 @@ One internal step solves r(q; theta, history) = grad_q E = 0 for q_{n+1}, with
 
 (w = rho alpha V per tet, c the step's BDF weight, U = h v(q) the friction displacement).
 The backward solves H lambda = g with H the exact Hessian of E at the converged q_{n+1}:
-conjugate gradients on H (products from a torch VJP of the smooth residual plus ipctk's
-unprojected contact Hessians), preconditioned by the forward's last (PSD-projected) Newton
-factor, which is H itself where the projection changed nothing (CG then stops after one
-product). Friction's dependence on the lagged positions goes through ipctk's
+conjugate gradients on H, assembled (the forward's compiled strain kernel unprojected, the mass
+matrix and ipctk's unprojected contact Hessians), preconditioned by the forward's last
+(PSD-projected) factor: the step's converged matrix (``SimOptions.step_end_factorization``),
+which is H itself where the projection changed nothing (CG then stops after one or two
+products), or an earlier iteration's. The parameters' gradients -lambda^T dr/dy are one torch
+VJP of the smooth residual. Friction's dependence on the lagged positions goes through ipctk's
 friction-force Jacobian.
 """
 from __future__ import annotations
@@ -22,7 +24,7 @@ import torch
 from ..errors import SimulationError
 from .material import stable_neo_hookean_params
 from .energies import gravity as grav
-from .energies import inertia, neo_hookean
+from .energies import inertia, neo_hookean, nh_kernels
 from .integrator import BDFStep
 from .model import Model
 from .tape import StepTape
@@ -101,13 +103,15 @@ class StepBackward:
         return g
 
     def exact_matrix(self) -> sp.csc_matrix:
-        """The exact Hessian over the free DOFs, assembled (checkpoint mode)."""
+        """The exact Hessian of E at q_{n+1} over the free DOFs, assembled: mass + weight x the
+        unprojected strain blocks (the forward's compiled kernel) + the exact contact/friction part."""
         sim, mdl, t = self.sim, self.model, self.tape
-        H12 = neo_hookean.hessian_blocks(torch.from_numpy(t.q_new), mdl.tets_t, mdl.dm_inv, mdl.volumes, sim.mu,
-                                         sim.lam, sim.a3, project_psd=False, jhat=mdl.options.inversion_barrier,
-                                         bmod=None if sim._k_bmod is None else torch.from_numpy(sim._k_bmod))
         pat = mdl.pattern
-        data = pat.scatter_blocks(inertia.mass_blocks(sim.w.numpy())) + t.bdf.weight * pat.scatter_blocks(H12.numpy())
+        data = np.zeros(pat.nnz + 1)
+        nh_kernels.gradient_and_hessian(t.q_new, mdl.tets, sim._k_dmi, sim._k_scale, sim._k_mu, sim._k_lam,
+                                        t.bdf.weight, pat.block_pos.reshape(-1, 144), np.zeros_like(t.q_new), data,
+                                        False, mdl.options.inversion_barrier, sim._k_bmod)
+        data = data[:pat.nnz] + sim._mass_data()
         if self.Hc is not None:
             data = pat.add_sparse(data, self.Hc)
         return pat.matrix(data)

@@ -2,7 +2,12 @@
 
 ``make_solver("auto")`` picks the fastest present (CHOLMOD > cholespy > scipy) and says
 once on stderr when it had to fall back. Each solver keeps its symbolic analysis while
-the pattern version is unchanged and redoes only the numeric factorisation.
+the pattern version is unchanged and redoes only the numeric factorisation; ``count`` numbers
+its factorisations (a factor's identity, for sharing snapshots of it).
+
+CHOLMOD's triangular solves run their BLAS on one thread (:func:`serial_blas`): they are a chain of
+small calls, 2.4-2.6x faster on one thread than on this machine's two, at 2k-9k tets
+(docs/speed-accuracy.md); its factorisations keep the thread policy's count.
 """
 from __future__ import annotations
 
@@ -13,6 +18,42 @@ import scipy.sparse as sp
 
 BACKENDS = ("cholmod", "cholespy", "scipy")
 _warned = set()
+_blas = None
+
+
+def _blas_libraries() -> list:
+    """threadpoolctl's controllers of the loaded BLAS libraries (found once, after sksparse has
+    loaded CHOLMOD's OpenBLAS; empty without threadpoolctl)."""
+    global _blas
+    if _blas is None:
+        try:
+            from threadpoolctl import ThreadpoolController
+        except ImportError:  # pragma: no cover - threadpoolctl is a requirement
+            _blas = []
+        else:
+            _blas = [lib for lib in ThreadpoolController().lib_controllers if lib.user_api == "blas"]
+    return _blas
+
+
+def serial_blas(fn):
+    """fn(b) with the BLAS libraries on one thread for the call, their counts restored after (a
+    ctypes call per library: threadpoolctl's ``limit`` context costs ~50 us a call). The
+    libraries are those loaded at the first call, CHOLMOD's among them (sksparse loads it before
+    any factorisation)."""
+    def call(b):
+        libs = _blas_libraries()
+        before = [lib.get_num_threads() for lib in libs]
+        for lib, n in zip(libs, before):
+            if n != 1:
+                lib.set_num_threads(1)
+        try:
+            return fn(b)
+        finally:
+            for lib, n in zip(libs, before):
+                if n != 1:
+                    lib.set_num_threads(n)
+
+    return call
 
 
 def available_backends() -> list[str]:
@@ -49,6 +90,7 @@ def make_solver(name: str = "auto"):
 
 class CholmodSolver:
     name = "cholmod"
+    count = 0
 
     def __init__(self):
         self._factor = None
@@ -62,17 +104,19 @@ class CholmodSolver:
             self._version = pattern_version
         self._factor.cholesky_inplace(A)
         self._n = A.shape[0]
+        self.count += 1
 
     def has_factor(self, n: int) -> bool:
         """a factorisation of an n x n matrix is held (usable as a preconditioner)"""
         return self._factor is not None and getattr(self, "_n", None) == n
 
     def solve(self, b: np.ndarray) -> np.ndarray:
-        return self._factor(b)
+        return serial_blas(self._factor)(b)
 
 
 class CholespySolver:
     name = "cholespy"
+    count = 0
 
     def factorize(self, A: sp.csc_matrix, pattern_version: int) -> None:
         from cholespy import CholeskySolverD, MatrixType
@@ -81,6 +125,7 @@ class CholespySolver:
         self._s = CholeskySolverD(A.shape[0], A.indptr.astype(np.int32), A.indices.astype(np.int32),
                                   A.data.astype(np.float64), MatrixType.CSC)
         self._n = A.shape[0]
+        self.count += 1
 
     def has_factor(self, n: int) -> bool:
         return getattr(self, "_n", None) == n
@@ -93,6 +138,7 @@ class CholespySolver:
 
 class ScipySolver:
     name = "scipy"
+    count = 0
 
     def factorize(self, A: sp.csc_matrix, pattern_version: int) -> None:
         from scipy.sparse.linalg import splu
@@ -100,6 +146,7 @@ class ScipySolver:
         self._lu = splu(A, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
                         options=dict(SymmetricMode=True))
         self._n = A.shape[0]
+        self.count += 1
 
     def has_factor(self, n: int) -> bool:
         return getattr(self, "_n", None) == n

@@ -91,6 +91,10 @@ class SimOptions:
     preconditioned by the last factorisation (of an earlier iteration or step), to relative
     residual 1e-10 (the direct solve's answer to that accuracy), and factorises only when CG
     needs more; 0 factorises every iteration's matrix"""
+    step_end_factorization: bool = False
+    """with ``factor_reuse_cg``: factorise each step's converged matrix when CG solved its last
+    iteration (the next step's preconditioner then is that matrix, the adjoint's is exact);
+    False keeps the last factorisation, whichever iteration or step it came from"""
     adaptive: bool = True
     """adaptive contact stepping (``rbadv.sim.stepping``): internal steps shrink while a
     contact is being resolved (local-error control of each body's external force and torque,
@@ -143,6 +147,8 @@ class SimOptions:
         if not (isinstance(self.factor_reuse_cg, (int, np.integer)) and not isinstance(self.factor_reuse_cg, bool)
                 and 0 <= self.factor_reuse_cg <= 1000):
             bad("factor_reuse_cg", self.factor_reuse_cg, "integers in [0, 1000] (0: off)")
+        if not isinstance(self.step_end_factorization, (bool, np.bool_)):
+            bad("step_end_factorization", self.step_end_factorization, "true or false")
         if self.linear_solver not in LINEAR_SOLVERS:
             bad("linear_solver", self.linear_solver, str(LINEAR_SOLVERS))
         if not isinstance(self.adaptive, (bool, np.bool_)):

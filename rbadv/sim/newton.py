@@ -65,9 +65,9 @@ class NewtonSolve:
 
     def _newton(self, st: State, q: np.ndarray, ctx: dict, timer: dict, rec: dict | None):
         """Projected Newton from q; returns (q, info). rec (when recording) receives the final
-        iterate's barrier, collisions and collision vertices. The solver then holds the factor of
-        exactly that iterate's matrix (factorised for it when ``SimOptions.factor_reuse_cg`` had
-        solved it by CG)."""
+        iterate's barrier, collisions and collision vertices. The solver then holds the last
+        factorisation: of exactly that iterate's matrix when Newton factorised it, or with
+        ``SimOptions.step_end_factorization`` (which factorises it when CG had solved it)."""
         mdl, o = self.model, self.opts
         c = mdl.contact
         bdf = ctx["bdf"]
@@ -184,7 +184,7 @@ class NewtonSolve:
             raise SimulationError(f"step {st.step} (t = {st.t + h:.4g} s, h = {h:.3g} s): Newton did not converge in"
                                   f" {o.max_newton_iterations} iterations (residual {res:.3g} m/s, tol {o.newton_tol:g})",
                                   diagnostics=dict(info, cause="newton", **self._stall_report(q, ctx, col, V, None)))
-        if not factored:
+        if not factored and o.step_end_factorization:
             # a step ends with its converged matrix factorised, recorded or not: the adjoint's exact
             # preconditioner, the next step's CG preconditioner, and one arithmetic for both runs
             self._factorize(A, st, it, timer)

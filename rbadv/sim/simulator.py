@@ -60,6 +60,7 @@ class Simulator(IncrementalPotential, NewtonSolve, InitialGuess):
         self.iterate_hook = None
         """optional callable(q (N, 3), collision vertices or None) run on every accepted Newton iterate"""
         self._project = True
+        self._snapshot = None
         self._kappa_max = float("inf")
         from .stepping import StepPlan
 
@@ -224,8 +225,16 @@ class Simulator(IncrementalPotential, NewtonSolve, InitialGuess):
             tape.fric = ctx["fric"][:2]
         if keep_factor:
             tape.col, tape.V = rec.get("col"), rec.get("V")
-            tape.precond = snapshot_solve(self.solver)
+            tape.precond = self._factor_snapshot()
         return tape
+
+    def _factor_snapshot(self):
+        """``snapshot_solve`` of the solver's current factor, one copy per factorisation (steps
+        that factorised nothing share the snapshot of the factor they solved with)."""
+        key = (id(self.solver), self.solver.count)
+        if self._snapshot is None or self._snapshot[0] != key:
+            self._snapshot = (key, snapshot_solve(self.solver))
+        return self._snapshot[1]
 
 
     # ---------------------------------------------------------------- rollout

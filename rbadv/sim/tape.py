@@ -45,7 +45,8 @@ class StepTape:
     V: np.ndarray | None = None
     """collision-mesh vertices at q_{n+1}"""
     precond: object = None
-    """callable b -> P^-1 b of the forward's last Newton matrix (None: refactorise)"""
+    """callable b -> P^-1 b of the forward's last factorisation when the step ended (None:
+    refactorise); the step's own converged matrix with ``SimOptions.step_end_factorization``"""
     t: float = 0.0
     """time at the step's start [s]"""
     newton: dict = field(default_factory=dict)
@@ -56,7 +57,9 @@ def snapshot_solve(solver):
     """A solve with the solver's current factor that survives its next factorisation."""
     name = getattr(solver, "name", None)
     if name == "cholmod" and getattr(solver, "_factor", None) is not None:
-        return solver._factor.copy()
+        from .linear import serial_blas
+
+        return serial_blas(solver._factor.copy())
     if name == "cholespy" and getattr(solver, "_s", None) is not None:
         s = solver._s
 
