@@ -3,12 +3,13 @@
 A sphere of radius 0.121 m with about 9,000 tets (E = 6.5e10 Pa, nu = 0.3,
 rho = 2500 kg/m^3) starts 2 cm above z = 0 moving down at 5 m/s; 0.25 s at h = 0.01 s,
 BDF-2. Prints a summary and writes JSON. Targets (read from the JSON, not asserted):
-per_iteration_ms_median / factorization_ms_median <= 1.5, min_distance_m > 0, no NaN.
+per_iteration_ms_median / factorization_ms_median <= 1.5, min_distance_m > 0, no NaN; assembly
+and line search per Newton iteration <= 0.2 and 0.1 of a factorisation
+(``*_per_iteration_over_factorization``).
 """
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from pathlib import Path
@@ -79,8 +80,15 @@ def main(argv=None) -> int:
     out["factorizations_per_iteration"] = len(fact_ms) / max(iters, 1)
     out["assembly_over_factorization"] = split["assembly"] / max(split["factorization"], 1e-12)
     out["line_search_over_factorization"] = split["line_search"] / max(split["factorization"], 1e-12)
-    args.json.parent.mkdir(parents=True, exist_ok=True)
-    args.json.write_text(json.dumps(out, indent=2))
+    # the same per Newton iteration, against one (median) factorisation: what an iteration spends
+    # around the solve, whether or not it factorised
+    fm = out["factorization_ms_median"]
+    for p in ("assembly", "line_search", "solve"):
+        out[f"{p}_ms_per_iteration"] = split[p] * 1e3 / max(iters, 1)
+        out[f"{p}_per_iteration_over_factorization"] = out[f"{p}_ms_per_iteration"] / fm
+    from rbadv.logging.atomic import write_json
+
+    write_json(args.json, out)
     for k, v in out.items():
         print(f"{k:>34}: {v}")
     print(f"wrote {args.json}", file=sys.stderr)

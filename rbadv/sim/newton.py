@@ -79,11 +79,16 @@ class NewtonSolve:
         converged = False
         col = V = None
         q_scale = float(np.abs(q).max()) + mdl.bbox_diagonal
+        carried = None
         for it in range(1, o.max_newton_iterations + 1):
             tc0 = time.perf_counter()
             if c is not None:
-                V = c.collision_vertices(q, ctx["obstacle"])
-                col = c.collisions(c.candidates(V), V)
+                if carried is None:
+                    V = c.collision_vertices(q, ctx["obstacle"])
+                    col = c.collisions(c.candidates(V), V)
+                else:  # the line search's accepted trial: its pairs came from the CCD sweep's
+                    # candidates, a superset of those within dhat anywhere on the segment
+                    V, col = carried
                 min_d = c.min_distance(col, V)
             timer["contact"] += time.perf_counter() - tc0
             grad, Hdata = self._grad_hess(q, ctx, col, V, timer)
@@ -165,6 +170,7 @@ class NewtonSolve:
                                       diagnostics=dict(iteration=it, residual=res, min_distance_m=min_d,
                                                        cause="line_search", **self._stall_report(q, ctx, col, V, dq)))
             alpha, (q, Vt, colt) = found
+            carried = None if c is None else (Vt, colt)
             alphas.append(alpha)
             if self.iterate_hook is not None:
                 self.iterate_hook(q, Vt)
