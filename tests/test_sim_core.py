@@ -352,6 +352,30 @@ def test_step_end_factorization_changes_no_trajectory():
         SimOptions(step_end_factorization="yes").validate()
 
 
+def test_collision_queries_at_a_step_start_are_remembered():
+    """Simulator._collisions_at: the pairs within dhat at q are computed once per position (a
+    repeat returns the same objects), a moved q gets its own (as many pairs as a fresh broad
+    phase finds), and a step's solution is remembered as the next step's start."""
+    m = ball(radius=0.05, center=(0, 0, 0.052))
+    sim = _sim([BodySpec("b", m, velocity=np.array([0, 0, -0.5]))], planes=[Plane(Z, np.zeros(3))], h=0.005)
+    c = sim.model.contact
+    st = sim.initial_state()
+    for _ in range(20):  # into contact
+        st, _ = sim.step(st)
+        V, col = sim._collisions_at(st.q, st.obstacle)
+        if len(col):
+            break
+    assert len(col) > 0
+    V2, col2 = sim._collisions_at(st.q.copy(), st.obstacle)
+    assert col2 is col and V2 is V
+    q1 = st.q + np.array([0.0, 0.0, 0.02])  # lifted out of dhat
+    _, col1 = sim._collisions_at(q1, st.obstacle)
+    Vf = c.collision_vertices(q1, st.obstacle)
+    assert len(col1) == len(c.collisions(c.candidates(Vf), Vf)) == 0
+    new, _ = sim.step(st)
+    assert any(np.array_equal(qk, new.q) for qk, *_ in sim._col_memo)
+
+
 def test_lagged_solve_converges_or_declines():
     """rbadv.sim.newton.lagged_solve: CG on A preconditioned by a nearby matrix's factor reaches
     the relative residual asked for; with too few iterations, or A indefinite, it returns None."""

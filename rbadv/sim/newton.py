@@ -83,9 +83,8 @@ class NewtonSolve:
         for it in range(1, o.max_newton_iterations + 1):
             tc0 = time.perf_counter()
             if c is not None:
-                if carried is None:
-                    V = c.collision_vertices(q, ctx["obstacle"])
-                    col = c.collisions(c.candidates(V), V)
+                if carried is None:  # (the step's start may have asked already: the barrier stiffness)
+                    V, col = self._collisions_at(q, ctx["obstacle"])
                 else:  # the line search's accepted trial: its pairs came from the CCD sweep's
                     # candidates, a superset of those within dhat anywhere on the segment
                     V, col = carried
@@ -196,6 +195,8 @@ class NewtonSolve:
             self._factorize(A, st, it, timer)
             factorizations += 1
             info["factorizations"] = factorizations
+        if c is not None:  # the next step starts here
+            self._remember_collisions(q, ctx["obstacle"], V, col)
         if rec is not None:
             rec.update(pot=ctx["pot"], col=col, V=V)
         return q, info

@@ -50,8 +50,7 @@ class IncrementalPotential:
         """(FrictionPotential, TangentialCollisions, barrier) lagged at q_lag for a step of h (the
         potential is on displacements U = h v: it mollifies at |U| = eps_v h), or None without pairs."""
         c, o = self.model.contact, self.opts
-        V_lag = c.collision_vertices(q_lag, obstacle)
-        col_lag = c.collisions(c.candidates(V_lag), V_lag)
+        V_lag, col_lag = self._collisions_at(q_lag, obstacle)
         if col_lag.empty():
             return None
         tcol = c.friction_collisions(col_lag, V_lag, pot, o.friction)
@@ -68,8 +67,7 @@ class IncrementalPotential:
         if o.kappa != "adaptive":
             self._kappa_max = float(o.kappa)
             return float(o.kappa)
-        V = c.collision_vertices(q, ctx["obstacle"])
-        col = c.collisions(c.candidates(V), V)
+        V, col = self._collisions_at(q, ctx["obstacle"])
         if st.kappa is not None and (not col.empty() or bool(self._touching(st.q, st.obstacle))):
             return st.kappa  # a pair at the step's start or at its initial guess: carried
         w = ctx["bdf"].weight

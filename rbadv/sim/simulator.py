@@ -61,6 +61,7 @@ class Simulator(IncrementalPotential, NewtonSolve, InitialGuess):
         """optional callable(q (N, 3), collision vertices or None) run on every accepted Newton iterate"""
         self._project = True
         self._snapshot = None
+        self._col_memo: list = []
         self._kappa_max = float("inf")
         from .stepping import StepPlan
 
@@ -116,9 +117,25 @@ class Simulator(IncrementalPotential, NewtonSolve, InitialGuess):
     def _touching(self, q, obstacle) -> set:
         """The pairs of things (bodies, planes, mesh obstacles) with a pair within dhat at q
         (``ContactSystem.touching_pairs``)."""
+        V, col = self._collisions_at(q, obstacle)
+        return self.model.contact.touching_pairs(col, V)
+
+    def _collisions_at(self, q, obstacle):
+        """(collision vertices, pairs within dhat) at q with the obstacles at ``obstacle``,
+        remembered for the last few positions: a step's start is asked for by the step control,
+        the barrier stiffness and the friction lag, and was the previous step's solution."""
+        for qk, ok, V, col in self._col_memo:
+            if np.array_equal(qk, q) and (ok is None if obstacle is None else ok is not None and
+                                          np.array_equal(ok, obstacle)):
+                return V, col
         c = self.model.contact
         V = c.collision_vertices(q, obstacle)
-        return c.touching_pairs(c.collisions(c.candidates(V), V), V)
+        col = c.collisions(c.candidates(V), V)
+        self._remember_collisions(q, obstacle, V, col)
+        return V, col
+
+    def _remember_collisions(self, q, obstacle, V, col) -> None:
+        self._col_memo = [(q.copy(), None if obstacle is None else obstacle.copy(), V, col)] + self._col_memo[:3]
 
     # ---------------------------------------------------------------- one internal step
     def bdf_for(self, st: State, h: float) -> BDFStep:
