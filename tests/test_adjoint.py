@@ -523,3 +523,42 @@ def test_cg_and_gmres_solve_with_an_inexact_preconditioner():
     xg, extra_g, _, _ = _gmres(b, lambda r: Pinv @ r, matvec, "test")
     assert np.abs(xg - exact).max() <= 1e-7 * np.abs(exact).max()
     assert torch.allclose(extra_g[0], W @ torch.from_numpy(xg), rtol=1e-10, atol=1e-14)
+
+
+@pytest.mark.parametrize("jhat, kb", [(0.0, 0.0), (0.9, 0.0), (0.9, 1e6)])
+def test_compiled_strain_gradient_matches_the_torch_reference(jhat, kb):
+    """CompiledStrainGradient (the backward's strain part: compiled kernel, parameter VJP by
+    nh_kernels.gradient_parameter_vjp) gives neo_hookean.gradient's value and its VJPs in mu,
+    lam and alpha (through alpha^3 and the fixed barrier modulus kb / alpha^3) to 1e-13, on a
+    deformed sphere with tets below the inversion barrier's jhat."""
+    from rbadv.sim.adjoint_solve import CompiledStrainGradient
+    from rbadv.sim.drop import drop_simulator
+    from rbadv.sim.energies import neo_hookean as nh
+
+    sim = drop_simulator(target_tets=500, options=SimOptions(h=0.01, inversion_barrier=jhat,
+                                                             inversion_barrier_stiffness=kb))
+    mdl = sim.model
+    T = mdl.num_tets
+    rng = np.random.default_rng(1)
+    q = torch.tensor(mdl.rest + 0.02 * np.abs(mdl.rest).max() * rng.standard_normal(mdl.rest.shape))
+    J = nh.det3(nh.deformation_gradient(q, mdl.tets_t, mdl.dm_inv))
+    assert float(J.min()) > 0 and (jhat == 0 or int((J < jhat).sum()) > 0)  # the barrier acts
+    mu = torch.tensor(1e6 * (1 + rng.random(T)), requires_grad=True)
+    lam = torch.tensor(2e6 * (1 + rng.random(T)), requires_grad=True)
+    alpha = torch.tensor(0.3 + 0.7 * rng.random(T), requires_grad=True)
+    y = torch.tensor(rng.standard_normal(mdl.rest.shape))
+
+    def value_and_vjp(compiled):
+        st, bm = alpha**3, (None if kb == 0 else kb / alpha**3)
+        if compiled:
+            g = CompiledStrainGradient.apply(q, mdl, mu, lam, st, bm)
+        else:
+            g = nh.gradient(q, mdl.tets_t, mdl.dm_inv, mdl.volumes, mu, lam, st, mdl.num_vertices, jhat, bm)
+        return g, torch.autograd.grad((g * y).sum(), [mu, lam, alpha])
+
+    g1, d1 = value_and_vjp(True)
+    g0, d0 = value_and_vjp(False)
+    g1, g0 = g1.detach(), g0.detach()
+    assert float((g1 - g0).abs().max() / g0.abs().max()) < 1e-13
+    for a, b in zip(d1, d0):
+        assert float((a - b).norm() / b.norm()) < 1e-13

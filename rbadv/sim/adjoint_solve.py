@@ -20,6 +20,7 @@ from __future__ import annotations
 import numpy as np
 import scipy.sparse as sp
 import torch
+from torch.autograd.function import once_differentiable
 
 from ..errors import SimulationError
 from .material import stable_neo_hookean_params
@@ -38,7 +39,8 @@ def smooth_residual(model: Model, bdf: BDFStep, gravity: torch.Tensor | None, q1
                     E, nu, rho, alpha) -> torch.Tensor:
     """Inertia + weighted (strain + gravity) part of grad_q E, shape (N, 3) [kg m] (= N s^2).
 
-    Torch throughout, differentiable in every argument: q1 (N, 3) [m] the new positions,
+    Differentiable in every argument (the strain part is ``CompiledStrainGradient`` when q1 does
+    not require grad, the torch reference when it does): q1 (N, 3) [m] the new positions,
     q_n, v_n (N, 3) [m], [m/s] the current state, q_prev, v_prev the previous one (None
     for BDF-1), E [Pa], nu, rho [kg/m^3], alpha per tet (T,). Equals the simulator's
     ``_smooth_gradient`` (tested).
@@ -48,12 +50,45 @@ def smooth_residual(model: Model, bdf: BDFStep, gravity: torch.Tensor | None, q1
     q_tilde = bdf.predictor(q_n, v_n, q_prev, v_prev)
     r = inertia.mass_times(q1 - q_tilde, model.tets_t, w)
     kb = model.options.inversion_barrier_stiffness
-    r = r + bdf.weight * neo_hookean.gradient(q1, model.tets_t, model.dm_inv, model.volumes, mu, lam, alpha**3,
-                                              model.num_vertices, model.options.inversion_barrier,
-                                              None if kb == 0 else kb / alpha**3)
+    bmod = None if kb == 0 else kb / alpha**3
+    if q1.requires_grad:  # the torch reference, differentiable in the positions too
+        g_strain = neo_hookean.gradient(q1, model.tets_t, model.dm_inv, model.volumes, mu, lam, alpha**3,
+                                        model.num_vertices, model.options.inversion_barrier, bmod)
+    else:
+        g_strain = CompiledStrainGradient.apply(q1, model, mu, lam, alpha**3, bmod)
+    r = r + bdf.weight * g_strain
     if gravity is not None:
         r = r + bdf.weight * grav.gravity_gradient(inertia.lumped_masses(model.tets_t, w, model.num_vertices), gravity)
     return r
+
+
+class CompiledStrainGradient(torch.autograd.Function):
+    """The strain gradient (N, 3) of ``neo_hookean.gradient`` at fixed positions, from the compiled
+    kernel (``nh_kernels``), differentiable in mu, lam, stiff_scale and bmod (T,) through
+    ``nh_kernels.gradient_parameter_vjp``; the backward's parameter VJP uses it (the positions'
+    derivative there is the assembled Hessian)."""
+
+    @staticmethod
+    def forward(ctx, q, model, mu, lam, stiff_scale, bmod):
+        jhat = model.options.inversion_barrier
+        qn = q.detach().numpy()
+        dmi = np.ascontiguousarray(model.dm_inv.numpy())
+        vol = model.volumes.numpy()
+        args = [x.detach().numpy() for x in (mu, lam, stiff_scale)]
+        bm = None if bmod is None else bmod.detach().numpy()
+        out = np.zeros_like(qn)
+        nh_kernels.gradient(qn, model.tets, dmi, vol * args[2], args[0], args[1], out, jhat, bm)
+        ctx.stash = (qn, model, dmi, vol, args, bm, jhat)
+        return torch.from_numpy(out)
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, grad_out):
+        qn, model, dmi, vol, (mu, lam, st), bm, jhat = ctx.stash
+        g = nh_kernels.gradient_parameter_vjp(qn, np.ascontiguousarray(grad_out.numpy()), model.tets, dmi, vol, st,
+                                              mu, lam, jhat, bm)
+        g_mu, g_lam, g_st, g_bm = (torch.from_numpy(x) for x in g)
+        return None, None, g_mu, g_lam, g_st, (g_bm if bm is not None else None)
 
 
 class StepBackward:

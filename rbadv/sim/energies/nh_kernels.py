@@ -250,6 +250,44 @@ def _gradient(q, tets, dm_inv, scale, mu, lam, out, jhat, bmod):
                 out[v, i] += g[a, i]
 
 
+def gradient_parameter_vjp(q, y, tets, dm_inv, vol, stiff, mu, lam, jhat=0.0, bmod=None):
+    """y^T d(strain gradient)/d(mu, lam, stiff, bmod), each (T,): the strain gradient being
+    ``gradient``'s with scale = vol * stiff, y (N, 3) a field on the vertices. With the barrier
+    (jhat > 0) and bmod None the barrier's modulus is mu; the bmod part is then zeros."""
+    T = tets.shape[0]
+    out = np.zeros((4, T))
+    _gradient_vjp(q, y, tets, dm_inv, vol, stiff, mu, lam, jhat, mu if bmod is None else bmod, bmod is not None,
+                  out)
+    return out[0], out[1], out[2], out[3]
+
+
+@njit(cache=True)
+def _gradient_vjp(q, y, tets, dm_inv, vol, stiff, mu, lam, jhat, bmod, own_bmod, out):
+    # per tet: y^T g_t = <P_t, M_t> with P = sc (mu F + f1 C), f1 = lam (J - 1) - mu + bmod b'(J),
+    # and M_t the "deformation gradient" of y (the same map as F from q)
+    F = np.empty((3, 3))
+    C = np.empty((3, 3))
+    M = np.empty((3, 3))
+    for t in range(tets.shape[0]):
+        _deformation(q, tets, dm_inv, t, F)
+        _cofactor(F, C)
+        J = _det(F)
+        _deformation(y, tets, dm_inv, t, M)
+        fm = 0.0
+        cm = 0.0
+        for r in range(3):
+            for c in range(3):
+                fm += F[r, c] * M[r, c]
+                cm += C[r, c] * M[r, c]
+        b1 = _barrier(J, jhat)[1] if jhat > 0.0 else 0.0
+        f1 = lam[t] * (J - 1.0) - mu[t] + bmod[t] * b1
+        sc = vol[t] * stiff[t]
+        out[0, t] = sc * (fm - cm + (0.0 if own_bmod else b1 * cm))
+        out[1, t] = sc * (J - 1.0) * cm
+        out[2, t] = vol[t] * (mu[t] * fm + f1 * cm)
+        out[3, t] = sc * b1 * cm if own_bmod else 0.0
+
+
 @njit(cache=True, inline="always")
 def _scratch():
     """_tet_block's scratch: F, C, U, S, V, A, W, Q (3x3 but S: 3), G (12), lams (9)."""
