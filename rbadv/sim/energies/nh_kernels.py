@@ -54,6 +54,14 @@ def _cofactor(F, C):
 
 
 @njit(cache=True, inline="always")
+def _deformation_cofactor_det(q, tets, dm_inv, t, F, C):
+    """F and its cofactor C of tet t into F, C; returns det F."""
+    _deformation(q, tets, dm_inv, t, F)
+    _cofactor(F, C)
+    return _det(F)
+
+
+@njit(cache=True, inline="always")
 def _barrier(J, jhat):
     """(b, b', b'') of the inversion barrier -(J - jhat)^2 ln(J / jhat) below jhat (0 above);
     b = inf for J <= 0."""
@@ -237,9 +245,7 @@ def _gradient(q, tets, dm_inv, scale, mu, lam, out, jhat, bmod):
     C = np.empty((3, 3))
     g = np.empty((4, 3))
     for t in range(tets.shape[0]):
-        _deformation(q, tets, dm_inv, t, F)
-        _cofactor(F, C)
-        J = _det(F)
+        J = _deformation_cofactor_det(q, tets, dm_inv, t, F, C)
         f1 = lam[t] * (J - 1.0) - mu[t]
         if jhat > 0.0:
             f1 += bmod[t] * _barrier(J, jhat)[1]
@@ -269,9 +275,7 @@ def _gradient_vjp(q, y, tets, dm_inv, vol, stiff, mu, lam, jhat, bmod, own_bmod,
     C = np.empty((3, 3))
     M = np.empty((3, 3))
     for t in range(tets.shape[0]):
-        _deformation(q, tets, dm_inv, t, F)
-        _cofactor(F, C)
-        J = _det(F)
+        J = _deformation_cofactor_det(q, tets, dm_inv, t, F, C)
         _deformation(y, tets, dm_inv, t, M)
         fm = 0.0
         cm = 0.0
