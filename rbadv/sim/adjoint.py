@@ -156,16 +156,14 @@ class TapedStep(torch.autograd.Function):
         if not np.isfinite(lam).all():
             raise SimulationError(f"adjoint step at t = {tape.t:.4g} s: the adjoint solution is not finite")
         stats.update(cg_iterations=iters, projected_rel_residual=first)
-        y = np.zeros(3 * N)
-        y[free] = lam
+        lam_full = np.zeros((N, 3))
+        lam_full.reshape(-1)[free] = lam
         extra = [torch.zeros_like(t) for t in targets[1:]]
         if len(targets) > 1:  # lambda^T dr/dy for the smooth residual's inputs, one VJP
-            gs = torch.autograd.grad(r, targets[1:], grad_outputs=torch.from_numpy(y.reshape(N, 3)),
-                                     allow_unused=True)
+            gs = torch.autograd.grad(r, targets[1:], grad_outputs=torch.from_numpy(lam_full), allow_unused=True)
             extra = [torch.zeros_like(t) if g is None else g for t, g in zip(targets[1:], gs)]
         res_grads = iter(extra)  # -lambda^T dr/dy
-        y[free] = -lam
-        f_qn, f_qp, f_lag = pieces.friction_vjp(y.reshape(N, 3))
+        f_qn, f_qp, f_lag = pieces.friction_vjp(-lam_full)
         if f_lag is not None and tape.lag_tape is None:  # lagged at q_n
             f_qn = f_lag if f_qn is None else f_qn + f_lag
             f_lag = None

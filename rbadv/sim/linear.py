@@ -40,20 +40,22 @@ def serial_blas(fn):
     ctypes call per library: threadpoolctl's ``limit`` context costs ~50 us a call). The
     libraries are those loaded at the first call, CHOLMOD's among them (sksparse loads it before
     any factorisation)."""
-    def call(b):
-        libs = _blas_libraries()
-        before = [lib.get_num_threads() for lib in libs]
+    return lambda b: _one_blas_thread(fn, b)
+
+
+def _one_blas_thread(fn, b):
+    """fn(b) with the BLAS libraries on one thread (``serial_blas``)."""
+    libs = _blas_libraries()
+    before = [lib.get_num_threads() for lib in libs]
+    for lib, n in zip(libs, before):
+        if n != 1:
+            lib.set_num_threads(1)
+    try:
+        return fn(b)
+    finally:
         for lib, n in zip(libs, before):
             if n != 1:
-                lib.set_num_threads(1)
-        try:
-            return fn(b)
-        finally:
-            for lib, n in zip(libs, before):
-                if n != 1:
-                    lib.set_num_threads(n)
-
-    return call
+                lib.set_num_threads(n)
 
 
 def available_backends() -> list[str]:
@@ -111,7 +113,7 @@ class CholmodSolver:
         return self._factor is not None and getattr(self, "_n", None) == n
 
     def solve(self, b: np.ndarray) -> np.ndarray:
-        return serial_blas(self._factor)(b)
+        return _one_blas_thread(self._factor, b)
 
 
 class CholespySolver:

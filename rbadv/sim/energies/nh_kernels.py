@@ -62,6 +62,16 @@ def _deformation_cofactor_det(q, tets, dm_inv, t, F, C):
 
 
 @njit(cache=True, inline="always")
+def _inner(A, B):
+    """sum_rc A[r, c] B[r, c] of two 3x3 matrices (row-major order)."""
+    s = 0.0
+    for r in range(3):
+        for c in range(3):
+            s += A[r, c] * B[r, c]
+    return s
+
+
+@njit(cache=True, inline="always")
 def _barrier(J, jhat):
     """(b, b', b'') of the inversion barrier -(J - jhat)^2 ln(J / jhat) below jhat (0 above);
     b = inf for J <= 0."""
@@ -277,12 +287,8 @@ def _gradient_vjp(q, y, tets, dm_inv, vol, stiff, mu, lam, jhat, bmod, own_bmod,
     for t in range(tets.shape[0]):
         J = _deformation_cofactor_det(q, tets, dm_inv, t, F, C)
         _deformation(y, tets, dm_inv, t, M)
-        fm = 0.0
-        cm = 0.0
-        for r in range(3):
-            for c in range(3):
-                fm += F[r, c] * M[r, c]
-                cm += C[r, c] * M[r, c]
+        fm = _inner(F, M)
+        cm = _inner(C, M)
         b1 = _barrier(J, jhat)[1] if jhat > 0.0 else 0.0
         f1 = lam[t] * (J - 1.0) - mu[t] + bmod[t] * b1
         sc = vol[t] * stiff[t]
@@ -452,12 +458,8 @@ def inversion_free_step(q, dq, tets, dm_inv, alpha_max):
             return 0.0
         _cofactor(F, C)
         _cofactor(D, B)
-        c1 = 0.0
-        c2 = 0.0
-        for r in range(3):
-            for c in range(3):
-                c1 += C[r, c] * D[r, c]
-                c2 += F[r, c] * B[r, c]
+        c1 = _inner(C, D)
+        c2 = _inner(F, B)
         c3 = _det(D)
         # breakpoints: the roots of c1 + 2 c2 a + 3 c3 a^2 inside (0, first)
         pts = [0.0]
