@@ -210,6 +210,7 @@ def pcg(b: np.ndarray, precond, matvec, rtol: float = CG_RTOL, max_iter: int = C
     if rz0 == 0.0:
         return x, None, 0, 0.0
     p = z.copy()
+    tmp = np.empty_like(b)  # the updates in place, each the same IEEE operations as x += a * p
     first = None
     rel = np.inf
     for k in range(1, max_iter + 1):
@@ -218,9 +219,12 @@ def pcg(b: np.ndarray, precond, matvec, rtol: float = CG_RTOL, max_iter: int = C
         if not (pHp > 0):
             raise CGFailure(f"CG: non-positive curvature p^T H p = {pHp:.3g}", k)
         a = rz / pHp
-        x += a * p
-        extra = [a * e for e in ex] if extra is None else [acc + a * e for acc, e in zip(extra, ex)]
-        r -= a * Hp
+        x += np.multiply(a, p, out=tmp)
+        if ex:
+            extra = [a * e for e in ex] if extra is None else [acc + a * e for acc, e in zip(extra, ex)]
+        elif extra is None:
+            extra = []
+        r -= np.multiply(a, Hp, out=tmp)
         z = precond(r)
         rz_new = float(r @ z)
         rel = np.sqrt(max(rz_new, 0.0) / rz0)
@@ -228,7 +232,8 @@ def pcg(b: np.ndarray, precond, matvec, rtol: float = CG_RTOL, max_iter: int = C
             first = rel
         if rel < rtol:
             return x, extra, k, first
-        p = z + (rz_new / rz) * p
+        p *= rz_new / rz  # p = z + beta p
+        p += z
         rz = rz_new
     raise CGFailure(f"CG: no convergence in {max_iter} iterations (relative residual {rel:.3g})", max_iter)
 
