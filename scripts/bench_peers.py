@@ -516,7 +516,7 @@ def run_rbadv(tets: int, overrides: dict, gradient: bool = False) -> dict:
     sim = drop_simulator(radius=CASE["radius"], target_tets=tets, height=CASE["height"], speed=CASE["speed"],
                          E=CASE["E"], nu=CASE["nu"], rho=CASE["rho"], options=opts)
     steps = int(round(CASE["duration"] / opts.h))
-    out = dict(options={k: getattr(opts, k) for k in sorted(fields)}, steps=steps)
+    out = dict(options={k: getattr(opts, k) for k in sorted(fields)}, steps=steps, wall_s_taped=False)
     t0 = time.perf_counter()
     try:
         tr = sim.rollout(steps)
@@ -550,6 +550,23 @@ def run_rbadv(tets: int, overrides: dict, gradient: bool = False) -> dict:
         out["gradient"] = dict(of="mean final vertex z [m]", wrt="E per tet", differentiable_forward_s=fwd, backward_s=bwd,
                                grad_sum=float(E.grad.sum()))
     return out
+
+
+def rbadv_group(quick: bool, no_gradient: bool, tets: int, ref: dict) -> dict:
+    """rbadv's rows (:func:`rbadv_settings`, a gradient on the first two) and their summary."""
+    import rbadv
+
+    rows = []
+    for i, ov in enumerate(rbadv_settings(quick)):
+        label = "defaults" if not ov else ", ".join(f"{k}={v:g}" for k, v in ov.items())
+        print(f"[rbadv] {label}", file=sys.stderr, flush=True)
+        r = run_rbadv(tets, ov, gradient=(i in (0, 1) and not no_gradient))
+        r["label"] = label
+        rows.append(r)
+        print(f"[rbadv] {label}: {r.get('wall_s', float('nan')):.2f} s, e = {r.get('restitution', float('nan')):.3f}"
+              f" {r.get('failed', '')}", file=sys.stderr, flush=True)
+    return dict(version=getattr(rbadv, "__version__", None), api="rbadv.sim.drop.drop_simulator + SimOptions",
+                loadavg=os.getloadavg(), **summarise(rows, ref))
 
 
 def _times(tr, h):
@@ -589,7 +606,10 @@ def summarise(rows: list[dict], ref: dict) -> dict:
         out["gradients"] = [dict(r["gradient"], settings=r["label"], gradient_s=r["gradient_s"]) for r in grads]
     ttr = {}
     for tol in TOLS:
-        ok = [r for r in rows if r["com_error_m"] is not None and r["com_error_m"] <= tol and not r.get("gradient")]
+        # a peer's gradient row tapes its forward (its wall_s is not a plain run's); rbadv's rows time
+        # the plain rollout first and the gradient after it
+        ok = [r for r in rows if r["com_error_m"] is not None and r["com_error_m"] <= tol
+              and not (r.get("gradient") and r.get("wall_s_taped", True))]
         if ok:
             best = min(ok, key=lambda r: r["wall_s"])
             ttr[f"{tol:g}"] = dict(wall_s=best["wall_s"], settings=best["label"], com_error_m=best["com_error_m"])
@@ -651,13 +671,17 @@ def plot(res: dict, path: Path):
     ax[1].set_ylim(-0.05, 1.5)
     ax[1].legend(fontsize=4.5, ncol=2, loc="upper left")
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    from rbadv.logging.atomic import savefig
+
+    savefig(fig, path, dpi=110)
     plt.close(fig)
 
 
 def write(res: dict, path: Path):
+    from rbadv.logging.atomic import write_text
+
     clean = json.loads(json.dumps(res, default=lambda o: o.tolist() if hasattr(o, "tolist") else str(o)))
-    path.write_text(json.dumps(clean, indent=1))
+    write_text(path, json.dumps(clean, indent=1))
     plot(clean, path.with_suffix(".png"))
 
 
@@ -678,7 +702,8 @@ def main(argv=None) -> int:
                     help="simulated time [s] (0.25: the case; shorter only for smoke tests)")
     ap.add_argument("--merge", action="store_true",
                     help="keep --json's reference, rbadv rows and other peer rows; (re)run only the --peers rows "
-                         "whose label contains --only, replacing the rows of the same label")
+                         "whose label contains --only, replacing the rows of the same label ('rbadv' among "
+                         "--peers: all of rbadv's rows again, at today's SimOptions)")
     ap.add_argument("--resummarise", action="store_true",
                     help="recompute the summaries, ratios and the PNG of --json from its rows (no simulation)")
     ap.add_argument("--only", default="", help="run only settings whose label contains this (debugging)")
@@ -701,7 +726,14 @@ def main(argv=None) -> int:
         settings = peer_settings(False)
         res.setdefault("merged_runs", []).append(dict(command=" ".join([Path(sys.executable).name, *sys.argv]),
                                                       loadavg_start=os.getloadavg()))
-        for name in [p for p in args.peers.split(",") if p]:
+        names = [p for p in args.peers.split(",") if p]
+        if "rbadv" in names:  # rbadv's rows again, at today's defaults, against the stored reference and peers
+            names.remove("rbadv")
+            res["rbadv"] = dict(res["rbadv"], **rbadv_group(args.quick, args.no_rbadv_gradient, res["case"]["target_tets"],
+                                                            res["reference"]))
+            res["merged_runs"][-1]["rbadv_rerun"] = True
+            finish(res, [], args.json)
+        for name in names:
             g = res["peers"][name]
             for s in [s for s in settings[name] if args.only in s["label"]]:
                 print(f"[{name} merge] {s['label']}", file=sys.stderr, flush=True)
@@ -718,7 +750,6 @@ def main(argv=None) -> int:
         return 0
     CASE["duration"] = args.duration
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-    import rbadv
     from rbadv.sim.drop import sphere_mesh
 
     out_dir = args.json.parent
@@ -754,17 +785,7 @@ def main(argv=None) -> int:
     print(f"[reference] final com {np.round(ref['final_com'], 5)}, e = {ref['restitution']:.4f}, "
           f"{ref['wall_s']:.0f} s", file=sys.stderr)
 
-    rb_rows = []
-    for i, ov in enumerate(rbadv_settings(args.quick)):
-        label = "defaults" if not ov else ", ".join(f"{k}={v:g}" for k, v in ov.items())
-        print(f"[rbadv] {label}", file=sys.stderr, flush=True)
-        r = run_rbadv(args.tets, ov, gradient=(i in (0, 1) and not args.no_rbadv_gradient))
-        r["label"] = label
-        rb_rows.append(r)
-        print(f"[rbadv] {label}: {r.get('wall_s', float('nan')):.2f} s, e = {r.get('restitution', float('nan')):.3f}"
-              f" {r.get('failed', '')}", file=sys.stderr, flush=True)
-    res["rbadv"] = dict(version=getattr(rbadv, "__version__", None), api="rbadv.sim.drop.drop_simulator + SimOptions",
-                        **summarise(rb_rows, ref))
+    res["rbadv"] = rbadv_group(args.quick, args.no_rbadv_gradient, args.tets, ref)
     write(res, args.json)
 
     settings = peer_settings(args.quick)
