@@ -5,12 +5,19 @@ libgomp, which CHOLMOD's supernodal factorisation shares), OpenBLAS (numpy's cop
 one CHOLMOD loads) and ipctk's TBB pool (CCD and broad phase). Two jobs on two cores then run
 four-plus busy threads each, several times slower (docs/threads.md).
 :func:`apply_thread_policy` picks one count N and applies it everywhere: the
-``OMP_NUM_THREADS``/``OPENBLAS_NUM_THREADS``/``MKL_NUM_THREADS`` variables (read by libraries
-loaded later, and by child processes), ``OMP_WAIT_POLICY=PASSIVE`` and ``OPENBLAS_THREAD_TIMEOUT=4``
+``OMP_NUM_THREADS`` variable (read by OpenMP runtimes loaded later, and by child processes),
+``OMP_WAIT_POLICY=PASSIVE`` and ``OPENBLAS_THREAD_TIMEOUT=4``
 unless set (spinning OpenMP and OpenBLAS threads hold cores their partners need), ``threadpoolctl`` for the libraries
 already loaded, ``torch.set_num_threads`` and, while torch still allows it, its inter-op pool,
 ``ipctk.set_num_threads`` (TBB reads no variable; threadpoolctl does not see it) and
 ``numba.set_num_threads`` (the elastic kernel's parallel pass, ``nh_kernels``).
+
+The BLAS libraries (numpy's OpenBLAS and CHOLMOD's; ``OPENBLAS_NUM_THREADS``/``MKL_NUM_THREADS``
+for those loaded later) get 1 thread whatever N is (``RBADV_BLAS_THREADS`` sets another count). Their
+thread count changes CHOLMOD's factors and numpy's dot products above 10k entries in round-off, and
+with them a run's results, while a second thread buys a factorisation nothing at 9k tets and 18 % at
+40k. With BLAS on one thread an evaluation gives the same objective and gradient at any N
+(docs/threads.md).
 
 N, first match wins: the ``threads`` argument (``rbadv --threads N``), ``$RBADV_THREADS``, the
 CPUs Ray assigned to this process's task (a sweep trial: 1 by default), else the cores this
@@ -35,8 +42,12 @@ ENV_JOBS = "RBADV_JOBS"
 """environment variable: how many jobs share this process's cores (the default divides by it)"""
 ENV_JOBS_DIR = "RBADV_JOBS_DIR"
 """environment variable: folder of the running jobs' lock files (default: a per-user temp folder)"""
-LIBRARY_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
-"""variables the BLAS/OpenMP libraries read when they load"""
+ENV_BLAS_THREADS = "RBADV_BLAS_THREADS"
+"""environment variable: threads of the BLAS libraries (default 1, whatever N is)"""
+LIBRARY_VARS = ("OMP_NUM_THREADS",)
+"""variables the OpenMP runtimes read when they load (set to N)"""
+BLAS_VARS = ("OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
+"""variables the BLAS libraries read when they load (set to the BLAS count)"""
 WAIT_POLICY = ("OMP_WAIT_POLICY", "PASSIVE")
 """set unless the user set it: idle OpenMP threads sleep instead of spinning (docs/threads.md)"""
 BLAS_TIMEOUT = ("OPENBLAS_THREAD_TIMEOUT", "4")
@@ -58,6 +69,8 @@ class ThreadPolicy:
     """CPUs this process may run on"""
     jobs: int
     """concurrent jobs the default divided by (1 where another source decided)"""
+    blas_threads: int = 1
+    """the BLAS libraries' count: 1 unless ``RBADV_BLAS_THREADS`` says otherwise"""
     wait_policy: str = ""
     """OMP_WAIT_POLICY in effect for an OpenMP runtime loaded after the call"""
     torch_threads: int | None = None
@@ -204,15 +217,22 @@ def apply_thread_policy(threads: int | None = None, *, register: bool = False, i
         except OSError:  # a read-only temp dir: the policy still works without the registry
             pass
     n, source, cores, jobs = resolve_threads(threads)
+    blas = os.environ.get(ENV_BLAS_THREADS)
+    blas_n = 1 if blas in (None, "") else _positive_int(blas, ENV_BLAS_THREADS)
     for var in LIBRARY_VARS:
         os.environ[var] = str(n)
+    for var in BLAS_VARS:
+        os.environ[var] = str(blas_n)
     os.environ.setdefault(*WAIT_POLICY)  # read when libgomp loads (with torch): later has no effect
     os.environ.setdefault(*BLAS_TIMEOUT)  # read when an OpenBLAS loads (CHOLMOD's: with sksparse)
-    pol = ThreadPolicy(threads=n, source=source, cores=cores, jobs=jobs, wait_policy=os.environ[WAIT_POLICY[0]])
+    pol = ThreadPolicy(threads=n, source=source, cores=cores, jobs=jobs, blas_threads=blas_n,
+                       wait_policy=os.environ[WAIT_POLICY[0]])
+    import numpy  # noqa: F401 - loads numpy's OpenBLAS, which ignores OPENBLAS_NUM_THREADS: the limit reaches it
+
     try:
         from threadpoolctl import threadpool_info, threadpool_limits
 
-        threadpool_limits(limits=n)
+        threadpool_limits(limits={"openmp": n, "blas": blas_n})
         pol.libraries = [(i.get("internal_api"), i.get("num_threads"), i.get("filepath")) for i in threadpool_info()]
     except ImportError:
         pass

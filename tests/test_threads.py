@@ -1,6 +1,7 @@
 """The thread policy (rbadv.threads): it takes effect in torch, OpenMP and every OpenBLAS loaded
-(numpy's and the system one CHOLMOD loads, checked after a real factorisation), through the CLI's
---threads and $RBADV_THREADS; the default divides the cores among the running rbadv jobs.
+(numpy's and the system one CHOLMOD loads, checked after a real factorisation; OpenBLAS on 1 thread
+unless $RBADV_BLAS_THREADS), through the CLI's --threads and $RBADV_THREADS; the default divides the
+cores among the running rbadv jobs; an evaluation is the same at 1 and 2 threads.
 
 Each check that changes thread counts runs in a fresh interpreter (the test process keeps its own).
 """
@@ -49,13 +50,14 @@ def _probe(apply: str, env=None) -> dict:
     return json.loads(r.stdout.strip().splitlines()[-1])
 
 
-def _assert_all(info: dict, n: int) -> None:
+def _assert_all(info: dict, n: int, blas: int = 1) -> None:
     assert info["torch"] == n and info["ipctk"] == n and info["numba"] == n
     apis = {api for api, _, _ in info["libs"]}
     assert {"openblas", "openmp"} <= apis, info["libs"]
     assert any("libopenblasp" in path or "openblas-pthread" in path for _, _, path in info["libs"]), \
         "CHOLMOD's system OpenBLAS was not loaded: the check would prove nothing"
-    assert all(k == n for _, k, _ in info["libs"]), info["libs"]
+    assert sum("numpy" in path for _, _, path in info["libs"]) >= 1, "numpy's OpenBLAS is not in the check"
+    assert all(k == (blas if api == "openblas" else n) for api, k, _ in info["libs"]), info["libs"]
 
 
 def test_cli_flag_and_environment_variable(tmp_path):
@@ -76,6 +78,49 @@ def test_cli_flag_and_environment_variable(tmp_path):
     r = subprocess.run([sys.executable, "-m", "rbadv.cli", "--threads", "0", "moments", scene], cwd=ROOT,
                        env=dict(os.environ, **env), capture_output=True, text=True, timeout=120)
     assert r.returncode == 2 and "--threads: got 0 (allowed: an integer >= 1)" in r.stderr
+
+
+def test_blas_runs_on_one_thread_unless_asked(tmp_path):
+    """At N = 2 the OpenBLAS libraries (numpy's and CHOLMOD's) stay on 1 thread while torch, ipctk,
+    numba and OpenMP get 2; RBADV_BLAS_THREADS=2 gives them 2; RBADV_BLAS_THREADS=0 is refused."""
+    if available_cores() < 2:
+        pytest.skip("one core: N would be 1 too, the check would prove nothing")
+    env = {"RBADV_JOBS_DIR": str(tmp_path / "jobs")}
+    apply = "from rbadv.threads import apply_thread_policy; apply_thread_policy(2)"
+    _assert_all(_probe(apply, env=env), 2, blas=1)
+    _assert_all(_probe(apply, env=dict(env, RBADV_BLAS_THREADS="2")), 2, blas=2)
+    r = subprocess.run([sys.executable, "-c", apply], cwd=ROOT, env=dict(os.environ, RBADV_BLAS_THREADS="0", **env),
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode != 0 and "RBADV_BLAS_THREADS: got '0' (allowed: an integer >= 1)" in r.stderr
+
+
+EVALUATE = r"""
+import hashlib, json
+from rbadv.threads import apply_thread_policy
+apply_thread_policy({n})
+from rbadv.attack import AttackConfig, initial_field
+from rbadv.attack_problem import AttackProblem
+cfg = AttackConfig("ball", size="small", seed=0)
+env = AttackProblem(cfg.scene, size="small")
+ev = env.evaluate(initial_field(env, cfg), gradients=True)
+print(json.dumps(dict(objective=float(ev.objective).hex(), gradient=hashlib.sha1(ev.gradient.copy().tobytes()).hexdigest(),
+                      newton=int(ev.diagnostics["newton_iterations"]))))
+"""
+
+
+def test_an_evaluation_is_the_same_at_one_and_two_threads(tmp_path):
+    """The small ball's objective and gradient (with its first impact) are bit for bit the same at
+    1 and 2 threads: the BLAS libraries' count, the one that changed them in round-off, stays 1."""
+    if available_cores() < 2:
+        pytest.skip("one core: the check would prove nothing")
+    out = []
+    for n in (1, 2):
+        r = subprocess.run([sys.executable, "-c", EVALUATE.format(n=n)], cwd=ROOT, capture_output=True, text=True,
+                           timeout=600, env=dict(os.environ, RBADV_JOBS_DIR=str(tmp_path / "jobs")))
+        assert r.returncode == 0, r.stderr[-2000:]
+        out.append(json.loads(r.stdout.strip().splitlines()[-1]))
+    assert out[0]["newton"] > 0
+    assert out[0] == out[1], out
 
 
 def test_default_divides_cores_among_running_jobs(tmp_path, monkeypatch):

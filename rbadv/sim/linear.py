@@ -7,7 +7,8 @@ its factorisations (a factor's identity, for sharing snapshots of it).
 
 CHOLMOD's triangular solves run their BLAS on one thread (:func:`serial_blas`): they are a chain of
 small calls, 2.4-2.6x faster on one thread than on this machine's two, at 2k-9k tets
-(docs/speed-accuracy.md); its factorisations keep the thread policy's count.
+(docs/speed-accuracy.md). Its factorisations run on the thread policy's BLAS count, 1 unless
+``RBADV_BLAS_THREADS`` says otherwise (``rbadv.threads``).
 """
 from __future__ import annotations
 
