@@ -660,7 +660,7 @@ def plot(res: dict, path: Path):
                 ax[1].plot(cp[:, 0], cp[:, 3], lw=0.8, label=f"{name}: {r['label'][:40]}")
     for tol in TOLS:
         ax[0].axhline(tol, color="k", ls="--", lw=0.6)
-    ax[0].set_xlabel(f"wall time of the {res['case']['duration']:g} s drop [s] (shared 2-core machine)")
+    ax[0].set_xlabel(f"wall time of the {res['case']['duration']:g} s drop [s] ({res['machine']['cpus']}-core machine)")
     ax[0].set_ylabel(f"final CoM error vs converged explicit (dt {ref['dt']:g} s) [m]")
     ax[0].set_title("sphere drop: accuracy vs cost per simulator (dashed: 1 cm, 3 cm)")
     ax[0].legend(fontsize=7)
@@ -768,7 +768,7 @@ def main(argv=None) -> int:
     res = dict(case=dict(CASE, tets=int(len(T)), vertices=int(len(V)), target_tets=args.tets,
                          mesh_files=[str(mesh_npz), str(out_dir / "drop_mesh.vtu")]),
                machine=dict(cpus=os.cpu_count(), loadavg_start=os.getloadavg(),
-                            note="shared 2-core machine, other jobs running: wall times are noisy"),
+                            note="wall times compare only within one run of this script; loadavg_start/end give the load"),
                command=" ".join([Path(sys.executable).name, *sys.argv]), peers={})
     if args.reuse_reference:
         res["reference"] = json.loads(args.reuse_reference.read_text())["reference"]
@@ -780,7 +780,9 @@ def main(argv=None) -> int:
         res["reference"] = dict(reference(args.tets, args.reference_dt), tets_target=args.tets,
                                 duration=CASE["duration"])
         # kept apart too, so that a later run can --reuse-reference it even if this one stops early
-        (out_dir / "reference.json").write_text(json.dumps(dict(reference=res["reference"]), default=float, indent=1))
+        from rbadv.logging.atomic import write_text
+
+        write_text(out_dir / "reference.json", json.dumps(dict(reference=res["reference"]), default=float, indent=1))
     ref = res["reference"]
     print(f"[reference] final com {np.round(ref['final_com'], 5)}, e = {ref['restitution']:.4f}, "
           f"{ref['wall_s']:.0f} s", file=sys.stderr)
