@@ -2,7 +2,7 @@
 
 The forward runs the stepping plan (``stepping.StepPlan.advance(record=True)``); every
 accepted internal step leaves a ``tape.StepTape``, and ``TapedStep`` replays it as a
-``torch.autograd.Function`` of (q_n, v_n, q_{n-1}, v_{n-1}, E, nu, rho, alpha, q_lag), so a
+``torch.autograd.Function`` of (q_n, v_n, q_{n-1}, v_{n-1}, E, nu, rho, alpha, viscosity, q_lag), so a
 rollout is an ordinary torch graph and the adjoint differentiates exactly the steps the
 forward took. Its backward takes dL/dq_{n+1} and dL/dv_{n+1}, forms g = dL/dq +
 (a0 / h) dL/dv (v_{n+1} is the BDF combination of q_{n+1} and the history), solves
@@ -81,21 +81,22 @@ def _np(x):
     return None if x is None else x.detach().cpu().numpy().astype(np.float64, copy=True)
 
 
-_INPUTS = ("q_n", "v_n", "q_prev", "v_prev", "E", "nu", "rho", "alpha", "q_lag")
+_INPUTS = ("q_n", "v_n", "q_prev", "v_prev", "E", "nu", "rho", "alpha", "viscosity", "q_lag")
 
 
 class TapedStep(torch.autograd.Function):
-    """(q_n, v_n, q_prev, v_prev, E, nu, rho, alpha, q_lag) -> (q_{n+1}, v_{n+1}) of a taped step.
+    """(q_n, v_n, q_prev, v_prev, E, nu, rho, alpha, viscosity, q_lag) -> (q_{n+1}, v_{n+1}) of a taped step.
 
     The forward returns the tape's solution (the inputs must hold the values the step was
-    solved from); q_lag is None unless the friction was lagged at another taped step's output."""
+    solved from); viscosity is None for an undamped material; q_lag is None unless the
+    friction was lagged at another taped step's output."""
 
     @staticmethod
-    def forward(ctx, runner: _Runner, tape: StepTape, q_n, v_n, q_prev, v_prev, E, nu, rho, alpha, q_lag):
+    def forward(ctx, runner: _Runner, tape: StepTape, q_n, v_n, q_prev, v_prev, E, nu, rho, alpha, viscosity, q_lag):
         if not np.array_equal(_np(q_n), tape.q_n) or not np.array_equal(_np(v_n), tape.v_n):
             raise SimulationError("adjoint: a taped step was given another state than the one it was solved from")
         ctx.runner, ctx.tape = runner, tape
-        ctx.save_for_backward(q_n, v_n, q_prev, v_prev, E, nu, rho, alpha, q_lag)
+        ctx.save_for_backward(q_n, v_n, q_prev, v_prev, E, nu, rho, alpha, viscosity, q_lag)
         return torch.from_numpy(tape.q_new.copy()), torch.from_numpy(tape.v_new.copy())
 
     @staticmethod
@@ -121,9 +122,9 @@ class TapedStep(torch.autograd.Function):
         with torch.enable_grad():
             q1 = torch.from_numpy(tape.q_new)  # H comes assembled (``exact_matrix``), not from the graph
             leaves = [None if x is None else x.detach().requires_grad_(nd) for x, nd in zip(inputs, need)]
-            qn_, vn_, qp_, vp_, E_, nu_, rho_, al_, _ = leaves
+            qn_, vn_, qp_, vp_, E_, nu_, rho_, al_, eta_, _ = leaves
             r = smooth_residual(mdl, bdf, sim.g, q1, qn_, vn_, qp_ if order2 else None, vp_ if order2 else None,
-                                E_, nu_, rho_, al_)
+                                E_, nu_, rho_, al_, eta_)
         targets = [q1] + [x for x, nd in zip(leaves, need) if nd]
         res_full = r.detach().numpy() + pieces.contact_gradient()  # how well the forward converged [kg m]
         stats["residual_N"] = float(np.abs(res_full.reshape(-1)[free]).max()) / bdf.weight
@@ -220,8 +221,8 @@ def differentiable_step(sim: Simulator, state: State, q_n, v_n, q_prev, v_prev, 
         raise ValueError(f"friction_lag: {friction_lag!r} is not one of {FRICTION_LAG_MODES}")
     if not isinstance(sim, Simulator):
         raise ValueError(f"sim: expected a Simulator, got {type(sim).__name__}")
-    for key in ("E", "nu", "rho", "alpha"):
-        if not torch.equal(getattr(sim.material, key).detach(), getattr(material, key).detach()):
+    for key, a, b in zip(("E", "nu", "rho", "alpha", "viscosity"), sim.material.tensors(), material.tensors()):
+        if not torch.equal(a.detach(), b.detach()):
             raise ValueError(f"material.{key}: differs from the simulator's material (the forward solves with it)")
     st = state.copy()
     st.q, st.v = _np(q_n), _np(v_n)
@@ -230,7 +231,7 @@ def differentiable_step(sim: Simulator, state: State, q_n, v_n, q_prev, v_prev, 
         st.h_prev = sim.opts.h
     r = sim.solve_step(st, sim.opts.h, record=True, keep_factor=not checkpoint)
     runner = _Runner(sim, checkpoint, friction_lag)
-    mat = (material.E, material.nu, material.rho, material.alpha)
+    mat = (material.E, material.nu, material.rho, material.alpha, material.viscosity)
     return _apply(runner, r.tape, q_n, v_n, q_prev, v_prev, mat)
 
 
@@ -278,14 +279,16 @@ def differentiable_rollout(sim_or_model, material: Material | None = None, steps
         raise ValueError(f"sim_or_model: expected a Model or a Simulator, got {type(sim_or_model).__name__}")
     if material is None:
         raise ValueError("material: required when a Model is given")
-    for key in ("E", "nu", "rho", "alpha"):
+    for key in ("E", "nu", "rho", "alpha", "viscosity"):
         x = getattr(material, key)
+        if key == "viscosity" and x is None:
+            continue
         if not isinstance(x, torch.Tensor) or x.dtype != torch.float64:
             raise ValueError(f"material.{key}: expected a float64 torch tensor of shape ({model.num_tets},)")
     material.validate(model.num_tets)
     if schedule is not None and len(schedule) < steps:
         raise ValueError(f"schedule: {len(schedule)} output steps given, {steps} needed")
-    sim = Simulator(model, Material(*(getattr(material, k).detach() for k in ("E", "nu", "rho", "alpha"))))
+    sim = Simulator(model, material.detached())
     st = sim.initial_state()
     N = model.num_vertices
     q = _as_state_tensor(q0, "q0", N) if q0 is not None else torch.from_numpy(st.q.copy())
@@ -299,7 +302,7 @@ def differentiable_rollout(sim_or_model, material: Material | None = None, steps
         record["schedule"] = plan_schedule
     qs, vs = [q], [v]
     q_prev = v_prev = None
-    mat = (material.E, material.nu, material.rho, material.alpha)
+    mat = (material.E, material.nu, material.rho, material.alpha, material.viscosity)
     for k in range(steps):
         iv = sim.plan.advance(st, record=True, keep_factor=not checkpoint,
                               schedule=None if schedule is None else schedule[k])

@@ -2,10 +2,11 @@
 
 One internal step solves r(q; theta, history) = grad_q E = 0 for q_{n+1}, with
 
-    r = M(w) (q - q~(q_n, v_n, q_{n-1}, v_{n-1})) + c (grad Psi(q; mu, lam, alpha^3) - m(w) g + kappa grad B(q))
-        + grad_U D(U(q, q_n, q_{n-1}); lagged at q_lag)
+    r = M(w) (q - q~(q_n, v_n, q_{n-1}, v_{n-1})) + c (grad Psi(q; mu, lam, alpha^3) + grad R(q; q_n, q_{n-1}, alpha^3 eta)
+        - m(w) g + kappa grad B(q)) + grad_U D(U(q, q_n, q_{n-1}); lagged at q_lag)
 
-(w = rho alpha V per tet, c the step's BDF weight, U = h v(q) the friction displacement).
+(w = rho alpha V per tet, c the step's BDF weight, R the material damping on the strain rate of
+q_{n-1}, q_n, q, U = h v(q) the friction displacement).
 The backward solves H lambda = g with H the exact Hessian of E at the converged q_{n+1}:
 conjugate gradients on H, assembled (the forward's compiled strain kernel unprojected, the mass
 matrix and ipctk's unprojected contact Hessians), preconditioned by the forward's last
@@ -25,7 +26,7 @@ from torch.autograd.function import once_differentiable
 from ..errors import SimulationError
 from .material import stable_neo_hookean_params
 from .energies import gravity as grav
-from .energies import inertia, neo_hookean, nh_kernels
+from .energies import damping, inertia, neo_hookean, nh_kernels
 from .integrator import BDFStep
 from .model import Model
 from .tape import StepTape
@@ -36,14 +37,14 @@ CG_MAX_ITERATIONS = 200
 
 
 def smooth_residual(model: Model, bdf: BDFStep, gravity: torch.Tensor | None, q1, q_n, v_n, q_prev, v_prev,
-                    E, nu, rho, alpha) -> torch.Tensor:
-    """Inertia + weighted (strain + gravity) part of grad_q E, shape (N, 3) [kg m] (= N s^2).
+                    E, nu, rho, alpha, viscosity=None) -> torch.Tensor:
+    """Inertia + weighted (strain + damping + gravity) part of grad_q E, shape (N, 3) [kg m] (= N s^2).
 
     Differentiable in every argument (the strain part is ``CompiledStrainGradient`` when q1 does
     not require grad, the torch reference when it does): q1 (N, 3) [m] the new positions,
     q_n, v_n (N, 3) [m], [m/s] the current state, q_prev, v_prev the previous one (None
-    for BDF-1), E [Pa], nu, rho [kg/m^3], alpha per tet (T,). Equals the simulator's
-    ``_smooth_gradient`` (tested).
+    for BDF-1), E [Pa], nu, rho [kg/m^3], alpha, viscosity [Pa s] per tet (T,) (viscosity None:
+    undamped; zeros still give its gradient). Equals the simulator's ``_smooth_gradient`` (tested).
     """
     mu, lam = stable_neo_hookean_params(E, nu)
     w = rho * alpha * model.volumes
@@ -57,6 +58,10 @@ def smooth_residual(model: Model, bdf: BDFStep, gravity: torch.Tensor | None, q1
     else:
         g_strain = CompiledStrainGradient.apply(q1, model, mu, lam, alpha**3, bmod)
     r = r + bdf.weight * g_strain
+    if viscosity is not None:
+        coef = model.volumes * alpha**3 * viscosity
+        r = r + bdf.weight * damping.gradient_torch(q1, q_n, q_prev, bdf.coefficients, bdf.h, model.tets_t,
+                                                    model.dm_inv, coef, model.num_vertices)
     if gravity is not None:
         r = r + bdf.weight * grav.gravity_gradient(inertia.lumped_masses(model.tets_t, w, model.num_vertices), gravity)
     return r
@@ -146,6 +151,10 @@ class StepBackward:
         nh_kernels.gradient_and_hessian(t.q_new, mdl.tets, sim._k_dmi, sim._k_scale, sim._k_mu, sim._k_lam,
                                         t.bdf.weight, pat.block_pos.reshape(-1, 144), np.zeros_like(t.q_new), data,
                                         False, mdl.options.inversion_barrier, sim._k_bmod)
+        damp = sim._damping_history(t.bdf, t.q_n, t.q_prev)
+        if damp is not None:
+            damping.gradient_and_hessian(t.q_new, mdl.tets, sim._k_dmi, sim._k_visc, damp[0], damp[1], t.bdf.weight,
+                                         pat.block_pos.reshape(-1, 144), np.zeros_like(t.q_new), data, False)
         data = data[:pat.nnz] + sim._mass_data()
         if self.Hc is not None:
             data = pat.add_sparse(data, self.Hc)
@@ -157,7 +166,8 @@ class StepBackward:
 
         t = self.tape
         ctx = dict(q_tilde=t.bdf.predictor(t.q_n, v_n, t.q_prev, v_prev), q_n=t.q_n, q_prev=t.q_prev, bdf=t.bdf,
-                   pot=t.pot, fric=t.fric, obstacle=t.obstacle)
+                   pot=t.pot, fric=t.fric, obstacle=t.obstacle,
+                   damp=self.sim._damping_history(t.bdf, t.q_n, t.q_prev))
         _, data = self.sim._grad_hess(t.q_new, ctx, t.col, t.V, {k: 0.0 for k in PHASES})
         return self.model.pattern.matrix(data)
 

@@ -1,8 +1,10 @@
 """The simulator's material: validation of its per-tet arrays and the elastic law's parameters.
 
-The simulator takes a ``Material`` (``rbadv.sim.simulator``) of four per-tet arrays: Young's
-modulus E [Pa], Poisson ratio nu [-], density rho [kg/m^3] and occupancy alpha in (0, 1]
-(SIMP: stiffness x alpha^3, density x alpha). This module checks them against their physical
+The simulator takes a ``Material`` (``rbadv.sim.simulator``) of per-tet arrays: Young's
+modulus E [Pa], Poisson ratio nu [-], density rho [kg/m^3], occupancy alpha in (0, 1]
+(SIMP: stiffness and viscosity x alpha^3, density x alpha) and, optionally, the Kelvin-Voigt
+shear viscosity [Pa s] of the material damping (``energies.damping``; None: undamped).
+This module checks them against their physical
 ranges and turns (E, nu) into stable Neo-Hookean's (mu, lambda).
 
 The vocabulary: ``Material`` is this per-tet input of the simulator; ``MaterialField``
@@ -24,12 +26,16 @@ PHYSICAL_RANGES = {
     "nu": "(-1, 0.5)",
     "rho": "(0, inf) kg/m^3",
     "alpha": "(0, 1]",
+    "viscosity": "[0, inf) Pa s",
 }
 
 
-def validate_material_arrays(E, nu, rho, alpha, num_tets: int, *, name: str = "material") -> None:
+def validate_material_arrays(E, nu, rho, alpha, num_tets: int, *, name: str = "material", viscosity=None) -> None:
     """Raise ValueError naming the field and its allowed range for any bad entry."""
-    for field, arr in (("E", E), ("nu", nu), ("rho", rho), ("alpha", alpha)):
+    fields = [("E", E), ("nu", nu), ("rho", rho), ("alpha", alpha)]
+    if viscosity is not None:
+        fields.append(("viscosity", viscosity))
+    for field, arr in fields:
         a = np.asarray(arr.detach().cpu() if hasattr(arr, "detach") else arr, dtype=np.float64)
         if a.shape != (num_tets,):
             raise ValueError(f"{name}.{field}: expected shape ({num_tets},) (one value per tet), got {a.shape}")
@@ -39,6 +45,8 @@ def validate_material_arrays(E, nu, rho, alpha, num_tets: int, *, name: str = "m
             bad = a <= 0
         elif field == "nu":
             bad = (a <= -1) | (a >= 0.5)
+        elif field == "viscosity":
+            bad = a < 0
         else:
             bad = (a <= 0) | (a > 1)
         if bad.any():
@@ -74,12 +82,30 @@ class Material:
     rho: torch.Tensor
     """density [kg/m^3]"""
     alpha: torch.Tensor
-    """occupancy in (0, 1]: stiffness x alpha^3, density x alpha"""
+    """occupancy in (0, 1]: stiffness and viscosity x alpha^3, density x alpha"""
+    viscosity: torch.Tensor | None = None
+    """Kelvin-Voigt shear viscosity [Pa s] on the Green strain rate (``energies.damping``);
+    None: undamped (the same as zeros, and nothing of the damping is built)"""
 
     @staticmethod
-    def uniform(num_tets: int, E: float, nu: float, rho: float, alpha: float = 1.0) -> "Material":
+    def uniform(num_tets: int, E: float, nu: float, rho: float, alpha: float = 1.0,
+                viscosity: float = 0.0) -> "Material":
         f = lambda x: torch.full((num_tets,), float(x), dtype=torch.float64)  # noqa: E731
-        return Material(f(E), f(nu), f(rho), f(alpha))
+        return Material(f(E), f(nu), f(rho), f(alpha), f(viscosity) if viscosity else None)
+
+    @property
+    def damped(self) -> bool:
+        """Whether any tet has a positive viscosity."""
+        return self.viscosity is not None and bool((self.viscosity > 0).any())
+
+    def tensors(self) -> tuple:
+        """(E, nu, rho, alpha, viscosity) with zeros for an undamped material's viscosity."""
+        eta = self.viscosity if self.viscosity is not None else torch.zeros_like(self.E)
+        return self.E, self.nu, self.rho, self.alpha, eta
+
+    def detached(self) -> "Material":
+        return Material(*(None if x is None else x.detach() for x in
+                          (self.E, self.nu, self.rho, self.alpha, self.viscosity)))
 
     def validate(self, num_tets: int) -> None:
-        validate_material_arrays(self.E, self.nu, self.rho, self.alpha, num_tets)
+        validate_material_arrays(self.E, self.nu, self.rho, self.alpha, num_tets, viscosity=self.viscosity)

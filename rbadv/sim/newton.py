@@ -216,7 +216,7 @@ class NewtonSolve:
         mdl, c = self.model, self.model.contact
         w = ctx["bdf"].weight
         g_in = self.M @ (q - ctx["q_tilde"])
-        g_el = self._smooth_gradient(q, ctx["q_tilde"], ctx["q_n"], w) - g_in
+        g_el = self._smooth_gradient(q, ctx["q_tilde"], ctx["q_n"], w, ctx.get("damp")) - g_in
         g_b = np.zeros_like(q) if c is None or col is None or col.empty() else c.barrier_grad(ctx["pot"], col, V)
         g_f = np.zeros_like(q)
         if c is not None and ctx["fric"] is not None:

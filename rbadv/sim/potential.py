@@ -1,10 +1,12 @@
 """The incremental potential of one internal step, its gradient and Hessian (``Simulator``'s part).
 
-    E(q) = 1/2 (q - q~)^T M (q - q~) + w (Psi(q) - g^T M (q - q_n) + kappa B(q)) + D(q) / c_v
+    E(q) = 1/2 (q - q~)^T M (q - q~) + w (Psi(q) + R(q) - g^T M (q - q_n) + kappa B(q)) + D(q) / c_v
 
-with w the BDF weight, Psi the strain energy (compiled kernels ``energies.nh_kernels``), kappa
-the barrier stiffness in physical units and B ipctk's barrier over the active pairs
-(``contact``), D the friction potential lagged at the step's start on U = h v(q) (c_v = dU/dq).
+with w the BDF weight, Psi the strain energy (compiled kernels ``energies.nh_kernels``), R the
+material damping's pseudo-potential on the Green strain rate (``energies.damping``; absent for an
+undamped material), kappa the barrier stiffness in physical units and B ipctk's barrier over the
+active pairs (``contact``), D the friction potential lagged at the step's start on U = h v(q)
+(c_v = dU/dq).
 Per-element PSD projection of the strain Hessian; the step's barrier stiffness (fixed, or IPC's
 adaptive balance); the mechanical energy the diagnostics report.
 """
@@ -14,7 +16,7 @@ import time
 
 import numpy as np
 
-from .energies import nh_kernels
+from .energies import damping, nh_kernels
 from .integrator import BDFStep
 from .state import State
 
@@ -26,6 +28,18 @@ class IncrementalPotential:
     def _elastic_energy(self, q: np.ndarray) -> float:
         return float(nh_kernels.energy(q, self.model.tets, self._k_dmi, self._k_scale, self._k_mu, self._k_lam,
                                        self.opts.inversion_barrier, self._k_bmod))
+
+    def _damping_history(self, bdf, q_n, q_prev):
+        """The damping's (B, k) of a step from q_n (``damping.history``), None when undamped."""
+        if self._k_visc is None:
+            return None
+        return damping.history(q_n, q_prev, self.model.tets, self._k_dmi, bdf.coefficients, bdf.h)
+
+    def damping_power(self, q: np.ndarray, damp) -> float:
+        """The material damping's dissipation rate [W] at the end of a step (0 when undamped)."""
+        if damp is None:
+            return 0.0
+        return float(damping.power(q, self.model.tets, self._k_dmi, self._k_visc, damp[0], damp[1]))
 
     def _gravity_energy(self, q: np.ndarray) -> float:
         """-sum_i m_i g . q_i [J] (0 without gravity)."""
@@ -72,17 +86,19 @@ class IncrementalPotential:
             return st.kappa  # a pair at the step's start or at its initial guess: carried
         w = ctx["bdf"].weight
         w_ref = BDFStep(o.bdf_order, o.h).weight
-        g_e = self._smooth_gradient(q, ctx["q_tilde"], st.q, w) * (w_ref / w)
+        g_e = self._smooth_gradient(q, ctx["q_tilde"], st.q, w, ctx.get("damp")) * (w_ref / w)
         k0, kmax = c.initial_kappa(c.barrier(1.0), col, V, g_e, self.avg_mass, mdl.bbox_diagonal)
         kappa = k0 / w_ref if (st.kappa is None or col.empty()) else st.kappa
         self._kappa_max = max(kmax / w_ref, kappa)
         return kappa
 
-    def _smooth_gradient(self, q, q_tilde, q_n, wgt) -> np.ndarray:
-        """Gradient of inertia + w (strain + gravity) (no contact), (N, 3)."""
+    def _smooth_gradient(self, q, q_tilde, q_n, wgt, damp=None) -> np.ndarray:
+        """Gradient of inertia + w (strain + damping + gravity) (no contact), (N, 3)."""
         gs = np.zeros_like(q)
         nh_kernels.gradient(q, self.model.tets, self._k_dmi, self._k_scale, self._k_mu, self._k_lam, gs,
                             self.opts.inversion_barrier, self._k_bmod)
+        if damp is not None:
+            damping.gradient(q, self.model.tets, self._k_dmi, self._k_visc, damp[0], damp[1], gs)
         if self._gravity_force is not None:
             gs -= self._gravity_force
         return self.M @ (q - q_tilde) + wgt * gs
@@ -105,6 +121,10 @@ class IncrementalPotential:
         nh_kernels.gradient_and_hessian(q, mdl.tets, self._k_dmi, self._k_scale, self._k_mu, self._k_lam, wgt,
                                         pat.block_pos.reshape(-1, 144), gs, data, self._project,
                                         self.opts.inversion_barrier, self._k_bmod)
+        damp = ctx.get("damp")
+        if damp is not None:
+            damping.gradient_and_hessian(q, mdl.tets, self._k_dmi, self._k_visc, damp[0], damp[1], wgt,
+                                         pat.block_pos.reshape(-1, 144), gs, data, self._project)
         if self._gravity_force is not None:
             gs -= self._gravity_force
         grad = self.M @ (q - ctx["q_tilde"]) + wgt * gs
@@ -135,7 +155,7 @@ class IncrementalPotential:
     def _gradient(self, q, ctx, col, V) -> np.ndarray:
         """The gradient of the step's energy at q (N, 3), as ``_grad_hess`` computes it."""
         c = self.model.contact
-        grad = self._smooth_gradient(q, ctx["q_tilde"], ctx["q_n"], ctx["bdf"].weight)
+        grad = self._smooth_gradient(q, ctx["q_tilde"], ctx["q_n"], ctx["bdf"].weight, ctx.get("damp"))
         if c is not None and col is not None and not col.empty():
             grad = grad + c.barrier_grad(ctx["pot"], col, V)
         if c is not None and ctx["fric"] is not None:
@@ -155,6 +175,9 @@ class IncrementalPotential:
         d = q - ctx["q_tilde"]
         e = 0.5 * float((d * (self.M @ d)).sum())
         e += bdf.weight * (self._elastic_energy(q) + self._gravity_energy(q - ctx["q_n"]))
+        damp = ctx.get("damp")
+        if damp is not None:
+            e += bdf.weight * float(damping.energy(q, mdl.tets, self._k_dmi, self._k_visc, damp[0], damp[1]))
         c = mdl.contact
         if c is not None and col is not None and not col.empty():
             e += c.barrier_value(ctx["pot"], col, V)

@@ -75,7 +75,7 @@ def rigid_step(sim, st: State, h: float):
     timer["other"] = wall
     min_det = sim.min_det_F(q1)
     diag = dict(newton_iterations=0, residual=0.0, min_distance_m=float("inf"), min_det_F=min_det,
-                energy_J=sim.mechanical_energy(q1, v1), kappa=st.kappa or 0.0, bdf_order=0, converged=True,
+                energy_J=sim.mechanical_energy(q1, v1), dissipated_J=0.0, kappa=st.kappa or 0.0, bdf_order=0, converged=True,
                 alphas=[], wall_s=wall, time_split=timer, rigid_window=True, h=h)
     new = State(st.t + h, q1, v1, st.q.copy(), st.v.copy(), h, None, st.kappa, st.obstacle, st.step,
                 list(st.wrenches), rigid_window=True)

@@ -85,6 +85,10 @@ class Simulator(IncrementalPotential, NewtonSolve, InitialGuess):
         # the inversion barrier's per-tet modulus before the alpha^3 of the scale (None: mu)
         kb = self.opts.inversion_barrier_stiffness
         self._k_bmod = None if kb == 0 else (kb / self.a3).numpy().astype(np.float64)
+        # Kelvin-Voigt damping: c_t = V alpha^3 eta per tet (None: undamped, nothing of it runs)
+        self._k_visc = None
+        if m.damped:
+            self._k_visc = (mdl.volumes * self.a3 * m.viscosity.detach()).numpy().astype(np.float64)
         self.M = inertia.mass_matrix(mdl.tets, self.w.numpy(), mdl.num_vertices)
         self._lumped_np = self.lumped.numpy()
         self._gravity_force = None if self.g is None else self._lumped_np[:, None] * self.g.numpy()[None, :]
@@ -167,7 +171,7 @@ class Simulator(IncrementalPotential, NewtonSolve, InitialGuess):
         if o.inversion_barrier > 0 and self.min_det_F(q) <= 0:
             q = self._uninverted_guess(st, q)
         ctx = dict(q_tilde=q_tilde, q_n=st.q, q_prev=st.q_prev, bdf=bdf, pot=None, fric=None, obstacle=obstacle,
-                   kappa_ip=0.0, kappa_max_ip=np.inf)
+                   kappa_ip=0.0, kappa_max_ip=np.inf, damp=self._damping_history(bdf, st.q, st.q_prev))
         kappa_phys = None
         if c is not None:
             tc0 = time.perf_counter()
@@ -204,6 +208,7 @@ class Simulator(IncrementalPotential, NewtonSolve, InitialGuess):
         if c is not None:  # the physical value, exactly, unless the Newton loop doubled it
             kappa_out = kappa_phys if ctx["kappa_ip"] == bdf.weight * kappa_phys else ctx["kappa_ip"] / bdf.weight
         diag = dict(info, min_det_F=self.min_det_F(q), energy_J=self.mechanical_energy(q, v_new),
+                    dissipated_J=h * self.damping_power(q, ctx["damp"]),
                     kappa=kappa_out if kappa_out is not None else 0.0, bdf_order=bdf.order, h=h, weight=bdf.weight)
         total = time.perf_counter() - t_start
         timer["other"] = max(0.0, total - sum(timer[k] for k in PHASES if k != "other"))
@@ -288,7 +293,8 @@ class Simulator(IncrementalPotential, NewtonSolve, InitialGuess):
 
     def _trajectory(self, ts, qs, vs, diags) -> Trajectory:
         mdl = self.model
-        keys = ("newton_iterations", "residual", "min_distance_m", "min_det_F", "energy_J", "wall_s", "kappa",
+        keys = ("newton_iterations", "residual", "min_distance_m", "min_det_F", "energy_J", "dissipated_J", "wall_s",
+                "kappa",
                 "substeps", "rejected", "retries", "h_min", "factorizations", "cg_iterations")
         dg = {k: np.array([d.get(k, np.nan) for d in diags], float) for k in keys} if diags else {k: np.zeros(0) for k in keys}
         if diags:

@@ -225,6 +225,7 @@ class StepPlan:
             cg_iterations=sum(int(d.get("cg_iterations", 0) or 0) for d in ds + spent),
             residual=max(d["residual"] for d in ds), min_distance_m=min(d["min_distance_m"] for d in ds),
             min_det_F=min(d["min_det_F"] for d in ds), converged=all(d["converged"] for d in ds),
+            dissipated_J=sum(float(d.get("dissipated_J", 0.0)) for d in ds),
             alphas=[a for d in ds for a in d.get("alphas", [])],
             wall_s=sum(float(d.get("wall_s", 0.0)) for d in ds + spent), time_split=split, substeps=len(ds),
             h_min=min(hs), rigid_window=all(d.get("rigid_window", False) for d in ds), **counts)
