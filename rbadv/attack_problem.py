@@ -307,17 +307,23 @@ class AttackProblem:
 
     def material(self, parts: dict) -> Material:
         """All bodies' per-tet tensors: the attacked template's bodies take ``parts`` (T,) tensors."""
-        cols = {k: [] for k in FIELDS}
+        keys = FIELDS + ("viscosity",)
+        cols = {k: [] for k in keys}
+        damped = False
         for i, b in enumerate(self.stage.bodies):
             T = b.mesh.num_tets
+            r = self.scene.templates[b.instance.template].reference
+            damped = damped or r.viscosity > 0 or "viscosity" in parts
+            full = lambda v: torch.full((T,), float(v), dtype=torch.float64)  # noqa: E731
             if i in self.attacked_bodies:
                 for k in FIELDS:
                     cols[k].append(parts[k])
+                cols["viscosity"].append(parts["viscosity"] if "viscosity" in parts else full(r.viscosity))
             else:
-                r = self.scene.templates[b.instance.template].reference
-                for k, v in zip(FIELDS, (r.E, r.nu, r.rho, 1.0)):
-                    cols[k].append(torch.full((T,), float(v), dtype=torch.float64))
-        return Material(*(torch.cat(cols[k]) for k in FIELDS))
+                for k, v in zip(keys, (r.E, r.nu, r.rho, 1.0, r.viscosity)):
+                    cols[k].append(full(v))
+        out = [torch.cat(cols[k]) for k in keys]
+        return Material(*out[:4], out[4] if damped else None)
 
     # ------------------------------------------------------------------ evaluation
     def evaluate(self, action, *, gradients: bool = False, schedule: list | None = None) -> Evaluation:

@@ -15,7 +15,7 @@ from ..mesh import TetMesh
 from ..sim.model import BodySpec, Handle, MeshObstacle, Plane, SimOptions, build_model
 from ..sim.simulator import Material, Simulator
 from .geometry import bin_mesh, box_mesh, torus_mesh
-from .schema import BodyInstance, Scene, Stage, check_size
+from .schema import BodyInstance, Scene, Stage, check_size, stiff_viscosity
 
 
 def template_mesh(scene: Scene, template: str, size: str = "full") -> TetMesh:
@@ -197,20 +197,27 @@ class StageModel:
         for b in self.bodies:
             t = self.scene.templates[b.instance.template]
             T = b.mesh.num_tets
+            r = t.reference
             if which == "stiff":
                 s = self.scene.stiff
-                parts.append([np.full(T, s.E), np.full(T, s.nu), np.full(T, s.rho), np.ones(T)])
+                parts.append([np.full(T, s.E), np.full(T, s.nu), np.full(T, s.rho), np.ones(T),
+                              np.full(T, stiff_viscosity(r, s))])
             elif which == "adversarial" and t.attacked:
                 if field is None:
                     raise ValueError("material: 'adversarial' needs a field")
                 if field.num_tets != T:
                     raise ValueError(f"material: field has {field.num_tets} tets, body {b.instance.name} has {T}"
                                      " (was it made for another mesh size?)")
-                parts.append([field.E, field.nu, field.rho, field.alpha])
+                # a field without its own viscosity keeps the reference's damping
+                eta = getattr(field, "viscosity", None)
+                parts.append([field.E, field.nu, field.rho, field.alpha,
+                              np.full(T, r.viscosity) if eta is None else eta])
             else:
-                r = t.reference
-                parts.append([np.full(T, r.E), np.full(T, r.nu), np.full(T, r.rho), np.ones(T)])
-        cat = [torch.tensor(np.concatenate([p[k] for p in parts]), dtype=torch.float64) for k in range(4)]
+                parts.append([np.full(T, r.E), np.full(T, r.nu), np.full(T, r.rho), np.ones(T),
+                              np.full(T, r.viscosity)])
+        cat = [torch.tensor(np.concatenate([p[k] for p in parts]), dtype=torch.float64) for k in range(5)]
+        if not bool((cat[4] > 0).any()):  # undamped: nothing of the damping is built
+            cat[4] = None
         return Material(*cat)
 
     def simulator(self, which="reference", field=None) -> Simulator:

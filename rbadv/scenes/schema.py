@@ -128,6 +128,19 @@ class UniformMaterial:
     """Poisson ratio [-]"""
     rho: float
     """density [kg/m^3]"""
+    viscosity: float = 0.0
+    """Kelvin-Voigt shear viscosity [Pa s] of the material damping (0: undamped, the default;
+    ``rbadv.sim.energies.damping``)"""
+
+
+def stiff_viscosity(reference: UniformMaterial, stiff: UniformMaterial) -> float:
+    """The stiff baseline's viscosity for a body of ``reference``: the one that keeps a
+    Kelvin-Voigt Hertzian impact's restitution (1 - e depends on eta E^(-3/5) at a given size,
+    mass and speed: Kuwabara & Kono 1987, Brilliantov et al. 1996), so the stiff body is as lossy
+    as the reference it stands in for: eta_ref (E_stiff / E_ref)^(3/5)."""
+    if reference.viscosity == 0.0:
+        return 0.0
+    return reference.viscosity * (stiff.E / reference.E) ** 0.6
 
 
 @dataclass
@@ -300,9 +313,9 @@ def parse_scene(data: dict, path: str) -> Scene:
         if not isinstance(mesh, dict) or "generator" not in mesh:
             t.err("mesh", "expected a table with a 'generator' key (sphere, box, star, bunny, bat, baseball, file)")
         ref = t.sub("reference")
-        ref.unknown(["E", "nu", "rho"])
+        ref.unknown(["E", "nu", "rho", "viscosity"])
         refm = UniformMaterial(ref.num("E", lo=0, lo_open=True), ref.num("nu", lo=-1, hi=0.5, lo_open=True),
-                                 ref.num("rho", lo=0, lo_open=True))
+                                 ref.num("rho", lo=0, lo_open=True), ref.num("viscosity", 0.0, lo=0.0))
         if refm.nu >= 0.5:
             ref.err("nu", f"{refm.nu} outside (-1, 0.5)")
         small = t.data.get("small_mesh")
