@@ -90,6 +90,10 @@ class AttackConfig:
     ``SimOptions.inversion_barrier``)"""
     inversion_barrier_stiffness: float | None = None
     """the barrier's modulus [Pa] (None: the scene's; 0: each tet's own)"""
+    fields: list | None = None
+    """the fields the attack varies, a subset of the scene's (its bounds' columns: E, nu, rho,
+    alpha where optimised, viscosity where the bounds give it a range); the others stay at the
+    reference's value (e.g. ["viscosity"]: damping alone). None: all of them"""
     scene_sha256: str | None = None
     """digest of the scene file and the mesh files it names (:func:`scene_digest`), recorded when
     the run starts; a resumed run refuses a changed scene (None: a run made before it was recorded)"""
@@ -138,6 +142,12 @@ class AttackConfig:
             bad("inversion_barrier_stiffness", k, "a modulus in [0, inf) Pa (0: each tet's own; unset: the scene's)")
         if not (isinstance(self.robust, int) and 0 <= self.robust <= 1000):
             bad("robust", self.robust, "an integer in [0, 1000] (0: no perturbed starts)")
+        if self.fields is not None:
+            from .material_field import ALL_FIELDS
+
+            if (not isinstance(self.fields, (list, tuple)) or not self.fields
+                    or any(f not in ALL_FIELDS for f in self.fields) or len(set(self.fields)) != len(self.fields)):
+                bad("fields", self.fields, "a non-empty list of distinct names from " + ", ".join(ALL_FIELDS))
         if self.init_field is not None and not Path(self.init_field).is_file():
             from .structured_fields import parse_spec
 
@@ -236,7 +246,23 @@ def initial_field(problem, cfg: AttackConfig) -> np.ndarray:
         return fld.to_normalised(problem.bounds)
     rng = np.random.default_rng(cfg.seed)
     x = problem.reference_field.to_normalised(problem.bounds)
-    return np.clip(x + cfg.init_noise * rng.uniform(-1.0, 1.0, size=x.shape), -1.0, 1.0)
+    noise = rng.uniform(-1.0, 1.0, size=x.shape)
+    if cfg.fields is not None:  # the fixed columns keep the reference's value
+        noise = noise * free_columns(problem, cfg)[None, :]
+    return np.clip(x + cfg.init_noise * noise, -1.0, 1.0)
+
+
+def free_columns(problem, cfg: AttackConfig) -> np.ndarray:
+    """(F,) 1.0 for the action's columns the attack varies (``cfg.fields``), 0.0 for the others;
+    ValueError naming a field the scene does not make a column."""
+    names = problem.bounds.field_names
+    if cfg.fields is None:
+        return np.ones(len(names))
+    missing = [f for f in cfg.fields if f not in names]
+    if missing:
+        raise ValueError(f"fields: {', '.join(missing)} not a field of {problem.scene.path} (allowed: {', '.join(names)};"
+                         " the viscosity is one where the scene's [bounds] viscosity gives it a range)")
+    return np.array([1.0 if n in cfg.fields else 0.0 for n in names])
 
 
 def _write_json(path: Path, data) -> None:
@@ -354,6 +380,7 @@ def run_attack(cfg: AttackConfig, out: Path | None, *, resume: bool = False, for
         cfg.scene_sha256 = digest
     problem = make_problem(cfg)
     T, F = problem.shape
+    free = free_columns(problem, cfg)
     adam = Adam((T, F), cfg.lr, cfg.beta1, cfg.beta2)
     history: list = []
     retry = dict(x_good=None, last_step=None, failures=0)
@@ -403,7 +430,7 @@ def run_attack(cfg: AttackConfig, out: Path | None, *, resume: bool = False, for
             best_reward, best_x = ev.reward, ev.normalised.copy()
         x_good = ev.normalised
         adam.lr = history[-1]["lr"] = step_size(cfg, k)
-        last_step = adam.step(ev.gradient, cfg.eps)
+        last_step = adam.step(ev.gradient * free[None, :], cfg.eps)
         x = np.clip(x_good + last_step, -1.0, 1.0)
         k += 1
         if bar is not None:

@@ -158,12 +158,16 @@ def _plot_field(env, fld, path: Path) -> None:
     u, v = [i for i in range(3) if i != ax_n]
     names = env.bounds.field_names
     fig, axes = plt.subplots(1, len(names), figsize=(3.6 * len(names), 3.4))
-    labels = dict(E="log10 E [Pa]", nu="nu [-]", rho="rho [kg/m^3]", alpha="alpha [-]")
+    labels = dict(E="log10 E [Pa]", nu="nu [-]", rho="rho [kg/m^3]", alpha="alpha [-]",
+                  viscosity="log10 viscosity [Pa s]")
     for a, name in zip(np.atleast_1d(axes), names):
-        val = np.log10(fld.E) if name == "E" else getattr(fld, name)
         lo, hi = env.bounds.range(name)
-        if name == "E":
+        logs = name == "E" or (name == "viscosity" and lo > 0)
+        val = np.log10(getattr(fld, name)) if logs else getattr(fld, name)
+        if logs:
             lo, hi = np.log10(lo), np.log10(hi)
+        elif name == "viscosity":
+            labels[name] = "viscosity [Pa s]"
         sc = a.scatter(c[sel, u], c[sel, v], c=val[sel], s=8, cmap="viridis", vmin=lo, vmax=hi)
         a.set_aspect("equal")
         a.set_title(labels[name])

@@ -194,7 +194,8 @@ class AttackProblem:
         self.volumes = self.mesh.volumes
         self.A = moment_matrix(self.mesh.vertices, self.mesh.tets)
         ref = sc.templates[self.template].reference
-        self.reference_field = MaterialField.uniform(self.num_tets, ref.E, ref.nu, ref.rho)
+        self.reference_field = MaterialField.uniform(self.num_tets, ref.E, ref.nu, ref.rho,
+                                                     viscosity=ref.viscosity if self.bounds.optimise_viscosity else None)
         self.m_ref = self.A @ self.reference_field.per_tet_mass(self.volumes)
         self.scales = moment_scales(self.m_ref[0], body_size(self.mesh.vertices))
         self.mass_lo, self.mass_hi = mass_bounds(self.volumes, self.bounds)
@@ -230,6 +231,12 @@ class AttackProblem:
                                          newton_tol=newton_tol, linear_solver=linear_solver, checkpoint=checkpoint,
                                          factor_reuse_cg=factor_reuse_cg, objective=objective)
                            for _ in range(self.robust)]
+
+    @property
+    def fields(self) -> tuple[str, ...]:
+        """the per-tet fields an action sets: E, nu, rho, alpha, and the viscosity where the bounds
+        make it a field (``FIELDS`` otherwise)"""
+        return FIELDS + (("viscosity",) if self.bounds.optimise_viscosity else ())
 
     @property
     def shape(self) -> tuple[int, int]:
@@ -418,7 +425,7 @@ class AttackProblem:
         xt = torch.from_numpy(prep.x.copy()).requires_grad_(True)
         f0 = from_normalised_torch(xt, self.bounds)
         V = torch.from_numpy(self.volumes)
-        parts = {k: value_with_gradient(f0[k], torch.from_numpy(getattr(prep.field0, k))) for k in FIELDS}
+        parts = {k: value_with_gradient(f0[k], torch.from_numpy(getattr(prep.field0, k))) for k in self.fields}
         if self.moment_mode == "project":
             parts = projected_parts(parts, prep.field0, prep.field, prep.projection, self.A, self.volumes,
                                     self.bounds, w_bounds=(self.mass_lo, self.mass_hi))

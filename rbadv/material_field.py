@@ -1,11 +1,14 @@
 """Per-tet material fields inside an attack's bounds, and their normalised parameterisation.
 
-A ``MaterialField`` holds four per-tet float64 arrays of shape (T,): Young's modulus E [Pa],
-Poisson ratio nu [-], density rho [kg/m^3] and occupancy alpha [-] (SIMP: stiffness x alpha^3,
-density x alpha, so a tet's mass is rho * alpha * V). ``MaterialBounds`` holds the box each field
-must stay in (DESIGN §8). The attack and the Gymnasium environment act in a normalised space:
-x in [-1, 1] per tet and field, log scale for E, linear for nu, rho and alpha; columns are
-(E, nu, rho, alpha), or (E, nu, rho) when alpha is not optimised (alpha is then 1 everywhere).
+A ``MaterialField`` holds per-tet float64 arrays of shape (T,): Young's modulus E [Pa],
+Poisson ratio nu [-], density rho [kg/m^3], occupancy alpha [-] (SIMP: stiffness and viscosity x
+alpha^3, density x alpha, so a tet's mass is rho * alpha * V) and, optionally, the damping's
+viscosity [Pa s] (None: the body keeps its reference's). ``MaterialBounds`` holds the box each
+field must stay in (DESIGN §8). The attack and the Gymnasium environment act in a normalised
+space: x in [-1, 1] per tet and field, log scale for E (and for the viscosity when its lower
+bound is positive), linear otherwise; columns are E, nu, rho, then alpha where it is optimised
+(else alpha is 1 everywhere), then viscosity where the bounds give it a range. The viscosity
+does not enter the mass, so it is moment-neutral by construction.
 """
 from __future__ import annotations
 
@@ -19,7 +22,9 @@ FORMAT_VERSION = 1
 """version of the ``.npz`` layout written by ``MaterialField.save``"""
 
 FIELD_NAMES = ("E", "nu", "rho", "alpha")
-_UNITS = {"E": "Pa", "nu": "", "rho": "kg/m^3", "alpha": ""}
+"""the fields every MaterialField has"""
+ALL_FIELDS = FIELD_NAMES + ("viscosity",)
+_UNITS = {"E": "Pa", "nu": "", "rho": "kg/m^3", "alpha": "", "viscosity": "Pa s"}
 
 
 @dataclass(frozen=True)
@@ -42,9 +47,15 @@ class MaterialBounds:
     """lowest occupancy [-] (the highest is 1); only used when ``optimise_alpha``"""
     optimise_alpha: bool = True
     """whether occupancy is a free field; if False alpha is 1 in every tet"""
+    viscosity_min: float = 0.0
+    """lowest damping viscosity [Pa s]"""
+    viscosity_max: float = 0.0
+    """highest damping viscosity [Pa s]; equal to ``viscosity_min`` (default 0, 0): the viscosity
+    is not a field of the attack (every tet keeps the reference's)"""
 
     def __post_init__(self):
-        for name in ("E_min", "E_max", "nu_min", "nu_max", "rho_min", "rho_max", "alpha_min"):
+        for name in ("E_min", "E_max", "nu_min", "nu_max", "rho_min", "rho_max", "alpha_min", "viscosity_min",
+                     "viscosity_max"):
             v = getattr(self, name)
             if not isinstance(v, (int, float, np.floating, np.integer)) or not math.isfinite(float(v)):
                 raise ValueError(f"MaterialBounds.{name}: expected a finite number, got {v!r}")
@@ -57,6 +68,7 @@ class MaterialBounds:
             ("nu", -1.0 < self.nu_min < self.nu_max < 0.5, "-1 < nu_min < nu_max < 0.5"),
             ("rho", 0.0 < self.rho_min < self.rho_max, "0 < rho_min < rho_max [kg/m^3]"),
             ("alpha", 0.0 < self.alpha_min < 1.0, "0 < alpha_min < 1"),
+            ("viscosity", 0.0 <= self.viscosity_min <= self.viscosity_max, "0 <= viscosity_min <= viscosity_max [Pa s]"),
         )
         for field, ok, rule in checks:
             if not ok:
@@ -64,36 +76,47 @@ class MaterialBounds:
                 raise ValueError(f"MaterialBounds.{field}: got [{lo:g}, {hi:g}], allowed: {rule}")
 
     def range(self, field: str) -> tuple[float, float]:
-        """(lowest, highest) allowed value of ``field`` ('E', 'nu', 'rho' or 'alpha')."""
+        """(lowest, highest) allowed value of ``field`` ('E', 'nu', 'rho', 'alpha' or 'viscosity')."""
         if field == "alpha":
             return (self.alpha_min, 1.0) if self.optimise_alpha else (1.0, 1.0)
-        if field not in FIELD_NAMES:
-            raise ValueError(f"MaterialBounds.range: unknown field {field!r} (allowed: {FIELD_NAMES})")
+        if field not in ALL_FIELDS:
+            raise ValueError(f"MaterialBounds.range: unknown field {field!r} (allowed: {ALL_FIELDS})")
         return getattr(self, f"{field}_min"), getattr(self, f"{field}_max")
 
     @property
+    def optimise_viscosity(self) -> bool:
+        """whether the damping viscosity is a field of the attack (its bounds give it a range)"""
+        return self.viscosity_max > self.viscosity_min
+
+    @property
     def num_fields(self) -> int:
-        """F, the number of normalised columns: 4, or 3 when alpha is not optimised."""
-        return 4 if self.optimise_alpha else 3
+        """F, the number of normalised columns: 3, plus alpha where optimised, plus the viscosity."""
+        return len(self.field_names)
 
     @property
     def field_names(self) -> tuple[str, ...]:
         """names of the normalised columns, in order"""
-        return FIELD_NAMES[: self.num_fields]
+        return (FIELD_NAMES[: 4 if self.optimise_alpha else 3]
+                + (("viscosity",) if self.optimise_viscosity else ()))
 
     def as_array(self) -> np.ndarray:
-        """(8,) float64: E_min, E_max, nu_min, nu_max, rho_min, rho_max, alpha_min, optimise_alpha"""
-        return np.array([self.E_min, self.E_max, self.nu_min, self.nu_max, self.rho_min, self.rho_max,
-                         self.alpha_min, float(self.optimise_alpha)])
+        """float64: E_min, E_max, nu_min, nu_max, rho_min, rho_max, alpha_min, optimise_alpha (8,),
+        then viscosity_min, viscosity_max where the viscosity is a field (10,)"""
+        a = [self.E_min, self.E_max, self.nu_min, self.nu_max, self.rho_min, self.rho_max, self.alpha_min,
+             float(self.optimise_alpha)]
+        if self.optimise_viscosity:
+            a += [self.viscosity_min, self.viscosity_max]
+        return np.array(a)
 
     @classmethod
     def from_array(cls, a) -> "MaterialBounds":
         a = np.asarray(a, dtype=np.float64)
-        if a.shape != (8,):
-            raise ValueError(f"MaterialBounds.from_array: expected shape (8,), got {a.shape}")
+        if a.shape not in ((8,), (10,)):
+            raise ValueError(f"MaterialBounds.from_array: expected shape (8,) or (10,), got {a.shape}")
         if a[7] not in (0.0, 1.0):
             raise ValueError(f"MaterialBounds.optimise_alpha: expected 0 or 1, got {a[7]:g}")
-        return cls(*map(float, a[:7]), optimise_alpha=bool(a[7]))
+        visc = dict(viscosity_min=float(a[8]), viscosity_max=float(a[9])) if a.shape == (10,) else {}
+        return cls(*map(float, a[:7]), optimise_alpha=bool(a[7]), **visc)
 
 
 def _check_array(name: str, a, num_tets: int | None) -> np.ndarray:
@@ -119,6 +142,8 @@ class MaterialField:
     """density [kg/m^3], shape (T,)"""
     alpha: np.ndarray
     """occupancy [-] in (0, 1], shape (T,)"""
+    viscosity: np.ndarray | None = None
+    """damping viscosity [Pa s] >= 0, shape (T,); None: the body keeps its reference's"""
 
     def __post_init__(self):
         self.E = _check_array("E", self.E, None)
@@ -126,21 +151,26 @@ class MaterialField:
         self.nu = _check_array("nu", self.nu, T)
         self.rho = _check_array("rho", self.rho, T)
         self.alpha = _check_array("alpha", self.alpha, T)
+        if self.viscosity is not None:
+            self.viscosity = _check_array("viscosity", self.viscosity, T)
 
     @property
     def num_tets(self) -> int:
         return int(self.E.shape[0])
 
     def copy(self) -> "MaterialField":
-        return MaterialField(self.E.copy(), self.nu.copy(), self.rho.copy(), self.alpha.copy())
+        return MaterialField(self.E.copy(), self.nu.copy(), self.rho.copy(), self.alpha.copy(),
+                             None if self.viscosity is None else self.viscosity.copy())
 
     @classmethod
-    def uniform(cls, num_tets: int, E: float, nu: float, rho: float, alpha: float = 1.0) -> "MaterialField":
-        """The same material in each of ``num_tets`` tets (E [Pa], nu [-], rho [kg/m^3], alpha [-])."""
+    def uniform(cls, num_tets: int, E: float, nu: float, rho: float, alpha: float = 1.0,
+                viscosity: float | None = None) -> "MaterialField":
+        """The same material in each of ``num_tets`` tets (E [Pa], nu [-], rho [kg/m^3], alpha [-],
+        viscosity [Pa s] or None)."""
         if int(num_tets) < 1:
             raise ValueError(f"MaterialField.uniform: num_tets must be >= 1, got {num_tets}")
         f = lambda v: np.full(int(num_tets), float(v))
-        return cls(f(E), f(nu), f(rho), f(alpha))
+        return cls(f(E), f(nu), f(rho), f(alpha), None if viscosity is None else f(viscosity))
 
     @classmethod
     def random(cls, num_tets: int, bounds: MaterialBounds, seed=None) -> "MaterialField":
@@ -150,8 +180,17 @@ class MaterialField:
         return cls.from_normalised(x, bounds)
 
     def validate(self, bounds: MaterialBounds, *, num_tets: int | None = None, name: str = "material") -> None:
-        """Raise ValueError naming the field, the allowed range and the first tet outside it."""
-        for field in FIELD_NAMES:
+        """Raise ValueError naming the field, the allowed range and the first tet outside it (the
+        viscosity is checked where the bounds make it a field, and a field must then have one)."""
+        names = FIELD_NAMES + (("viscosity",) if bounds.optimise_viscosity else ())
+        if bounds.optimise_viscosity and self.viscosity is None:
+            raise ValueError(f"{name}.viscosity: missing (the bounds make the viscosity a field:"
+                             f" [{bounds.viscosity_min:g}, {bounds.viscosity_max:g}] Pa s)")
+        if self.viscosity is not None and (self.viscosity < 0).any():
+            i = int(np.flatnonzero(self.viscosity < 0)[0])
+            raise ValueError(f"{name}.viscosity: negative (first: tet {i}, value {self.viscosity[i]:.17g};"
+                             " allowed: [0, inf) Pa s)")
+        for field in names:
             a = _check_array(field, getattr(self, field), num_tets if num_tets is not None else self.num_tets)
             lo, hi = bounds.range(field)
             bad = (a < lo) | (a > hi)
@@ -177,7 +216,7 @@ class MaterialField:
         for field in bounds.field_names:
             lo, hi = bounds.range(field)
             a = getattr(self, field)
-            if field == "E":
+            if _log_scale(field, lo):
                 t = (np.log(a) - math.log(lo)) / (math.log(hi) - math.log(lo))
             else:
                 t = (a - lo) / (hi - lo)
@@ -206,6 +245,8 @@ class MaterialField:
             self.validate(bounds)
         arrays = dict(E=self.E, nu=self.nu, rho=self.rho, alpha=self.alpha,
                       format_version=np.array(FORMAT_VERSION))
+        if self.viscosity is not None:
+            arrays["viscosity"] = self.viscosity
         if bounds is not None:
             arrays["bounds"] = bounds.as_array()
         savez(path, **arrays)
@@ -245,17 +286,22 @@ def load_material(path: str | Path) -> tuple[MaterialField, MaterialBounds | Non
         version = int(z["format_version"])
         if version != FORMAT_VERSION:
             raise ValueError(f"{path}: format_version {version} (allowed: {FORMAT_VERSION})")
-        field = MaterialField(*(z[k] for k in FIELD_NAMES))
+        field = MaterialField(*(z[k] for k in FIELD_NAMES), z["viscosity"] if "viscosity" in keys else None)
         bounds = MaterialBounds.from_array(z["bounds"]) if "bounds" in keys else None
     if bounds is not None:
         field.validate(bounds, name=str(path))
     return field, bounds
 
 
+def _log_scale(field: str, lo: float) -> bool:
+    """E always, and the viscosity where its lower bound is positive, map on a log scale."""
+    return field == "E" or (field == "viscosity" and lo > 0)
+
+
 def _from_unit(t, field: str, lo: float, hi: float, xp, *, clip: bool = True):
     """Map t in [0, 1] onto [lo, hi] (geometric for E, linear otherwise); with ``clip`` the ends
     are exact (t = 0 -> lo, t = 1 -> hi) and rounding never leaves the bounds."""
-    if field == "E":
+    if _log_scale(field, lo):
         v = lo * xp.exp(t * math.log(hi / lo))
     else:
         v = (1.0 - t) * lo + t * hi
@@ -285,7 +331,8 @@ def _check_normalised(x, bounds: MaterialBounds, *, name: str = "x"):
 def from_normalised_torch(x, bounds: MaterialBounds) -> dict:
     """Differentiable ``from_normalised``: ``x`` a (T, F) float64 torch tensor in [-1, 1].
 
-    Returns {'E', 'nu', 'rho', 'alpha'} of (T,) tensors whose gradients flow back to ``x``.
+    Returns {'E', 'nu', 'rho', 'alpha'} (and 'viscosity' where it is a field) of (T,) tensors whose
+    gradients flow back to ``x``.
     Values are pulled into the bounds only against rounding, with the gradient of the unclipped
     map (straight-through), so a field at a bound still gets a gradient. Input outside [-1, 1]
     raises ValueError.

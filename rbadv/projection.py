@@ -254,7 +254,8 @@ def split_mass(w, field: MaterialField, volumes, bounds: MaterialBounds) -> Mate
     rho = np.clip(w / (alpha * V), bounds.rho_min, bounds.rho_max)  # rounding only
     same = w == field.per_tet_mass(V)  # untouched tets keep their values bit for bit
     rho[same], alpha[same] = field.rho[same], field.alpha[same]
-    return MaterialField(field.E.copy(), field.nu.copy(), rho, alpha)
+    return MaterialField(field.E.copy(), field.nu.copy(), rho, alpha,
+                         None if field.viscosity is None else field.viscosity.copy())
 
 
 def project_material_field(

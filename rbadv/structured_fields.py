@@ -78,7 +78,7 @@ def rattle_field(mesh, bounds: MaterialBounds, reference, *, alpha_soft: float =
             raise ValueError(f"rattle: the {name} would need rho = {v:.6g} kg/m^3, outside the allowed range"
                              f" [{r_lo:g}, {r_hi:g}] (skin = {skin}, alpha_soft = {alpha_soft:g})")
     rho[core], rho[skin_t] = rho_core, rho_skin
-    raw = MaterialField(E, nu, rho, alpha)
+    raw = MaterialField(E, nu, rho, alpha, _viscosity(bounds, reference, n))
     m_ref = moment_matrix(X, T) @ (np.full(n, float(reference.rho)) * V)
     return project_material_field(raw, X, T, bounds, m_ref, volumes=V)
 
@@ -100,7 +100,8 @@ def porous_field(num_tets: int, bounds: MaterialBounds, reference, *, E: float |
     alpha = float(reference.rho) / r_hi
     if not a_lo <= alpha <= 1.0:
         raise ValueError(f"porous: occupancy rho_ref / rho_max = {alpha:.6g} outside [{a_lo:g}, 1]")
-    return MaterialField.uniform(num_tets, E, float(reference.nu), r_hi, alpha)
+    eta = _viscosity(bounds, reference, 1)
+    return MaterialField.uniform(num_tets, E, float(reference.nu), r_hi, alpha, None if eta is None else eta[0])
 
 
 def is_spec(spec) -> bool:
@@ -130,6 +131,18 @@ def parse_spec(spec: str) -> tuple[str, dict]:
     except ValueError:
         raise ValueError(f"structured field: {spec!r} is not {usage} (ALPHA, E numbers, SKIN 1-3)") from None
     return parts[0], kw
+
+
+def _viscosity(bounds: MaterialBounds, reference, num_tets: int):
+    """The reference's viscosity in every tet where the bounds make it a field (None elsewhere);
+    ValueError if the reference's lies outside them."""
+    if not bounds.optimise_viscosity:
+        return None
+    v = float(reference.viscosity)
+    if not bounds.viscosity_min <= v <= bounds.viscosity_max:
+        raise ValueError(f"bounds.viscosity: the reference's {v:g} Pa s lies outside [{bounds.viscosity_min:g},"
+                         f" {bounds.viscosity_max:g}] Pa s")
+    return np.full(num_tets, v)
 
 
 def structured_field(scene, size: str, spec: str):

@@ -50,6 +50,9 @@ def add_arguments(p):
                         " (default: the scene's integrator.inversion_barrier; 0: off)")
     p.add_argument("--inversion-barrier-stiffness", type=float, default=None, metavar="PA",
                    help="the barrier's modulus [Pa] (default: the scene's; 0: each tet's own alpha^3 mu)")
+    p.add_argument("--fields", default=None, metavar="NAMES",
+                   help="comma-separated fields the attack varies (default: all the scene's: E, nu, rho, alpha where"
+                        " optimised, viscosity where [bounds] viscosity is given); the others keep the reference's")
     p.add_argument("--no-evaluate", action="store_true", help="skip the evaluation at the end")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
 
@@ -58,7 +61,7 @@ _OPTIONS = {"size": "size", "iterations": "iterations", "lr": "lr", "lr_final": 
             "init_noise": "init_noise",
             "checkpoint_every": "checkpoint_every", "max_steps": "max_steps",
             "orientation_weight": "orientation_weight", "objective": "objective", "init_field": "init_field",
-            "robust": "robust",
+            "robust": "robust", "fields": "fields",
             "inversion_barrier": "inversion_barrier", "inversion_barrier_stiffness": "inversion_barrier_stiffness"}
 
 
@@ -69,6 +72,8 @@ def config_from_args(args):
     from rbadv.attack import CONFIG, AttackConfig
 
     given = {k: getattr(args, a) for a, k in _OPTIONS.items() if getattr(args, a, None) is not None}
+    if "fields" in given:
+        given["fields"] = [f.strip() for f in given["fields"].split(",") if f.strip()]
     if args.resume is not None:
         if args.out is not None or args.force:
             raise ValueError("--resume: continues the run in its own folder (allowed: no --out or --force with it)")

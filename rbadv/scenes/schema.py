@@ -287,21 +287,26 @@ def parse_scene(data: dict, path: str) -> Scene:
     bdf = integ.num("bdf_order", 2, lo=1, hi=2, integer=True)
     integrator = {k: _override(integ, k, d) for k, d in INTEGRATOR_DEFAULTS.items()}
     b = r.sub("bounds")
-    b.unknown(["E", "nu", "rho", "alpha_min", "optimise_alpha"])
+    b.unknown(["E", "nu", "rho", "alpha_min", "optimise_alpha", "viscosity"])
     bl = {}
-    for key, lo, hi in (("E", 0, math.inf), ("nu", -1, 0.5), ("rho", 0, math.inf)):
+    for key, lo, hi in (("E", 0, math.inf), ("nu", -1, 0.5), ("rho", 0, math.inf), ("viscosity", 0, math.inf)):
+        if key == "viscosity" and key not in b.data:  # optional: the damping is then not a field
+            bl[key] = (0.0, 0.0)
+            continue
         v = b.data.get(key)
         if not (isinstance(v, list) and len(v) == 2):
             b.err(key, f"{v!r} is not [min, max]")
         sub = _Reader(path, {"min": v[0], "max": v[1]}, f"bounds.{key}.")
-        bl[key] = (sub.num("min", lo=lo, hi=hi, lo_open=True), sub.num("max", lo=lo, hi=hi, lo_open=True))
+        closed = key == "viscosity"  # [0, inf) Pa s; the others are open at their lower end
+        bl[key] = (sub.num("min", lo=lo, hi=hi, lo_open=not closed), sub.num("max", lo=lo, hi=hi, lo_open=not closed))
         if bl[key][0] > bl[key][1]:
             b.err(key, f"min {bl[key][0]:g} > max {bl[key][1]:g}")
     try:
         bounds = MaterialBounds(E_min=bl["E"][0], E_max=bl["E"][1], nu_min=bl["nu"][0], nu_max=bl["nu"][1],
                                 rho_min=bl["rho"][0], rho_max=bl["rho"][1],
                                 alpha_min=b.num("alpha_min", 1e-3, lo=0, hi=1, lo_open=True),
-                                optimise_alpha=b.bool("optimise_alpha", True))
+                                optimise_alpha=b.bool("optimise_alpha", True),
+                                viscosity_min=bl["viscosity"][0], viscosity_max=bl["viscosity"][1])
     except ValueError as e:
         raise SceneError(f"{path}: bounds: {e}") from None
     templates = {}
@@ -326,6 +331,11 @@ def parse_scene(data: dict, path: str) -> Scene:
         bodies.err("", "at least one body template is required")
     if sum(t.attacked for t in templates.values()) != 1:
         bodies.err("", "exactly one body template must have attacked = true")
+    if bounds.optimise_viscosity:
+        eta = next(t for t in templates.values() if t.attacked).reference.viscosity
+        if not bounds.viscosity_min <= eta <= bounds.viscosity_max:
+            b.err("viscosity", f"[{bounds.viscosity_min:g}, {bounds.viscosity_max:g}] does not hold the attacked"
+                               f" body's reference viscosity {eta:g} Pa s")
     stages = {}
     for sname in ("construct", "demo"):
         s = r.sub(sname)
