@@ -4,7 +4,12 @@ For every scene (``--size small`` by default) the construct stage runs with the 
 the stiff material three ways: at the defaults (adaptive contact stepping), with every adaptive
 tolerance tightened 4x (``step_tol`` and ``newton_tol`` / 4), and with plain fixed steps of h
 (the cost of accuracy). Per run: the measured body's normal restitution, final centre of mass
-and orientation, the largest gain of mechanical energy, wall time. The drop test runs against
+and orientation, the largest gain of mechanical energy, wall time. With the scene's material
+damping (``damping``: the measured body's viscosity) the energy gain counts the dissipated energy
+back in, and ``spin`` checks that the damping spares rigid motion: the measured body alone,
+spinning at 20 rad/s (and 3 rad/s about a second axis) for 1 s at the scene's h without gravity,
+damped against undamped (its kinetic energy's largest relative difference, and the dissipated
+share of it). The drop test runs against
 the explicit peer's converged answer (``bench_tradeoff.explicit_peer``), both read off the same
 10 ms samples. Writes JSON (``--json``) and a PNG beside it.
 
@@ -12,7 +17,7 @@ the explicit peer's converged answer (``bench_tradeoff.explicit_peer``), both re
 
 Targets (read from the JSON, not asserted): default vs fine <= 1 % in restitution, <= 5 mm in
 final com, <= 1 deg in final orientation; drop within 1 % / 1 cm of the explicit peer;
-max_energy_gain <= 1e-3 (frictionless scenes without driven bodies).
+max_energy_gain <= 1e-3 (frictionless scenes without driven bodies); spin within 1e-6.
 """
 from __future__ import annotations
 
@@ -84,14 +89,54 @@ def run_stage(scene, size: str, material: str, options: dict) -> dict:
     wall = time.perf_counter() - t0
     names = [b.instance.name for b in sm.bodies]
     rm = rigid_motion(tr, names.index(next(b.instance.name for b in sm.bodies if b.instance.template == body)))
-    E = tr.diagnostics["energy_J"]
+    E = tr.diagnostics["energy_J"] + np.cumsum(tr.diagnostics["dissipated_J"])  # dissipated energy counted back
     E0 = sim.mechanical_energy(tr.positions[0], tr.velocities[0])
     d = tr.diagnostics
+    ke = max(sim.kinetic_energy(v) for v in tr.velocities)
     return dict(wall_s=wall, restitution=restitution(rm, scene.gravity), final_com=rm.com[-1].tolist(),
                 final_quat=rm.quat[-1].tolist(), energy_gain=float((E.max() - E0) / abs(E0)),
+                energy_gain_ke=float((E.max() - E0) / ke),
                 internal_steps=int(d["substeps"].sum()), rejected=int(d["rejected"].sum()),
                 retries=int(d["retries"].sum()), newton_iterations=int(d["newton_iterations"].sum()),
-                h_min=float(np.nanmin(d["h_min"])))
+                h_min=float(np.nanmin(d["h_min"])), dissipated_J=float(d["dissipated_J"].sum()))
+
+
+def damping_of(scene, material: str) -> dict:
+    """The measured body's viscosity under ``material`` [Pa s]."""
+    from rbadv.scenes.schema import stiff_viscosity
+
+    t = scene.templates[MEASURED.get(scene.name, scene.attacked_template)]
+    eta = stiff_viscosity(t, scene.stiff) if material == "stiff" else t.reference.viscosity
+    return dict(body=t.name, viscosity=float(eta), unit="Pa s")
+
+
+def spin_case(scene, size: str, material: str, omega: float = 20.0, duration: float = 1.0) -> dict:
+    """The measured body alone, spinning free: damped against undamped kinetic energy."""
+    from rbadv.scenes.build import template_mesh
+    from rbadv.sim.model import BodySpec, SimOptions, build_model
+    from rbadv.sim.simulator import Material, Simulator
+
+    t = scene.templates[MEASURED.get(scene.name, scene.attacked_template)]
+    m = template_mesh(scene, t.name, size)
+    eta = damping_of(scene, material)["viscosity"]
+    if eta == 0:
+        return dict(skipped="undamped")
+    u = scene.stiff if material == "stiff" else t.reference
+    h = scene.construct.h
+    model = build_model([BodySpec(t.name, m, angular_velocity=np.array([0.0, 3.0, omega]))],
+                        options=SimOptions(h=h, gravity=None, newton_tol=1e-9))
+    out = {}
+    for key, visc in (("undamped", 0.0), ("damped", eta)):
+        sim = Simulator(model, Material.uniform(m.num_tets, u.E, u.nu, u.rho, viscosity=visc))
+        t0 = time.perf_counter()
+        tr = sim.rollout(int(round(duration / h)))
+        out[key] = (np.array([sim.kinetic_energy(v) for v in tr.velocities]), tr.diagnostics["dissipated_J"].sum(),
+                    time.perf_counter() - t0)
+    k0, k1 = out["undamped"][0], out["damped"][0]
+    return dict(omega=omega, duration_s=duration, h=h, ke_initial_J=float(k1[0]),
+                ke_rel_diff_damped_vs_undamped=float(np.abs(k1 - k0).max() / k0[0]),
+                dissipated_fraction=float(out["damped"][1] / k1[0]),
+                integrator_ke_change=float((k0[-1] - k0[0]) / k0[0]), wall_s=out["damped"][2])
 
 
 def scene_case(name: str, size: str, material: str) -> dict:
@@ -105,7 +150,8 @@ def scene_case(name: str, size: str, material: str) -> dict:
     runs = dict(default=run_stage(scene, size, material, {}),
                 fine=run_stage(scene, size, material, dict(step_tol=tol / 4, newton_tol=ntol / 4)),
                 plain=run_stage(scene, size, material, dict(adaptive=False)))
-    out = dict(runs=runs, step_tol=tol, default_step_tol=SimOptions().step_tol)
+    out = dict(runs=runs, step_tol=tol, default_step_tol=SimOptions().step_tol, damping=damping_of(scene, material),
+               spin=spin_case(scene, size, material))
     a, b = runs["default"], runs["fine"]
     out["wall_default_s"] = a.get("wall_s")
     out["wall_fine_s"] = b.get("wall_s")
@@ -121,6 +167,9 @@ def scene_case(name: str, size: str, material: str) -> dict:
     out["rotation_end_diff_deg"] = _angle_deg(a["final_quat"], b["final_quat"])
     driven = any(i.swing is not None for i in scene.construct.bodies)
     out["max_energy_gain"] = None if driven or scene.construct.friction > 0 else max(a["energy_gain"], b["energy_gain"])
+    # (mechanical + dissipated energy) above its start, relative to the largest kinetic energy
+    out["max_energy_gain_ke"] = (None if driven or scene.construct.friction > 0
+                                 else max(a["energy_gain_ke"], b["energy_gain_ke"]))
     return out
 
 
@@ -195,7 +244,8 @@ def main(argv=None) -> int:
         print(f"[{s} {m}] e default {r.get('restitution_default')} fine {r.get('restitution_fine')} plain "
               f"{r.get('restitution_plain_h')} com diff {r.get('com_end_diff_m')} rot diff "
               f"{r.get('rotation_end_diff_deg')} gain {r.get('max_energy_gain')} wall {r.get('wall_default_s')} / "
-              f"{r.get('wall_fine_s')} / {r.get('wall_plain_h_s')} {r.get('failed', '')}", file=sys.stderr, flush=True)
+              f"{r.get('wall_fine_s')} / {r.get('wall_plain_h_s')} damping {r['damping']['viscosity']:g} Pa s spin"
+              f" {r['spin'].get('ke_rel_diff_damped_vs_undamped')} {r.get('failed', '')}", file=sys.stderr, flush=True)
         args.json.parent.mkdir(parents=True, exist_ok=True)
         write_json(args.json, result)
     if not args.no_drop:

@@ -2,9 +2,10 @@
 
 For each scene, bisection in log(eta) on the construct stage's first-impact normal restitution of
 the reference material (``bench_impacts.restitution``, the same reading as the impact benchmark),
-at the scene's step control; the stiff baseline then runs at its rule's viscosity
-(``schema.stiff_viscosity``) to show how close its restitution lands. Writes JSON (``--json``) and
-a PNG of restitution against viscosity beside it.
+at the scene's step control; then the stiff baseline's viscosity that gives the reference's
+measured restitution (its rule, ``schema.stiff_viscosity``, is run and recorded too). The two
+values are what a scene states as ``reference.viscosity`` and ``stiff_viscosity``. Writes JSON
+(``--json``) and a PNG of restitution against viscosity beside it.
 
     python scripts/calibrate_damping.py --scenes ball --targets 0.8 --json logs/calibrate_damping.json
 """
@@ -20,38 +21,18 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "scripts"))
 
 
-def with_viscosity(scene, template: str, eta: float):
+def with_viscosity(scene, template: str, eta: float, stiff_eta: float | None = None):
     t = scene.templates[template]
     ref = dataclasses.replace(t.reference, viscosity=float(eta))
-    return dataclasses.replace(scene, templates={**scene.templates, template: dataclasses.replace(t, reference=ref)})
+    t = dataclasses.replace(t, reference=ref, stiff_viscosity=stiff_eta)
+    return dataclasses.replace(scene, templates={**scene.templates, template: t})
 
 
-def restitution_at(scene, template, eta, size, material="reference") -> dict:
-    from bench_impacts import run_stage
-
-    return run_stage(with_viscosity(scene, template, eta), size, material, {})
-
-
-def calibrate(name: str, target: float, size: str, lo: float, hi: float, iterations: int, log) -> dict:
-    from bench_impacts import MEASURED
-
-    from rbadv.scenes import load_scene
-
-    scene = load_scene(name)
-    template = MEASURED.get(name, scene.attacked_template)
-    samples = []
-
-    def e_of(eta):
-        r = restitution_at(scene, template, eta, size)
-        samples.append(dict(viscosity=eta, restitution=r.get("restitution"), wall_s=r.get("wall_s"),
-                            failed=r.get("failed")))
-        log(f"[{name}] eta {eta:.4g} Pa s: e = {r.get('restitution')} ({r.get('wall_s', 0):.1f} s)")
-        return r.get("restitution", math.nan)
-
+def bisect(e_of, target: float, lo: float, hi: float, iterations: int):
+    """log-bisection of a decreasing e(eta) for e = target in [lo, hi]: (eta, None) or (None, why)."""
     e_lo, e_hi = e_of(lo), e_of(hi)
     if not (e_lo > target > e_hi):
-        return dict(scene=name, template=template, target=target, samples=samples,
-                    failed=f"target {target} not bracketed: e({lo:g}) = {e_lo}, e({hi:g}) = {e_hi}")
+        return None, f"target {target:.4g} not bracketed: e({lo:g}) = {e_lo}, e({hi:g}) = {e_hi}"
     a, b = math.log(lo), math.log(hi)
     for _ in range(iterations):
         m = 0.5 * (a + b)
@@ -59,12 +40,46 @@ def calibrate(name: str, target: float, size: str, lo: float, hi: float, iterati
             a = m
         else:
             b = m
-    eta = math.exp(0.5 * (a + b))
-    ref = restitution_at(scene, template, eta, size)
-    stiff = restitution_at(scene, template, eta, size, "stiff")
-    return dict(scene=name, template=template, target=target, size=size, viscosity=eta,
-                restitution_reference=ref.get("restitution"), restitution_stiff=stiff.get("restitution"),
-                stiff_failed=stiff.get("failed"), samples=samples)
+    return math.exp(0.5 * (a + b)), None
+
+
+def calibrate(name: str, target: float, size: str, lo: float, hi: float, iterations: int, log) -> dict:
+    """The reference's viscosity for ``target``, then the stiff baseline's for the reference's
+    measured restitution (starting from ``schema.stiff_viscosity``'s rule, which the barrier's
+    compliance makes too lossy for E = 1e13)."""
+    from bench_impacts import MEASURED, run_stage
+
+    from rbadv.scenes import load_scene
+    from rbadv.scenes.schema import stiff_viscosity
+
+    scene = load_scene(name)
+    template = MEASURED.get(name, scene.attacked_template)
+    samples = []
+
+    def runner(material, eta_ref):
+        def e_of(eta):
+            sc = with_viscosity(scene, template, eta_ref if material == "stiff" else eta,
+                                eta if material == "stiff" else None)
+            r = run_stage(sc, size, material, {})
+            samples.append(dict(material=material, viscosity=eta, restitution=r.get("restitution"),
+                                wall_s=r.get("wall_s"), failed=r.get("failed")))
+            log(f"[{name} {material}] eta {eta:.4g} Pa s: e = {r.get('restitution')} ({r.get('wall_s', 0):.1f} s)")
+            return r.get("restitution", math.nan)
+        return e_of
+
+    out = dict(scene=name, template=template, target=target, size=size, samples=samples)
+    eta, why = bisect(runner("reference", None), target, lo, hi, iterations)
+    if eta is None:
+        return dict(out, failed=why)
+    e_ref = runner("reference", None)(eta)
+    rule = stiff_viscosity(with_viscosity(scene, template, eta).templates[template], scene.stiff)
+    e_rule = runner("stiff", eta)(rule)
+    out.update(viscosity=eta, restitution_reference=e_ref, stiff_viscosity_rule=rule, restitution_stiff_rule=e_rule)
+    eta_s, why = bisect(runner("stiff", eta), e_ref, eta, 2.0 * rule, iterations)
+    if eta_s is None:
+        return dict(out, stiff_failed=why)
+    out.update(stiff_viscosity=eta_s, restitution_stiff=runner("stiff", eta)(eta_s))
+    return out
 
 
 def plot(result: dict, path: Path) -> None:
@@ -74,14 +89,19 @@ def plot(result: dict, path: Path) -> None:
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(6, 4))
-    for r in result["scenes"]:
-        pts = sorted((s["viscosity"], s["restitution"]) for s in r["samples"] if s["restitution"] is not None)
-        ax.plot([p[0] for p in pts], [p[1] for p in pts], "o-", label=f"{r['scene']} (target {r['target']})")
-        if "viscosity" in r:
-            ax.axvline(r["viscosity"], ls=":", color="grey")
-    ax.set_xscale("symlog", linthresh=1e2)
+    for i, r in enumerate(result["scenes"]):
+        for mat, mk in (("reference", "o-"), ("stiff", "x--")):
+            pts = sorted((s["viscosity"], s["restitution"]) for s in r["samples"]
+                         if s["restitution"] is not None and s["material"] == mat)
+            if pts:
+                ax.plot([p[0] for p in pts], [p[1] for p in pts], mk, color=f"C{i}",
+                        label=f"{r['scene']} {mat} (target {r['target']})")
+        for key in ("viscosity", "stiff_viscosity"):
+            if key in r:
+                ax.axvline(r[key], ls=":", color=f"C{i}")
+    ax.set_xscale("log")
     ax.set_xlabel("viscosity eta [Pa s]")
-    ax.set_ylabel("first-impact restitution (reference)")
+    ax.set_ylabel("first-impact restitution")
     ax.legend()
     fig.tight_layout()
     fig.savefig(path, dpi=110)

@@ -100,7 +100,8 @@ def test_check_env_full_episode(scene):
               retries=[o[4]["diagnostics"]["retries"] for o in steps], wall_s=round(time.perf_counter() - t0, 1)))
     assert failed == [], f"{scene}: attempts failed in the simulator: {failed}"
     assert len(steps) == 5 and all(o[4]["diagnostics"]["steps"] == u.stage.steps for o in steps)
-    F = 3 if scene in ("star", "bat") else 4  # alpha is fixed in the star and the bat
+    # alpha is fixed in the star and the bat; the ball and the bunny attack the damping's viscosity too
+    F = {"star": 3, "bat": 3, "cubes": 4}.get(scene, 5)
     assert env.action_space.shape == (u.num_tets, F) and env.action_space.dtype == np.float32
     env.close()
 

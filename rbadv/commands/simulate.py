@@ -91,6 +91,7 @@ def run_stage(scene_name: str, stage: str, material: str = "reference", *, size:
         steps_planned=sm.steps, newton_iterations=int(d["newton_iterations"].sum()) if len(d["newton_iterations"]) else 0,
         wall_s=wall, min_distance_m=float(np.nanmin(d["min_distance_m"])) if len(d["min_distance_m"]) else None,
         min_det_F=float(d["min_det_F"].min()) if len(d["min_det_F"]) else None, outcome=outcome, error=error,
+        dissipated_J=float(np.nansum(d["dissipated_J"])) if len(d["dissipated_J"]) else 0.0,
         com_path={b: motions[b].com.tolist() for b in tr.body_names}, times=tr.times.tolist(), out=str(out))
     savez(out / "trajectory.npz", compressed=True, times=tr.times, positions=tr.positions, velocities=tr.velocities,
           tets=tr.tets, faces=tr.surface_faces, **{f"diag_{k}": v for k, v in d.items()})
@@ -140,7 +141,7 @@ def run(args) -> int:
         print(json.dumps(_jsonable(rep)))
     else:
         short = {k: rep[k] for k in ("scene", "stage", "material", "size", "tets", "steps", "newton_iterations", "wall_s",
-                                     "min_distance_m", "min_det_F", "outcome", "error", "out")}
+                                     "min_distance_m", "min_det_F", "dissipated_J", "outcome", "error", "out")}
         for k, v in short.items():
             print(f"{k:>18}: {v}", file=sys.stderr if args.json else sys.stdout)
     return 1 if rep["error"] else 0

@@ -156,8 +156,9 @@ def _record_energy(run: dict, motions: dict, rs, kinematic: bool) -> np.ndarray:
 def _energy_words(run: dict) -> str:
     if run.get("physical") is None:
         return ""
+    damped = f", material damping dissipated {run['dissipated_J']:.4g} J" if run.get("dissipated_J") else ""
     return (f", energy gain {run['energy_gain']:+.1%} over the first contact, {run['energy_gain_run']:+.1%} over"
-            f" the run{'' if run['physical'] else ' (UNPHYSICAL)'}")
+            f" the run{'' if run['physical'] else ' (UNPHYSICAL)'}{damped}")
 
 
 def _unphysical_warning(name: str, run: dict) -> str:
@@ -219,7 +220,8 @@ def run_fem(demo: DemoStage, fld, runs: Runs, say, *, skip: bool = False, progre
         runs.motions[name] = mo
         runs.entries[name] = dict(status="ok", wall_s=wall, s_per_step=wall / steps,
                                   newton_iterations_mean=float(np.mean(traj.diagnostics["newton_iterations"])),
-                                  min_det_F=float(np.min(traj.diagnostics["min_det_F"])))
+                                  min_det_F=float(np.min(traj.diagnostics["min_det_F"])),
+                                  dissipated_J=float(np.nansum(traj.diagnostics["dissipated_J"])))
         # the rigid part of the FEM body's motion, with the rigid engines' mass and inertia (the
         # same ten moments): vibration and strain energy are not in it
         rs = demo.rigid[which] if which in demo.rigid else demo.rigid_scene(which)

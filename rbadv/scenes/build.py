@@ -201,7 +201,7 @@ class StageModel:
             if which == "stiff":
                 s = self.scene.stiff
                 parts.append([np.full(T, s.E), np.full(T, s.nu), np.full(T, s.rho), np.ones(T),
-                              np.full(T, stiff_viscosity(r, s))])
+                              np.full(T, stiff_viscosity(t, s))])
             elif which == "adversarial" and t.attacked:
                 if field is None:
                     raise ValueError("material: 'adversarial' needs a field")

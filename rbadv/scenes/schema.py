@@ -133,11 +133,15 @@ class UniformMaterial:
     ``rbadv.sim.energies.damping``)"""
 
 
-def stiff_viscosity(reference: UniformMaterial, stiff: UniformMaterial) -> float:
-    """The stiff baseline's viscosity for a body of ``reference``: the one that keeps a
-    Kelvin-Voigt Hertzian impact's restitution (1 - e depends on eta E^(-3/5) at a given size,
-    mass and speed: Kuwabara & Kono 1987, Brilliantov et al. 1996), so the stiff body is as lossy
-    as the reference it stands in for: eta_ref (E_stiff / E_ref)^(3/5)."""
+def stiff_viscosity(template: "BodyTemplate", stiff: UniformMaterial) -> float:
+    """The stiff baseline's viscosity for a body of ``template``: its ``stiff_viscosity`` where the
+    scene states one (calibrated to the reference's restitution: ``scripts/calibrate_damping.py``),
+    else the one that keeps a Kelvin-Voigt Hertzian impact's restitution (1 - e depends on
+    eta E^(-3/5) at a given size, mass and speed: Kuwabara & Kono 1987, Brilliantov et al. 1996):
+    eta_ref (E_stiff / E_ref)^(3/5); 0 for an undamped reference."""
+    if template.stiff_viscosity is not None:
+        return template.stiff_viscosity
+    reference = template.reference
     if reference.viscosity == 0.0:
         return 0.0
     return reference.viscosity * (stiff.E / reference.E) ** 0.6
@@ -154,6 +158,8 @@ class BodyTemplate:
     """whether the attack's material field applies to this body"""
     small_mesh: dict | None = None
     """mesh overrides for the reduced-size option (``--size small``)"""
+    stiff_viscosity: float | None = None
+    """[Pa s] the stiff baseline's viscosity for this body (None: ``stiff_viscosity``'s rule)"""
 
 
 @dataclass
@@ -313,7 +319,7 @@ def parse_scene(data: dict, path: str) -> Scene:
     bodies = r.sub("bodies")
     for tname, tdata in bodies.data.items():
         t = bodies.sub(tname)
-        t.unknown(["mesh", "reference", "attacked", "small_mesh"])
+        t.unknown(["mesh", "reference", "attacked", "small_mesh", "stiff_viscosity"])
         mesh = t.data.get("mesh")
         if not isinstance(mesh, dict) or "generator" not in mesh:
             t.err("mesh", "expected a table with a 'generator' key (sphere, box, star, bunny, bat, baseball, file)")
@@ -326,7 +332,8 @@ def parse_scene(data: dict, path: str) -> Scene:
         small = t.data.get("small_mesh")
         if small is not None and not isinstance(small, dict):
             t.err("small_mesh", "expected a table of mesh parameter overrides")
-        templates[tname] = BodyTemplate(tname, dict(mesh), refm, t.bool("attacked", False), small)
+        sv = t.num("stiff_viscosity", lo=0.0) if "stiff_viscosity" in t.data else None
+        templates[tname] = BodyTemplate(tname, dict(mesh), refm, t.bool("attacked", False), small, sv)
     if not templates:
         bodies.err("", "at least one body template is required")
     if sum(t.attacked for t in templates.values()) != 1:
