@@ -141,7 +141,8 @@ def test_check_env(env_id):
     gym_warnings = [str(w.message) for w in caught if "WARN" in str(w.message)]
     assert gym_warnings == []
     u = env.unwrapped
-    F = 3 if env_id in ("rbadv/Star-v0", "rbadv/Bat-v0") else 4
+    # no alpha in the star and the bat; the ball and the bunny attack the viscosity too
+    F = {"rbadv/Star-v0": 3, "rbadv/Bat-v0": 3, "rbadv/Cubes-v0": 4}.get(env_id, 5)
     assert env.action_space.shape == (u.num_tets, F) and env.action_space.dtype == np.float32
     env.close()
 

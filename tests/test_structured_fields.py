@@ -73,7 +73,8 @@ def test_rattle_specs_parse_and_reach_the_attack_config(tmp_path):
 
 def test_rattle_ball_rebounds_slower_off_the_backboard_plane():
     """The point of the rattle: at the construct's impact the skin stops, the core goes on, and
-    the ball leaves with less momentum (small mesh, resolved impact: e 0.99 -> 0.35)."""
+    the ball leaves with less momentum (small mesh, resolved impact: e 0.90, the scene's damped
+    glass, -> 0.33)."""
     ball = load_scene("ball")
     fld, _ = structured_field(ball, "small", "rattle:0.02")
     out = {}
@@ -84,7 +85,7 @@ def test_rattle_ball_rebounds_slower_off_the_backboard_plane():
         out[which] = rigid_motion(tr, 0).lin_vel[-1]
     v_in = 3.516  # the release's speed towards the board (normal -y)
     e_ref, e_rat = -out["reference"][1] / v_in, -out["rattle"][1] / v_in
-    assert 0.95 < e_ref < 1.0 + 1e-3 and e_rat < e_ref - 0.25, (e_ref, e_rat)
+    assert 0.85 < e_ref < 0.95 and e_rat < e_ref - 0.25, (e_ref, e_rat)
 
 
 def test_simulate_takes_a_structured_spec_and_logs_it(tmp_path):
