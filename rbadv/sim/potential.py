@@ -41,6 +41,13 @@ class IncrementalPotential:
             return 0.0
         return float(damping.power(q, self.model.tets, self._k_dmi, self._k_visc, damp[0], damp[1]))
 
+    def damping_work(self, q: np.ndarray, q_n: np.ndarray, damp) -> float:
+        """What the material damping dissipated over a step q_n -> q [J]: the viscous stress's work
+        on the strain increment (``damping.work``; 0 when undamped)."""
+        if damp is None:
+            return 0.0
+        return float(damping.work(q, q_n, self.model.tets, self._k_dmi, self._k_visc, damp[0], damp[1]))
+
     def _gravity_energy(self, q: np.ndarray) -> float:
         """-sum_i m_i g . q_i [J] (0 without gravity)."""
         return 0.0 if self._gravity_force is None else -float((self._gravity_force * q).sum())

@@ -208,7 +208,7 @@ class Simulator(IncrementalPotential, NewtonSolve, InitialGuess):
         if c is not None:  # the physical value, exactly, unless the Newton loop doubled it
             kappa_out = kappa_phys if ctx["kappa_ip"] == bdf.weight * kappa_phys else ctx["kappa_ip"] / bdf.weight
         diag = dict(info, min_det_F=self.min_det_F(q), energy_J=self.mechanical_energy(q, v_new),
-                    dissipated_J=h * self.damping_power(q, ctx["damp"]),
+                    dissipated_J=self.damping_work(q, st.q, ctx["damp"]),
                     kappa=kappa_out if kappa_out is not None else 0.0, bdf_order=bdf.order, h=h, weight=bdf.weight)
         total = time.perf_counter() - t_start
         timer["other"] = max(0.0, total - sum(timer[k] for k in PHASES if k != "other"))

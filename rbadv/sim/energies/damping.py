@@ -87,6 +87,29 @@ def power(q, tets, dm_inv, coef, B, k):
     return 2.0 * k * energy(q, tets, dm_inv, coef, B, k)
 
 
+@njit(cache=True)
+def work(q1, q_n, tets, dm_inv, coef, B, k):
+    """The viscous stress's work on the step's strain increment, sum_t 2 coef_t E_dot(q1) :
+    (E(q1) - E(q_n)) [J]: what a step dissipates (its energy balance's term)."""
+    F = np.empty((3, 3))
+    R = np.empty((3, 3))
+    F0 = np.empty((3, 3))
+    w = 0.0
+    for t in range(tets.shape[0]):
+        if coef[t] == 0.0:
+            continue
+        _rate(q1, tets, dm_inv, B, k, t, F, R)
+        _deformation(q_n, tets, dm_inv, t, F0)
+        s = 0.0
+        for r in range(3):
+            for c in range(3):
+                d = 0.5 * (F[0, r] * F[0, c] + F[1, r] * F[1, c] + F[2, r] * F[2, c]
+                           - F0[0, r] * F0[0, c] - F0[1, r] * F0[1, c] - F0[2, r] * F0[2, c])
+                s += R[r, c] * d
+        w += 2.0 * coef[t] * s
+    return w
+
+
 @njit(cache=True, inline="always")
 def _local_gradient(F, R, ct, dm_inv, t, P, g):
     """g (4, 3) = dD_t/dx of the tet's vertices; P = 2 ct F R (scratch out)."""
