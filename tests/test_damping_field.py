@@ -128,3 +128,28 @@ def test_fields_not_in_the_scene_are_refused(tmp_path):
         run_attack(cfg, tmp_path / "run", progress=False, evaluate=False, log=lambda m: None)
     with pytest.raises(ValueError, match=r"fields: \['damping'\]"):
         AttackConfig(scene=str(path), fields=["damping"]).validate()
+
+
+def test_stage_materials_carry_each_bodys_viscosity(tmp_path):
+    """The reference run takes the template's viscosity, the stiff baseline its stiff_viscosity (or
+    the rule), a field without a viscosity keeps the reference's; an undamped scene builds none."""
+    from rbadv.scenes import load_scene
+    from rbadv.scenes.build import build_stage
+    from rbadv.scenes.schema import stiff_viscosity
+
+    sc = load_scene(_tiny_damped(tmp_path, bounds=""))
+    sm = build_stage(sc, "construct", size="full")
+    T = sm.model.num_tets
+    ref = sm.material("reference")
+    assert ref.damped and np.all(ref.viscosity.numpy() == 1e3)
+    rule = 1e3 * (1e13 / 1e7) ** 0.6
+    assert np.isclose(stiff_viscosity(sc.templates["ball"], sc.stiff), rule)
+    assert np.allclose(sm.material("stiff").viscosity.numpy(), rule)
+    fld = MaterialField.uniform(T, 2e7, 0.3, 2500.0)
+    assert np.all(sm.material("adversarial", fld).viscosity.numpy() == 1e3)
+    fld.viscosity = np.full(T, 5.0)
+    assert np.all(sm.material("adversarial", fld).viscosity.numpy() == 5.0)
+    text = TINY_SCENE.format(alpha="true", objective='kind = "divergence"')
+    (tmp_path / "undamped.toml").write_text(text)
+    sm0 = build_stage(load_scene(str(tmp_path / "undamped.toml")), "construct", size="full")
+    assert sm0.material("reference").viscosity is None and sm0.material("stiff").viscosity is None
