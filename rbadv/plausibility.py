@@ -23,21 +23,30 @@ def _at(v: np.ndarray, bound: float) -> np.ndarray:
 def field_plausibility(field: MaterialField, bounds: MaterialBounds) -> dict:
     """Figures of ``field`` against ``bounds`` (fractions are of the body's tets):
     ``E_eff_pa`` (min, median, max of E alpha^3 [Pa]), ``E_eff_decades`` (log10 max / min),
-    ``fraction_at_bound`` per field (``E_min``, ``E_max``, ..., ``alpha_min``, ``alpha_max``),
-    ``fraction_at_any_bound`` (a tet with at least one field at a bound)."""
+    ``fraction_at_bound`` per field (``E_min``, ``E_max``, ..., ``alpha_min``, ``alpha_max``,
+    ``viscosity_min``, ``viscosity_max`` where the viscosity is a field), ``fraction_at_any_bound``
+    (a tet with at least one field at a bound) and, for a field with a viscosity, ``viscosity_pa_s``
+    (min, median, max of alpha^3 eta [Pa s], what the tets damp with)."""
     E_eff = field.E * field.alpha ** 3
     at = dict(E_min=_at(field.E, bounds.E_min), E_max=_at(field.E, bounds.E_max),
               nu_min=_at(field.nu, bounds.nu_min), nu_max=_at(field.nu, bounds.nu_max),
               rho_min=_at(field.rho, bounds.rho_min), rho_max=_at(field.rho, bounds.rho_max))
     if bounds.optimise_alpha:
         at.update(alpha_min=_at(field.alpha, bounds.alpha_min), alpha_max=_at(field.alpha, 1.0))
+    if bounds.optimise_viscosity and field.viscosity is not None:
+        at.update(viscosity_min=_at(field.viscosity, bounds.viscosity_min),
+                  viscosity_max=_at(field.viscosity, bounds.viscosity_max))
     any_at = np.zeros(field.num_tets, bool)
     for m in at.values():
         any_at |= m
-    return dict(E_eff_pa=[float(E_eff.min()), float(np.median(E_eff)), float(E_eff.max())],
-                E_eff_decades=float(np.log10(E_eff.max() / E_eff.min())),
-                fraction_at_bound={k: float(m.mean()) for k, m in at.items()},
-                fraction_at_any_bound=float(any_at.mean()))
+    out = dict(E_eff_pa=[float(E_eff.min()), float(np.median(E_eff)), float(E_eff.max())],
+               E_eff_decades=float(np.log10(E_eff.max() / E_eff.min())),
+               fraction_at_bound={k: float(m.mean()) for k, m in at.items()},
+               fraction_at_any_bound=float(any_at.mean()))
+    if field.viscosity is not None:
+        eta = field.viscosity * field.alpha ** 3
+        out["viscosity_pa_s"] = [float(eta.min()), float(np.median(eta)), float(eta.max())]
+    return out
 
 
 def inverted(min_det_F: float | None) -> bool | None:
