@@ -209,9 +209,8 @@ class StageModel:
                     raise ValueError(f"material: field has {field.num_tets} tets, body {b.instance.name} has {T}"
                                      " (was it made for another mesh size?)")
                 # a field without its own viscosity keeps the reference's damping
-                eta = getattr(field, "viscosity", None)
                 parts.append([field.E, field.nu, field.rho, field.alpha,
-                              np.full(T, r.viscosity) if eta is None else eta])
+                              np.full(T, r.viscosity) if field.viscosity is None else field.viscosity])
             else:
                 parts.append([np.full(T, r.E), np.full(T, r.nu), np.full(T, r.rho), np.ones(T),
                               np.full(T, r.viscosity)])

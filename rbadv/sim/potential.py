@@ -35,12 +35,6 @@ class IncrementalPotential:
             return None
         return damping.history(q_n, q_prev, self.model.tets, self._k_dmi, bdf.coefficients, bdf.h)
 
-    def damping_power(self, q: np.ndarray, damp) -> float:
-        """The material damping's dissipation rate [W] at the end of a step (0 when undamped)."""
-        if damp is None:
-            return 0.0
-        return float(damping.power(q, self.model.tets, self._k_dmi, self._k_visc, damp[0], damp[1]))
-
     def damping_work(self, q: np.ndarray, q_n: np.ndarray, damp) -> float:
         """What the material damping dissipated over a step q_n -> q [J]: the viscous stress's work
         on the strain increment (``damping.work``; 0 when undamped)."""
