@@ -1,6 +1,6 @@
 """What the attack's gradient is the gradient of: the objective along the optimiser's steps.
 
-For a scene's attack start (the noisy reference, ``rbadv.attack.initial_field``, or
+For a scene's attack start (the noisy reference, ``rbadv.attack.run.initial_field``, or
 ``--init-field``): the adjoint gradient g of the reward with respect to the normalised
 action; its size per field (E, nu, rho, alpha); how much of it the exact moment projection
 cancels (against the gradient of the same simulated field with no projection,
@@ -36,9 +36,11 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     from tqdm import tqdm
 
-    from rbadv.attack import AttackConfig, initial_field, make_problem
-    from rbadv.attack_problem import AttackProblem
-    from rbadv.logging.atomic import savefig, write_json
+    from rbadv.attack.run import initial_field, make_problem
+
+    from rbadv.attack.config import AttackConfig
+    from rbadv.attack.problem import AttackProblem
+    from rbadv.recording.atomic import savefig, write_json
 
     out = args.json or REPO / "logs" / "attack_landscape" / f"{args.scene}-{args.size}.json"
     cfg = AttackConfig(args.scene, size=args.size, seed=args.seed, init_field=args.init_field)
@@ -69,7 +71,7 @@ def main(argv=None) -> int:
         scans.setdefault(k, []).append(dict(step=s, reward=float(r),
                                             predicted=float(ev0.reward + s * float((g * dirs[k]).sum()))))
     # the same points at tolerances / 4: how much of the scan is the discretisation's
-    from rbadv.robust import fine_scene
+    from rbadv.scene.perturb import fine_scene
 
     fine_env = AttackProblem(fine_scene(env.scene, "construct"), size=cfg.size,
                              orientation_weight=cfg.orientation_weight)

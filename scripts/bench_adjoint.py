@@ -36,8 +36,8 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from rbadv.mesh import TetMesh, orient_tets  # noqa: E402
-from rbadv.sim.adjoint import differentiable_rollout  # noqa: E402
+from rbadv.mesh.tetmesh import TetMesh, orient_tets  # noqa: E402
+from rbadv.sim.adjoint.rollout import differentiable_rollout  # noqa: E402
 from rbadv.sim.model import BodySpec, Plane, SimOptions, build_model  # noqa: E402
 from rbadv.sim.simulator import Material, Simulator  # noqa: E402
 
@@ -45,9 +45,9 @@ RADIUS = 0.121
 
 
 def sphere_mesh(target_tets: int) -> TetMesh:
-    """rbadv.meshgen.sphere when present, else a TetGen ball of about ``target_tets`` tets."""
+    """rbadv.mesh.generators.sphere when present, else a TetGen ball of about ``target_tets`` tets."""
     try:
-        from rbadv.meshgen.sphere import sphere
+        from rbadv.mesh.generators.sphere import sphere
 
         return sphere(RADIUS, target_tets)
     except ImportError:

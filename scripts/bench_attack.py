@@ -1,7 +1,7 @@
 """Time one attack iteration per scene: the construct forward, the adjoint and the moment projection.
 
 Each scene runs in its own process (so its peak memory is its own): the attack's starting
-field (the reference plus seeded noise, ``rbadv.attack.initial_field``), one warm-up
+field (the reference plus seeded noise, ``rbadv.attack.run.initial_field``), one warm-up
 evaluation with gradients (compiles the kernels, builds meshes and the reference run), then
 one timed evaluation. Factorisations are counted and timed inside that evaluation. The same
 process then runs ``bench_sim``'s 2,000-tet drop for the per-iteration / factorisation ratio
@@ -31,7 +31,7 @@ REPO = Path(__file__).resolve().parents[1]
 
 def _one(scene: str, size: str, seed: int, threads: int | None, profile: str | None, reuse: int | None, q) -> None:
     try:
-        from rbadv.threads import apply_thread_policy
+        from rbadv.runtime.threads import apply_thread_policy
 
         apply_thread_policy(threads)
         q.put(_measure(scene, size, seed, profile, reuse))
@@ -42,8 +42,10 @@ def _one(scene: str, size: str, seed: int, threads: int | None, profile: str | N
 def _measure(scene: str, size: str, seed: int, profile: str | None = None, reuse: int | None = None) -> dict:
     import torch
 
-    from rbadv.attack import AttackConfig, initial_field
-    from rbadv.attack_problem import AttackProblem
+    from rbadv.attack.run import initial_field
+
+    from rbadv.attack.config import AttackConfig
+    from rbadv.attack.problem import AttackProblem
     from rbadv.sim import linear
 
     cfg = AttackConfig(scene, size=size, seed=seed)
@@ -71,7 +73,7 @@ def _measure(scene: str, size: str, seed: int, profile: str | None = None, reuse
     linear.CholmodSolver.factorize = orig
     if prof is not None:
         prof.stop()
-        from rbadv.logging.atomic import write_text
+        from rbadv.recording.atomic import write_text
 
         write_text(Path(profile.replace("{scene}", scene)), prof.output_text(unicode=False, color=False))
     d = ev.diagnostics
@@ -108,7 +110,7 @@ def main(argv=None) -> int:
     ap.add_argument("--profile", default=None, metavar="PATH",
                     help="pyinstrument profile of the timed iteration, as text ({scene} in PATH: the scene)")
     args = ap.parse_args(argv)
-    from rbadv.logging.atomic import write_json
+    from rbadv.recording.atomic import write_json
 
     result = dict(size=args.size, seed=args.seed, scenes={})
     ctx = mp.get_context("spawn")

@@ -45,7 +45,7 @@ def hertz(E: float, v: float, m: float) -> dict:
 
 def drop(E: float, tets: int, v: float, sample: float, viscosity: float = 0.0, kappa=None,
          adaptive: bool = True) -> dict:
-    from rbadv.scenes.outcome import rigid_motion
+    from rbadv.scene.outcome import rigid_motion
     from rbadv.sim.drop import drop_simulator
     from rbadv.sim.model import SimOptions
     from rbadv.sim.simulator import Material, Simulator
@@ -151,7 +151,7 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     from tqdm import tqdm
 
-    from rbadv.logging.atomic import write_json
+    from rbadv.recording.atomic import write_json
 
     args.json.parent.mkdir(parents=True, exist_ok=True)
     parts = set(args.parts.split(","))

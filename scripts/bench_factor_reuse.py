@@ -23,10 +23,11 @@ REPO = Path(__file__).resolve().parents[1]
 _CHILD = r"""
 import json, sys
 import numpy as np
-from rbadv.threads import apply_thread_policy
+from rbadv.runtime.threads import apply_thread_policy
 apply_thread_policy(int(sys.argv[3]))
-from rbadv.attack import AttackConfig, initial_field
-from rbadv.attack_problem import AttackProblem
+from rbadv.attack.run import initial_field
+from rbadv.attack.config import AttackConfig
+from rbadv.attack.problem import AttackProblem
 cfg = AttackConfig(sys.argv[1], size=sys.argv[2], seed=0)
 env = AttackProblem(cfg.scene, size=cfg.size, factor_reuse_cg=int(sys.argv[4]))
 ev = env.evaluate(initial_field(env, cfg), gradients=True)
@@ -43,7 +44,7 @@ def main(argv=None) -> int:
     ap.add_argument("--reuse", type=int, default=20, help="the factor_reuse_cg compared with 0")
     ap.add_argument("--json", type=Path, default=REPO / "logs" / "bench_factor_reuse.json")
     args = ap.parse_args(argv)
-    from rbadv.logging.atomic import write_json
+    from rbadv.recording.atomic import write_json
 
     runs, grads = {}, {}
     with tempfile.TemporaryDirectory() as tmp:

@@ -46,7 +46,7 @@ def plot(result: dict, path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from rbadv.logging.atomic import savefig
+    from rbadv.recording.atomic import savefig
 
     runs = result["runs"]
     n = [r["tets"] for r in runs]
@@ -88,7 +88,7 @@ def main(argv=None) -> int:
         factorization_exponent=fit_exponent(tets, [r["factorization_ms_median"] for r in runs]),
     )
     result["iteration_grows_no_faster"] = result["iteration_exponent"] <= result["factorization_exponent"]
-    from rbadv.logging.atomic import write_json
+    from rbadv.recording.atomic import write_json
 
     args.json.parent.mkdir(parents=True, exist_ok=True)
     write_json(args.json, result, indent=2)

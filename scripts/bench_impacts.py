@@ -74,9 +74,9 @@ def _angle_deg(qa, qb) -> float:
 
 
 def run_stage(scene, size: str, material: str, options: dict) -> dict:
-    from rbadv.errors import SimulationError
-    from rbadv.scenes.build import build_stage
-    from rbadv.scenes.outcome import rigid_motion
+    from rbadv.runtime.errors import SimulationError
+    from rbadv.scene.build import build_stage
+    from rbadv.scene.outcome import rigid_motion
 
     sm = build_stage(scene, "construct", size=size, options=options)
     sim = sm.simulator(material)
@@ -103,7 +103,7 @@ def run_stage(scene, size: str, material: str, options: dict) -> dict:
 
 def damping_of(scene, material: str) -> dict:
     """The measured body's viscosity under ``material`` [Pa s]."""
-    from rbadv.scenes.schema import stiff_viscosity
+    from rbadv.scene.schema import stiff_viscosity
 
     t = scene.templates[MEASURED.get(scene.name, scene.attacked_template)]
     eta = stiff_viscosity(t, scene.stiff) if material == "stiff" else t.reference.viscosity
@@ -112,7 +112,7 @@ def damping_of(scene, material: str) -> dict:
 
 def spin_case(scene, size: str, material: str, omega: float = 20.0, duration: float = 1.0) -> dict:
     """The measured body alone, spinning free: damped against undamped kinetic energy."""
-    from rbadv.scenes.build import template_mesh
+    from rbadv.scene.build import template_mesh
     from rbadv.sim.model import BodySpec, SimOptions, build_model
     from rbadv.sim.simulator import Material, Simulator
 
@@ -140,7 +140,7 @@ def spin_case(scene, size: str, material: str, omega: float = 20.0, duration: fl
 
 
 def scene_case(name: str, size: str, material: str) -> dict:
-    from rbadv.scenes import load_scene
+    from rbadv.scene import load_scene
     from rbadv.sim.model import SimOptions
 
     scene = load_scene(name)
@@ -176,7 +176,7 @@ def scene_case(name: str, size: str, material: str) -> dict:
 def drop_case(tets: int, peer_dt: float) -> dict:
     from bench_tradeoff import explicit_peer
 
-    from rbadv.scenes.outcome import rigid_motion
+    from rbadv.scene.outcome import rigid_motion
     from rbadv.sim.drop import drop_simulator
     from rbadv.sim.model import SimOptions
 
@@ -234,7 +234,7 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     from tqdm import tqdm
 
-    from rbadv.logging.atomic import write_json
+    from rbadv.recording.atomic import write_json
 
     result = dict(size=args.size, scenes={})
     todo = [(s, m) for s in args.scenes.split(",") if s for m in args.materials.split(",") if m]

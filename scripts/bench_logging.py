@@ -23,8 +23,8 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from rbadv.mesh import TetMesh, orient_tets  # noqa: E402
-from rbadv.trajectory import RigidTrajectory, Trajectory  # noqa: E402
+from rbadv.mesh.tetmesh import TetMesh, orient_tets  # noqa: E402
+from rbadv.recording.trajectory import RigidTrajectory, Trajectory  # noqa: E402
 
 
 def ball_mesh(target_vertices: int = 1820, radius: float = 0.1) -> TetMesh:
@@ -50,7 +50,7 @@ def quat_axis_angle(axis, angles):
 
 
 def rotation(q):
-    from rbadv.logging import quat_to_matrix
+    from rbadv.recording.schema import quat_to_matrix
 
     return np.stack([quat_to_matrix(x) for x in q])
 
@@ -96,9 +96,9 @@ def main(argv=None) -> int:
     if args.repeats < 1:
         raise SystemExit("--repeats: must be >= 1")
 
-    from rbadv.logging import run_metadata
-    from rbadv.logging.mcap_log import McapWriter, write_mcap
-    from rbadv.logging.rrd import RrdWriter, write_rrd
+    from rbadv.recording.schema import run_metadata
+    from rbadv.recording.mcap_log import McapWriter, write_mcap
+    from rbadv.recording.rrd import RrdWriter, write_rrd
 
     mesh = ball_mesh(args.vertices)
     fem, rigid = ball_run(mesh)

@@ -23,10 +23,10 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from rbadv.material_field import MaterialBounds, MaterialField  # noqa: E402
-from rbadv.mesh import TetMesh, orient_tets  # noqa: E402
-from rbadv.moments import body_size, moment_matrix  # noqa: E402
-from rbadv.projection import mass_bounds, project_material_field, project_moments  # noqa: E402
+from rbadv.field.material_field import MaterialBounds, MaterialField  # noqa: E402
+from rbadv.mesh.tetmesh import TetMesh, orient_tets  # noqa: E402
+from rbadv.moments.matrix import body_size, moment_matrix  # noqa: E402
+from rbadv.moments.projection import mass_bounds, project_material_field, project_moments  # noqa: E402
 
 
 def sphere_mesh(target_tets: int, radius: float = 0.121) -> TetMesh:

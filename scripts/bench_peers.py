@@ -502,8 +502,8 @@ def run_rbadv(tets: int, overrides: dict, gradient: bool = False) -> dict:
 
     import torch
 
-    from rbadv.errors import SimulationError
-    from rbadv.scenes.outcome import rigid_motion
+    from rbadv.runtime.errors import SimulationError
+    from rbadv.scene.outcome import rigid_motion
     from rbadv.sim.drop import drop_simulator
     from rbadv.sim.model import SimOptions
 
@@ -529,7 +529,7 @@ def run_rbadv(tets: int, overrides: dict, gradient: bool = False) -> dict:
                newton_iterations=int(tr.diagnostics["newton_iterations"].sum()),
                com_path=[[float(t), *c.tolist()] for t, c in zip(_times(tr, opts.h), rm.com)][:: max(1, len(rm.com) // 400)])
     if gradient:
-        from rbadv.sim.adjoint import differentiable_rollout
+        from rbadv.sim.adjoint.rollout import differentiable_rollout
         from rbadv.sim.simulator import Material
 
         base = sim.material
@@ -671,14 +671,14 @@ def plot(res: dict, path: Path):
     ax[1].set_ylim(-0.05, 1.5)
     ax[1].legend(fontsize=4.5, ncol=2, loc="upper left")
     fig.tight_layout()
-    from rbadv.logging.atomic import savefig
+    from rbadv.recording.atomic import savefig
 
     savefig(fig, path, dpi=110)
     plt.close(fig)
 
 
 def write(res: dict, path: Path):
-    from rbadv.logging.atomic import write_text
+    from rbadv.recording.atomic import write_text
 
     clean = json.loads(json.dumps(res, default=lambda o: o.tolist() if hasattr(o, "tolist") else str(o)))
     write_text(path, json.dumps(clean, indent=1))
@@ -780,7 +780,7 @@ def main(argv=None) -> int:
         res["reference"] = dict(reference(args.tets, args.reference_dt), tets_target=args.tets,
                                 duration=CASE["duration"])
         # kept apart too, so that a later run can --reuse-reference it even if this one stops early
-        from rbadv.logging.atomic import write_text
+        from rbadv.recording.atomic import write_text
 
         write_text(out_dir / "reference.json", json.dumps(dict(reference=res["reference"]), default=float, indent=1))
     ref = res["reference"]

@@ -86,7 +86,7 @@ def main(argv=None) -> int:
     for p in ("assembly", "line_search", "solve"):
         out[f"{p}_ms_per_iteration"] = split[p] * 1e3 / max(iters, 1)
         out[f"{p}_per_iteration_over_factorization"] = out[f"{p}_ms_per_iteration"] / fm
-    from rbadv.logging.atomic import write_json
+    from rbadv.recording.atomic import write_json
 
     write_json(args.json, out)
     for k, v in out.items():

@@ -31,7 +31,7 @@ CONVERGED_TOL = 1.5e-5
 def run(tets: int, h: float, duration: float, **opts) -> dict:
     from bench_impacts import restitution
 
-    from rbadv.scenes.outcome import rigid_motion
+    from rbadv.scene.outcome import rigid_motion
     from rbadv.sim.drop import drop_simulator
     from rbadv.sim.model import SimOptions
 
@@ -62,8 +62,8 @@ def main(argv=None) -> int:
 
     from bench_tradeoff import explicit_peer
 
-    from rbadv.logging.atomic import savefig, write_json
-    from rbadv.threads import apply_thread_policy
+    from rbadv.recording.atomic import savefig, write_json
+    from rbadv.runtime.threads import apply_thread_policy
 
     apply_thread_policy()
     h0 = max(args.hs)

@@ -1,7 +1,7 @@
 """Sweep speed-up: ``rbadv sweep`` of 4 attacks against the same 4 run one after another in one process.
 
 The 4 attacks: ``star --size small --iterations 5 --no-evaluate``, seeds 0-3. The sweep runs them
-as Ray Tune trials on this machine (one per core, one thread each: rbadv.threads); the
+as Ray Tune trials on this machine (one per core, one thread each: rbadv.runtime.threads); the
 sequential run calls ``run_attack`` four times in one process with one thread per core. Both are timed as whole processes (interpreter, imports and, for the sweep, Ray's
 start included), back to back in pairs (``--pairs``), sweep first; the sweep's own fit time and
 the attacks' best objectives (which must agree) are recorded too. Writes ``--json PATH`` and a
@@ -29,9 +29,10 @@ SEEDS = (0, 1, 2, 3)
 SEQUENTIAL = r"""
 import json, sys, time
 t0 = time.perf_counter()
-from rbadv.threads import apply_thread_policy, available_cores
+from rbadv.runtime.threads import apply_thread_policy, available_cores
 pol = apply_thread_policy({threads} or available_cores())  # default all cores, whatever else runs
-from rbadv.attack import AttackConfig, run_attack
+from rbadv.attack.run import run_attack
+from rbadv.attack.config import AttackConfig
 out = []
 for seed in {seeds}:
     t = time.perf_counter()
@@ -128,7 +129,7 @@ def main(argv=None) -> int:
         pairs=pairs, speedup_median=statistics.median(p["speedup"] for p in pairs),
         sweep_wall_s=[p["sweep"]["wall_s"] for p in pairs], sequential_wall_s=[p["sequential"]["wall_s"] for p in pairs],
         written=time.strftime("%Y-%m-%d %H:%M:%S"))
-    from rbadv.logging.atomic import write_json
+    from rbadv.recording.atomic import write_json
 
     write_json(args.json, result)
     _plot(result, args.json.with_suffix(".png"))
@@ -161,7 +162,7 @@ def _plot(result: dict, path: Path) -> None:
     ax.set_title(f"4 attacks on {result['cores']} cores (1-min load before a pair: up to {load:.1f})", fontsize=9)
     ax.legend(fontsize=7, loc="lower right")
     fig.tight_layout()
-    from rbadv.logging.atomic import savefig
+    from rbadv.recording.atomic import savefig
 
     savefig(fig, path, dpi=90)
     plt.close(fig)

@@ -1,6 +1,6 @@
 """Do an evaluation's objective and gradient depend on the thread count, or change from run to run?
 
-Each scene's seeded starting field (``rbadv.attack.initial_field``) is evaluated once with gradients
+Each scene's seeded starting field (``rbadv.attack.run.initial_field``) is evaluated once with gradients
 (``AttackProblem.evaluate``) in a fresh process per configuration:
 
 - ``1 thread``: ``apply_thread_policy(1)``;
@@ -34,7 +34,7 @@ def _evaluate(scene: str, size: str, seed: int, config: str, q) -> None:
     try:
         import os
 
-        from rbadv.threads import ENV_BLAS_THREADS, apply_thread_policy
+        from rbadv.runtime.threads import ENV_BLAS_THREADS, apply_thread_policy
 
         os.environ[ENV_BLAS_THREADS] = "2" if "BLAS 2" in config else "1"
         apply_thread_policy(1 if config == "1 thread" else 2)
@@ -42,8 +42,9 @@ def _evaluate(scene: str, size: str, seed: int, config: str, q) -> None:
             import ipctk
 
             ipctk.set_num_threads(1)
-        from rbadv.attack import AttackConfig, initial_field
-        from rbadv.attack_problem import AttackProblem
+        from rbadv.attack.run import initial_field
+        from rbadv.attack.config import AttackConfig
+        from rbadv.attack.problem import AttackProblem
 
         cfg = AttackConfig(scene, size=size, seed=seed)
         env = AttackProblem(cfg.scene, size=size)
@@ -76,7 +77,7 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     from tqdm import tqdm
 
-    from rbadv.logging.atomic import write_json
+    from rbadv.recording.atomic import write_json
 
     out = dict(size=args.size, seed=args.seed, scenes={})
     plan = [(s, c) for s in args.scenes.split(",") if s for c in CONFIGS

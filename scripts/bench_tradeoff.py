@@ -51,9 +51,9 @@ def _case_model(case: str, knobs: dict, base_tets: int):
 
         sim = drop_simulator(target_tets=tets, options=SimOptions(**opts))
         return sim, int(round(0.25 / knobs["h"]))
-    from rbadv.scenes import load_scene
-    from rbadv.scenes.build import build_stage
-    from rbadv.scenes.build import template_mesh  # noqa: F401
+    from rbadv.scene import load_scene
+    from rbadv.scene.build import build_stage
+    from rbadv.scene.build import template_mesh  # noqa: F401
 
     scene = load_scene(case)
     tmpl = scene.attacked_template
@@ -64,8 +64,8 @@ def _case_model(case: str, knobs: dict, base_tets: int):
 
 
 def _run(case: str, knobs: dict, base_tets: int, seed: int = 0) -> dict:
-    from rbadv.errors import SimulationError
-    from rbadv.scenes.outcome import rigid_motion
+    from rbadv.runtime.errors import SimulationError
+    from rbadv.scene.outcome import rigid_motion
 
     obj, steps = _case_model(case, knobs, base_tets)
     out = dict(knobs=knobs, case=case)
@@ -73,9 +73,9 @@ def _run(case: str, knobs: dict, base_tets: int, seed: int = 0) -> dict:
     if case == "drop":
         sims["reference"] = obj
     else:
-        from rbadv.material_field import MaterialField
-        from rbadv.moments import moments
-        from rbadv.projection import project_material_field
+        from rbadv.field.material_field import MaterialField
+        from rbadv.moments.matrix import moments
+        from rbadv.moments.projection import project_material_field
 
         sims["reference"] = obj.simulator("reference")
         body = obj.bodies[0]
@@ -181,8 +181,8 @@ def drop_convergence(base_tets: int, hs, orders=(1, 2)) -> list[dict]:
     a one-step contact is then set by the integrator (BDF-2's multistep velocity, BDF-1's
     dissipation), not by the material. Returns per (order, h): wall time, Newton iterations,
     final com / velocity and the normal restitution (largest com rebound speed / 5 m/s)."""
-    from rbadv.errors import SimulationError
-    from rbadv.scenes.outcome import rigid_motion
+    from rbadv.runtime.errors import SimulationError
+    from rbadv.scene.outcome import rigid_motion
     from rbadv.sim.drop import drop_simulator
     from rbadv.sim.model import SimOptions
 

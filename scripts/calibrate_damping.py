@@ -49,8 +49,8 @@ def calibrate(name: str, target: float, size: str, lo: float, hi: float, iterati
     compliance makes too lossy for E = 1e13)."""
     from bench_impacts import MEASURED, run_stage
 
-    from rbadv.scenes import load_scene
-    from rbadv.scenes.schema import stiff_viscosity
+    from rbadv.scene import load_scene
+    from rbadv.scene.schema import stiff_viscosity
 
     scene = load_scene(name)
     template = MEASURED.get(name, scene.attacked_template)
@@ -118,7 +118,7 @@ def main(argv=None) -> int:
     ap.add_argument("--iterations", type=int, default=7)
     ap.add_argument("--json", type=Path, default=REPO / "logs" / "calibrate_damping.json")
     args = ap.parse_args(argv)
-    from rbadv.logging.atomic import write_json
+    from rbadv.recording.atomic import write_json
 
     scenes = [s for s in args.scenes.split(",") if s]
     targets = [float(x) for x in args.targets.split(",")]

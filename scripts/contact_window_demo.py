@@ -21,8 +21,8 @@ REPO = Path(__file__).resolve().parents[1]
 
 
 def run(scene_name: str, size: str, window: bool):
-    from rbadv.scenes import load_scene
-    from rbadv.scenes.build import build_stage
+    from rbadv.scene import load_scene
+    from rbadv.scene.build import build_stage
 
     sc = load_scene(scene_name)
     sm = build_stage(sc, "demo", size=size, options=dict(contact_window=window))

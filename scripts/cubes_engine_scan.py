@@ -25,9 +25,9 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     from rbadv.evaluation import _run_rigid, knob_params
     from rbadv.rigid.from_scene import rigid_scene_from_stage
-    from rbadv.scenes import load_scene
-    from rbadv.scenes.build import build_stage
-    from rbadv.scenes.outcome import evaluate_outcome
+    from rbadv.scene import load_scene
+    from rbadv.scene.build import build_stage
+    from rbadv.scene.outcome import evaluate_outcome
 
     sc = load_scene(args.scene)
     sm = build_stage(sc, "demo", size=args.size)

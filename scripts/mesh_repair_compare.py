@@ -3,7 +3,7 @@
 Cases (made here, plus a real scan when one is at hand):
 
 - ``sphere-holes``: an icosphere (r = 5 cm, 5,120 faces) with three patches of faces deleted;
-- ``bunny-holes``: the toolkit's bunny-like surface (``rbadv.meshgen.bunny``) with three holes;
+- ``bunny-holes``: the toolkit's bunny-like surface (``rbadv.mesh.generators.bunny``) with three holes;
 - ``spheres-overlap``: two overlapping icospheres in one file (closed, but intersecting itself);
 - ``stanford-scan``: the Stanford bunny scan shipped with pymeshfix (``examples/StanfordBunny.ply``,
   99,785 faces, holes in its base; millimetres, scaled to metres) — skipped if absent.
@@ -47,7 +47,7 @@ def cases():
     ico = trimesh.creation.icosphere(subdivisions=4, radius=0.05)
     pts = [[0.05, 0, 0], [0, 0, -0.05], [0, 0.035, 0.035]]
     out["sphere-holes"] = (_holes(ico, pts, 0.012), float(ico.volume))
-    from rbadv.meshgen import generate
+    from rbadv.mesh.generators import generate
 
     bm = generate("bunny", target_tets=2274)
     surf = trimesh.Trimesh(bm.vertices, bm.faces, process=True)
@@ -112,8 +112,8 @@ def tetwild(V, F, timeout):
 
 
 def meshfix_tetgen(V, F, target, big):
-    from rbadv.mesh import repair_surface, self_intersections
-    from rbadv.meshgen.sizing import surface_volume, tetrahedralize_bounded, tetrahedralize_to_target
+    from rbadv.mesh.repair import repair_surface, self_intersections
+    from rbadv.mesh.tetgen import surface_volume, tetrahedralize_bounded, tetrahedralize_to_target
 
     row = {}
     t0 = time.perf_counter()
@@ -141,8 +141,8 @@ def main(argv=None) -> int:
     ap.add_argument("--only", nargs="*", default=None)
     ap.add_argument("--out", type=Path, default=Path("logs/mesh_repair_compare.json"))
     args = ap.parse_args(argv)
-    from rbadv.logging.atomic import write_json
-    from rbadv.mesh import _boundary_counts, self_intersections
+    from rbadv.recording.atomic import write_json
+    from rbadv.mesh.repair import _boundary_counts, self_intersections
 
     rows = []
     for name, (m, ref) in cases().items():

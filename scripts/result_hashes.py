@@ -24,7 +24,7 @@ def _sha(a) -> str:
 
 
 def hashes(scenes, steps: int | None, seed: int) -> dict:
-    from rbadv.threads import apply_thread_policy
+    from rbadv.runtime.threads import apply_thread_policy
 
     apply_thread_policy()
     from rbadv import AttackProblem

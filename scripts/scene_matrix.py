@@ -1,7 +1,7 @@
 """Run every paper scene's stages with the reference and the stiff material (issue 3's table).
 
 For each scene × stage (construct, demo) × material (reference, stiff) this runs
-``rbadv.commands.simulate.run_stage`` (the code behind ``rbadv simulate``) and collects
+``rbadv.cli.simulate.run_stage`` (the code behind ``rbadv simulate``) and collects
 steps, Newton iterations, wall time, min distance, min det F, outcome and error into
 ``logs/scene_matrix/scene_matrix_<size>.json`` (rewritten after every run, so a cut run
 keeps what it did) and prints a table. Each run's own folder (report.json, trajectory.npz,
@@ -26,7 +26,7 @@ def main(argv=None) -> int:
     ap.add_argument("--out", type=Path, default=Path("logs/scene_matrix"))
     ap.add_argument("--logs", action="store_true", help="also write .rrd/.mcap per run")
     args = ap.parse_args(argv)
-    from rbadv.commands.simulate import run_stage
+    from rbadv.cli.simulate import run_stage
 
     args.out.mkdir(parents=True, exist_ok=True)
     path = args.out / f"scene_matrix_{args.size}.json"

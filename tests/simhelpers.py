@@ -1,10 +1,12 @@
-"""Small meshes and scenes for the simulator tests (independent of rbadv.meshgen)."""
+"""Small meshes and scenes for the simulator tests (independent of rbadv.mesh.generators)."""
 from __future__ import annotations
 
 import numpy as np
 import trimesh
 
-from rbadv.mesh import TetMesh, orient_tets, tetrahedralize
+from rbadv.mesh.tetmesh import TetMesh, orient_tets
+
+from rbadv.mesh.tetgen import tetrahedralize
 
 # Kuhn split of a cube into 6 tets (conforming across neighbouring cubes)
 _KUHN = np.array([[0, 1, 3, 7], [0, 1, 5, 7], [0, 2, 3, 7], [0, 2, 6, 7], [0, 4, 5, 7], [0, 4, 6, 7]])

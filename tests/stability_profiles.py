@@ -1,4 +1,4 @@
-"""Hypothesis settings for the stability suite (tests/test_stability.py).
+"""Hypothesis settings for the stability suite (tests/sim/test_stability.py).
 
 Two profiles, picked by the environment variable ``RBADV_HYPOTHESIS_PROFILE``:
 
@@ -10,7 +10,7 @@ Two profiles, picked by the environment variable ``RBADV_HYPOTHESIS_PROFILE``:
   ``@reproduce_failure`` blob), still no database and no deadline, the simulator's own
   Newton budget.
 
-    RBADV_HYPOTHESIS_PROFILE=thorough .venv/bin/python -m pytest tests/test_stability.py \
+    RBADV_HYPOTHESIS_PROFILE=thorough .venv/bin/python -m pytest tests/sim/test_stability.py \
         --hypothesis-show-statistics
 
 The profiles are applied per test (``stability_settings``), never loaded globally, so
@@ -57,7 +57,8 @@ def load_the_package() -> None:
     import rbadv
 
     for info in pkgutil.walk_packages(rbadv.__path__, "rbadv."):
-        importlib.import_module(info.name)
+        if not info.name.endswith(".__main__"):  # ``python -m`` entry points run on import
+            importlib.import_module(info.name)
 
 
 load_the_package()
@@ -85,13 +86,13 @@ def stability_settings(max_examples: int) -> settings:
     )
 
 
-# ---------------------------------------------------------------- the environments (tests/test_env_stability.py)
+# ---------------------------------------------------------------- the environments (tests/gym/test_env_stability.py)
 ENV_FULL_CHECK = dict(default=("star", "ball"), thorough=("star", "ball", "cubes", "bunny", "bat"))
 """scenes whose environment gymnasium's ``check_env`` runs at the full construct stage (small
 meshes). One check is five attempts plus the reference run; measured per attempt on the shared
 2 cores (load 5-7), a whole check: star 24-39 s, ball 35-38 s, cubes 191 s, bunny 436 s, bat
 793 s, so bunny, cubes and bat are checked at full length in the thorough profile only (at one
-construct step in the default: tests/test_gym_env.py::test_check_env)"""
+construct step in the default: tests/gym/test_gym_env.py::test_check_env)"""
 
 FUZZ_ACTIONS = dict(default=dict(star=3, ball=3, cubes=1, bunny=0, bat=0),
                     thorough=dict(star=8, ball=8, cubes=4, bunny=3, bat=2))

@@ -38,7 +38,7 @@ from rbadv.evaluation.report import ANGLE_PAIRS, ROUND_OFF, _calibration_line, b
 from rbadv.evaluation.runs import RUN_NAMES, DemoEvaluation, _run_fem, _run_rigid
 from rbadv.rigid.engines import ENGINE_NAMES as ENGINES
 from rbadv.rigid.restitution import KNOBS, knob_params
-from rbadv.scenes import SIZES
+from rbadv.scene import SIZES
 
 __all__ = [
     "ANGLE_PAIRS", "CACHE_DIR", "CALIBRATION_VERSION", "COLOURS", "ENGINES", "KEYED_SOURCES", "KNOBS",

@@ -19,7 +19,7 @@ CACHE_DIR = PACKAGE_ROOT.parent / ".cache" / "calibration"
 CALIBRATION_VERSION = 5
 """bump when the calibration procedure changes: cached results of other versions are redone"""
 
-KEYED_SOURCES = ("sim", "scenes", "rigid", "meshgen", "moments.py", "mesh.py", "plane.py", "checks.py", "evaluation")
+KEYED_SOURCES = ("sim", "scene", "rigid", "mesh", "moments", "runtime/checks.py", "evaluation")
 """the sources (under rbadv/, folders read recursively) whose text keys the calibration cache"""
 
 
@@ -64,7 +64,7 @@ def write_cache(cache: Path | None, out: dict) -> None:
     out["cached"] = False
     if cache is None:
         return
-    from rbadv.logging import to_jsonable
-    from rbadv.logging.atomic import write_json
+    from rbadv.recording.schema import to_jsonable
+    from rbadv.recording.atomic import write_json
 
     write_json(cache, to_jsonable(out, "calibration"))

@@ -16,11 +16,11 @@ from pathlib import Path
 
 import numpy as np
 
-from rbadv.errors import SimulationError
+from rbadv.runtime.errors import SimulationError
 from rbadv.evaluation.cache import CACHE_DIR, CALIBRATION_VERSION, cache_file, cache_key, read_cache, write_cache
 from rbadv.rigid.engines import ENGINE_NAMES, ENGINES, get_engine
-from rbadv.scenes import check_size
-from rbadv.trajectory import Trajectory
+from rbadv.scene import check_size
+from rbadv.recording.trajectory import Trajectory
 
 RIGID_CALIBRATION_SPAN = 3.0
 """the rigid calibration runs last this many construct-stage durations"""
@@ -70,7 +70,7 @@ def calibration_scene(scene, size: str = "small", stage: str = "construct"):
     (ballistically, from the stage start) is kept — the star's floor and wall contacts
     overlap in time in the FEM, which would make one blurred 'impact' of both. Returns
     (scene, kept obstacle names)."""
-    from rbadv.scenes.build import build_stage
+    from rbadv.scene.build import build_stage
 
     st = scene.stage(stage)
     names = [o.name for o in st.obstacles] + [f"{b.name} (swung)" for b in st.bodies if b.swing is not None]
@@ -125,7 +125,7 @@ def fem_first_rebound(sim, max_steps: int, body: str, gravity, *, normal=None, c
     samples of free motion after it, so BDF-2's history has died down to (1/3)^settle of the
     jump — or ``max_steps``; returns (trajectory, ImpactMeasure of ``first_impact``)."""
     from rbadv.rigid.restitution import first_impact
-    from rbadv.scenes.outcome import rigid_motion
+    from rbadv.scene.outcome import rigid_motion
 
     traj, done, st = None, 0, None
     while done < max_steps:
@@ -160,7 +160,7 @@ def _fem_target(cscene, stage: str, size: str, sm, body: str, g, normal):
     reference's when the stiff run fails (flagged as the target's source) — never an
     adversarial object. Returns (trajectory, ImpactMeasure, source, wall [s], errors); the
     measure is None when both runs failed."""
-    from rbadv.scenes.build import build_stage
+    from rbadv.scene.build import build_stage
 
     errors, traj, fem, source, t0 = {}, None, None, None, time.perf_counter()
     for which in ("stiff", "reference"):
@@ -209,7 +209,7 @@ def calibrate_scene(scene, size: str = "small", *, cache_dir: str | Path | None 
     the simulator, scene, rigid-engine and mesh sources (``cache.KEYED_SOURCES``).
     """
     from rbadv.rigid.from_scene import rigid_scene_from_stage
-    from rbadv.scenes.build import build_stage
+    from rbadv.scene.build import build_stage
 
     check_size(size)
     key = cache_key(scene, size)

@@ -2,7 +2,7 @@
 
 ``reference``; ``random:SEED`` (a field drawn in the scene's bounds and projected exactly onto
 the reference's ten moments); a structured field (``rattle[:ALPHA[:SKIN]]``, ``porous[:E]``:
-``rbadv.structured_fields``); or a ``.npz`` path (``MaterialField.save``) on the attacked
+``rbadv.field.structured``); or a ``.npz`` path (``MaterialField.save``) on the attacked
 template's mesh at the chosen size.
 """
 from __future__ import annotations
@@ -12,8 +12,12 @@ from pathlib import Path
 
 import numpy as np
 
-from rbadv.material_field import MaterialField, load_material
-from rbadv.scenes import check_size
+from rbadv.field.material_field import MaterialField, load_material
+from rbadv.field.spec import parse_material_spec
+from rbadv.scene import check_size
+
+EVALUATE_KINDS = ("reference", "random", "structured", "file")
+"""the material specs ``rbadv evaluate --material`` takes (``rbadv.field.spec``)"""
 
 
 @dataclass
@@ -36,7 +40,7 @@ class MaterialInput:
 
 def reference_field(scene, size: str) -> MaterialField:
     """The attacked template's uniform reference material on its mesh at ``size``."""
-    from rbadv.scenes.build import template_mesh
+    from rbadv.scene.build import template_mesh
 
     tname = scene.attacked_template
     mesh = template_mesh(scene, tname, size)
@@ -44,27 +48,16 @@ def reference_field(scene, size: str) -> MaterialField:
     return MaterialField.uniform(mesh.num_tets, r.E, r.nu, r.rho, 1.0)
 
 
-def _random_field(scene, spec: str, mesh, m_ref, A, V):
-    from rbadv.projection import project_material_field
+def _random_field(scene, seed: int, mesh, m_ref, A, V):
+    from rbadv.moments.projection import project_material_field
 
-    seed_s = spec.split(":", 1)[1]
-    try:
-        seed = int(seed_s)
-    except ValueError:
-        raise ValueError(f"material: random seed {seed_s!r} is not an integer (allowed: random:SEED, SEED >= 0)") from None
-    if seed < 0:
-        raise ValueError(f"material: random seed {seed} (allowed: integers >= 0)")
     raw = MaterialField.random(mesh.num_tets, scene.bounds, seed)
     fld, _ = project_material_field(raw, mesh.vertices, mesh.tets, scene.bounds, m_ref, A=A, volumes=V)
     return fld, f"random field (seed {seed}) in the scene's bounds, projected onto the reference's ten moments"
 
 
 def _field_file(scene, spec: str, size: str, tname: str, mesh) -> MaterialField:
-    p = Path(spec)
-    if not p.exists():
-        raise ValueError(f"material: {spec!r} is neither 'reference', 'random:SEED', rattle[:ALPHA[:SKIN]],"
-                         " porous[:E] nor an existing file")
-    fld, _ = load_material(p)
+    fld, _ = load_material(Path(spec))
     if fld.num_tets != mesh.num_tets:
         raise ValueError(f"material: {spec} has {fld.num_tets} tets, the {tname} mesh at size {size!r} has"
                          f" {mesh.num_tets} (was it made for another size?)")
@@ -76,13 +69,12 @@ def resolve_material(scene, spec: str, size: str = "small") -> MaterialInput:
     """Turn ``--material`` (``reference``, ``random:SEED``, a structured field or a ``.npz`` path)
     into a field on the attacked template's mesh; ValueError for a bad spec, seed, tet count or
     bound."""
-    from rbadv.moments import body_size, moment_matrix, moment_scales, relative_moment_errors
-    from rbadv.scenes.build import template_mesh
-    from rbadv.structured_fields import is_spec, structured_field
+    from rbadv.moments.matrix import body_size, moment_matrix, moment_scales, relative_moment_errors
+    from rbadv.scene.build import template_mesh
+    from rbadv.field.structured import structured_field
 
     check_size(size)
-    if not isinstance(spec, str) or not spec:
-        raise ValueError("material: expected 'reference', 'random:SEED' or a path to a .npz field")
+    kind = parse_material_spec(spec, kinds=EVALUATE_KINDS).kind
     tname = scene.attacked_template
     mesh = template_mesh(scene, tname, size)
     A = moment_matrix(mesh.vertices, mesh.tets)
@@ -90,13 +82,13 @@ def resolve_material(scene, spec: str, size: str = "small") -> MaterialInput:
     ref = reference_field(scene, size)
     m_ref = A @ ref.per_tet_mass(V)
     path = None
-    if spec == "reference":
+    if kind == "reference":
         fld, desc = ref, f"reference (uniform {tname})"
-    elif spec.startswith("random:"):
-        fld, desc = _random_field(scene, spec, mesh, m_ref, A, V)
-    elif is_spec(spec):
+    elif kind == "random":
+        fld, desc = _random_field(scene, parse_material_spec(spec).seed, mesh, m_ref, A, V)
+    elif kind == "structured":
         fld, _ = structured_field(scene, size, spec)
-        desc = f"structured field {spec} (rbadv.structured_fields), projected onto the reference's ten moments"
+        desc = f"structured field {spec} (rbadv.field.structured), projected onto the reference's ten moments"
     else:
         fld = _field_file(scene, spec, size, tname, mesh)
         desc, path = f"material file {spec}", str(Path(spec))

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from rbadv.evaluation.calibration import calibration_body
-from rbadv.trajectory import RigidTrajectory
+from rbadv.recording.trajectory import RigidTrajectory
 
 
 def surface_points(traj: RigidTrajectory, local: np.ndarray, com_local: np.ndarray) -> np.ndarray:
@@ -46,8 +46,8 @@ def angle_rule(scene) -> tuple[str, float | None]:
 
 
 def direction_after(rt: RigidTrajectory, after: float) -> np.ndarray:
-    """Unit direction of motion of ``rt`` after ``after`` [s] (``rbadv.scenes.outcome``)."""
-    from rbadv.scenes.outcome import motion_direction
+    """Unit direction of motion of ``rt`` after ``after`` [s] (``rbadv.scene.outcome``)."""
+    from rbadv.scene.outcome import motion_direction
 
     return motion_direction(rt, after)
 

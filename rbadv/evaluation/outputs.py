@@ -78,7 +78,7 @@ def plot(evaluation: DemoEvaluation, path: str | Path) -> Path:
     ax[2].legend(fontsize=7, loc="best")
     fig.suptitle(f"{rep['scene']} demo ({rep['size']}): {rep['material']['description']}", fontsize=9)
     fig.tight_layout()
-    from rbadv.logging.atomic import savefig
+    from rbadv.recording.atomic import savefig
 
     path = savefig(fig, Path(path), dpi=110)
     plt.close(fig)
@@ -88,11 +88,11 @@ def plot(evaluation: DemoEvaluation, path: str | Path) -> Path:
 def write_outputs(evaluation: DemoEvaluation, out_dir: str | Path, *, logs: bool = True, figure: bool = True) -> dict:
     """Write ``evaluation.json``, ``trajectories.npz`` (with each run's ``<run>/energy_J``),
     ``evaluation.png`` and (``logs``) ``evaluation.rrd`` / ``evaluation.mcap`` into ``out_dir``,
-    each atomically (``rbadv.logging.atomic``); returns {kind: path} (also stored in the report
+    each atomically (``rbadv.recording.atomic``); returns {kind: path} (also stored in the report
     under ``files``). The caller chooses the folder (the command line claims a new one:
-    ``rbadv.run_folder``)."""
-    from rbadv.logging import run_metadata, to_jsonable
-    from rbadv.logging.atomic import savez, write_json
+    ``rbadv.runtime.run_folder``)."""
+    from rbadv.recording.schema import run_metadata, to_jsonable
+    from rbadv.recording.atomic import savez, write_json
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -114,8 +114,8 @@ def write_outputs(evaluation: DemoEvaluation, out_dir: str | Path, *, logs: bool
     if figure:
         files["figure"] = str(plot(evaluation, out / "evaluation.png"))
     if logs:
-        from rbadv.logging.mcap_log import write_mcap
-        from rbadv.logging.rrd import write_rrd
+        from rbadv.recording.mcap_log import write_mcap
+        from rbadv.recording.rrd import write_rrd
 
         rigid = {f"{r}/{b}": rt for r, m in evaluation.motions.items() if not r.startswith("fem_")
                  for b, rt in m.items()}

@@ -10,7 +10,7 @@ from rbadv.evaluation.calibration import calibrate_scene, default_calibration
 from rbadv.evaluation.material_input import resolve_material
 from rbadv.evaluation.report import _calibration_line, build_report
 from rbadv.evaluation.runs import DemoEvaluation, Runs, demo_stage, record_outcomes, run_fem, run_rigid_engines
-from rbadv.scenes import check_size
+from rbadv.scene import check_size
 
 
 def _log(msg: str) -> None:
@@ -62,7 +62,7 @@ def evaluate(
     impact_end_s and angles_after_impact_deg (from the end of the first impact in fem_stiff,
     else mujoco_reference), max_com_distance_m (pair -> m), outcomes_agree.
     """
-    from rbadv.scenes import load_scene
+    from rbadv.scene import load_scene
 
     say = _log if verbose else _quiet
     scene = load_scene(scene_name) if isinstance(scene_name, (str, Path)) else scene_name

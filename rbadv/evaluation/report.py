@@ -56,7 +56,7 @@ def direction_angles(scene, motions: dict, gravity) -> dict:
     """The scene's direction rule applied to every run, and the angles [deg] and largest com
     distances [m] of the :data:`ANGLE_PAIRS`, from the rule's time and from the end of the first
     impact (in fem_stiff, else mujoco_reference)."""
-    from rbadv.scenes.outcome import angle_between_deg
+    from rbadv.scene.outcome import angle_between_deg
 
     body, after = angle_rule(scene)
     base = "fem_stiff" if "fem_stiff" in motions else "mujoco_reference"

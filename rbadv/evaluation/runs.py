@@ -5,7 +5,7 @@ and sampled every stage step h from 0 (:data:`RUN_NAMES`):
   ``pybullet_adversarial``: the rigid engines (``rbadv.rigid.from_scene``), bodies given the
   ten moments of the reference material or of the adversarial field;
 - ``fem_stiff`` (E = 1e13 Pa baseline), ``fem_reference``, ``fem_adversarial``: the FEM, read
-  as rigid motions by ``rbadv.scenes.outcome.rigid_motion``. When the adversarial field is
+  as rigid motions by ``rbadv.scene.outcome.rigid_motion``. When the adversarial field is
   the reference material tet for tet, ``fem_adversarial`` is the reference's run (its entry
   says ``same_as``), not a second rollout.
 
@@ -18,11 +18,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from rbadv.errors import SimulationError
+from rbadv.runtime.errors import SimulationError
 from rbadv.evaluation.calibration import params_from_dict
 from rbadv.rigid.energy import ENERGY_GAIN_TOL
 from rbadv.rigid.engines import ENGINE_NAMES
-from rbadv.trajectory import RigidTrajectory, Trajectory
+from rbadv.recording.trajectory import RigidTrajectory, Trajectory
 
 RUN_NAMES = (
     "mujoco_reference",
@@ -66,7 +66,7 @@ class DemoStage:
     scene: object
     size: str
     stage_model: object
-    """``rbadv.scenes.build.StageModel`` of the demo"""
+    """``rbadv.scene.build.StageModel`` of the demo"""
     rigid: dict
     """"reference" / "adversarial" -> ``RigidScene`` (the ten moments of that material)"""
     duration: float | None
@@ -98,7 +98,7 @@ class DemoStage:
 
 def demo_stage(scene, size: str, fld, duration: float | None) -> DemoStage:
     """The demo stage of ``scene`` at ``size``, simulated for ``duration`` [s] (None: all)."""
-    from rbadv.scenes.build import build_stage
+    from rbadv.scene.build import build_stage
 
     stage = scene.demo
     if duration is not None and not 0 < float(duration) <= stage.duration * (1 + 1e-12):
@@ -128,8 +128,8 @@ def _run_rigid(engine: str, rs, params) -> tuple[dict, float]:
 
 
 def _run_fem(scene, size: str, which: str, fld, steps: int, progress: bool):
-    from rbadv.scenes.build import build_stage
-    from rbadv.scenes.outcome import rigid_motion
+    from rbadv.scene.build import build_stage
+    from rbadv.scene.outcome import rigid_motion
 
     sm = build_stage(scene, "demo", size=size)
     sim = sm.simulator(which, fld if which == "adversarial" else None)
@@ -184,7 +184,7 @@ def run_rigid_engines(demo: DemoStage, calib: dict, runs: Runs, say) -> None:
 def run_fem(demo: DemoStage, fld, runs: Runs, say, *, skip: bool = False, progress: bool = False) -> None:
     """The FEM with the stiff baseline, the reference and the adversarial field (``skip``:
     recorded as skipped). A failed run keeps its rigid motion up to the failure (``partial``)."""
-    from rbadv.scenes.outcome import rigid_motion
+    from rbadv.scene.outcome import rigid_motion
 
     scene, steps = demo.scene, demo.steps
     for which in FEM_RUNS:
@@ -242,7 +242,7 @@ def is_reference_material(sm, fld) -> bool:
 
 def record_outcomes(scene, runs: Runs) -> None:
     """Each run's outcome (the scene's rule) and final centres of mass, into its entry."""
-    from rbadv.scenes.outcome import evaluate_outcome
+    from rbadv.scene.outcome import evaluate_outcome
 
     for name, mo in runs.motions.items():
         runs.entries[name]["outcome"] = evaluate_outcome(scene.outcome, mo)

@@ -1,7 +1,7 @@
-"""The attacker environment: a Gymnasium wrapper of ``rbadv.attack_problem.AttackProblem``.
+"""The attacker environment: a Gymnasium wrapper of ``rbadv.attack.problem.AttackProblem``.
 
 One step simulates a scene's ``construct`` stage with a material field and scores it; what the
-action, the moment modes and the reward are is the problem's (``rbadv.attack_problem``).
+action, the moment modes and the reward are is the problem's (``rbadv.attack.problem``).
 
 Action: the attacked template's normalised material field, a Box in [-1, 1] of shape (T, F),
 float32 (F = 4: E, nu, rho, alpha; 3 where the scene keeps alpha = 1).
@@ -38,7 +38,7 @@ episode: ``step`` returns
   steps, retries, ...), penalty, moments, moment_residuals, max_moment_residual, diagnostics
   (steps, completed_steps, retries); no objective, divergence or gradient (none was computed).
 ``evaluate`` (the attack loop's entry, which halves its own Adam step on a failure) still raises
-``rbadv.errors.SimulationError``; so do ``reset`` and ``step`` when the reference field itself
+``rbadv.runtime.errors.SimulationError``; so do ``reset`` and ``step`` when the reference field itself
 cannot be simulated (a problem of the scene, not of an action; with ``robust``, a perturbed
 start's reference). Nothing non-finite is returned.
 """
@@ -49,9 +49,9 @@ import math
 import gymnasium as gym
 import numpy as np
 
-from ..attack_problem import FIELDS, AttackProblem  # noqa: F401  (FIELDS: the name's old home)
-from ..attack_results import Evaluation, failure_record
-from ..errors import SimulationError
+from rbadv.attack.problem import AttackProblem
+from rbadv.attack.attempt import Attempt, failure_record
+from rbadv.runtime.errors import SimulationError
 
 OBS_NAMES = (
     ("com_x", "com_y", "com_z")
@@ -70,35 +70,26 @@ OBS_LIMIT = float(np.finfo(np.float32).max)
 
 
 class AttackEnv(gym.Env):
-    """Attacker environment on one scene (module docstring).
+    """Attacker environment on one scene (module docstring): a thin wrapper of ``env.problem``.
 
     gradients: put d reward / d action in ``info["gradient"]``. failure_reward: the reward of a
     step whose simulation fails (None: the reference's reward minus the action's moment penalty;
-    module docstring, "Failures"). Every other argument is ``AttackProblem``'s (scene, size,
-    moment_mode, penalty_coefficient, max_steps, horizon, orientation_weight, newton_tol,
-    linear_solver, checkpoint, robust, robust_seed, objective); the problem is ``env.problem``, and its
-    attributes and methods (``evaluate``, ``reference``, ``bounds``, ``scene``, ``stage``,
-    ``num_tets``, ``steps``, ``starts``, ...) are the env's too.
+    module docstring, "Failures"). ``scene`` and every other keyword make the problem: a
+    ``ProblemConfig`` or its fields (``rbadv.attack.config``: size, moment_mode, max_steps,
+    objective, robust, ...). The problem's attributes and methods (``evaluate``, ``reference``,
+    ``bounds``, ``scene``, ``stage``, ``num_tets``, ``steps``, ``starts``, ...) are the env's too.
     """
 
     metadata = {"render_modes": []}
 
-    def __init__(self, scene: str = "ball", *, size: str = "full", gradients: bool = False,
-                 moment_mode: str = "project", penalty_coefficient: float = 1.0, max_steps: int | None = None,
-                 horizon: float | None = None, orientation_weight: float | None = None, newton_tol: float | None = None,
-                 linear_solver: str = "auto", checkpoint: bool = False, failure_reward: float | None = None,
-                 render_mode: str | None = None, robust: int = 0, robust_seed: int = 0,
-                 objective: str | None = None):
+    def __init__(self, scene="ball", *, gradients: bool = False, failure_reward: float | None = None,
+                 render_mode: str | None = None, **options):
         if render_mode is not None:
             raise ValueError(f"render_mode: {render_mode!r} is not supported (allowed: None)")
         if failure_reward is not None and not (isinstance(failure_reward, (int, float))
                                                and not isinstance(failure_reward, bool) and math.isfinite(failure_reward)):
             raise ValueError(f"failure_reward: expected a finite number or None, got {failure_reward!r}")
-        self.problem = AttackProblem(scene, size=size, moment_mode=moment_mode,
-                                     penalty_coefficient=penalty_coefficient, max_steps=max_steps, horizon=horizon,
-                                     orientation_weight=orientation_weight, newton_tol=newton_tol,
-                                     linear_solver=linear_solver, checkpoint=checkpoint, robust=robust,
-                                     robust_seed=robust_seed, objective=objective)
+        self.problem = AttackProblem(scene, **options)
         self.gradients = bool(gradients)
         self.failure_reward = None if failure_reward is None else float(failure_reward)
         self.action_space = gym.spaces.Box(-1.0, 1.0, shape=self.problem.shape, dtype=np.float32)
@@ -110,7 +101,7 @@ class AttackEnv(gym.Env):
             raise AttributeError(name)
         return getattr(self.problem, name)
 
-    def evaluate(self, action, *, gradients: bool = False, schedule: list | None = None) -> Evaluation:
+    def evaluate(self, action, *, gradients: bool = False, schedule: list | None = None) -> Attempt:
         """``AttackProblem.evaluate``: raises SimulationError on a failed simulation (``step`` does not)."""
         return self.problem.evaluate(action, gradients=gradients, schedule=schedule)
 

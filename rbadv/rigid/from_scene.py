@@ -1,15 +1,15 @@
-"""A scene stage (``rbadv.scenes.build.build_stage``) as an engine-neutral :class:`RigidScene`.
+"""A scene stage (``rbadv.scene.build.build_stage``) as an engine-neutral :class:`RigidScene`.
 
-Everything comes from the same :class:`~rbadv.scenes.build.StageModel` the FEM runs, so the
+Everything comes from the same :class:`~rbadv.scene.build.StageModel` the FEM runs, so the
 rigid engines and the FEM start from one state:
 
 - **bodies**: each body's surface is its TetMesh's outward surface at the stage start (after
   any pre-roll), in a *mesh frame* whose origin is the mesh's volume centroid at the stage
   start and whose axes are the world's (so every trajectory's quaternion is the rotation
-  since the stage start, as ``rbadv.scenes.outcome.rigid_motion`` reads it off an FEM body).
+  since the stage start, as ``rbadv.scene.outcome.rigid_motion`` reads it off an FEM body).
   Mass, centre of mass and inertia come from the ten moments of the body's per-tet mass
   ``rho * alpha * V`` — the very material the FEM gets from ``StageModel.material(which,
-  field)`` — by :func:`rbadv.moments.moments`; no engine recomputes them. Collision shape:
+  field)`` — by :func:`rbadv.moments.matrix.moments`; no engine recomputes them. Collision shape:
   the surface's convex hull (both engines need convex dynamic shapes; every contact in the
   paper's scenes is against a plane, a box, the rim or the bat's barrel, where a hull's
   support points are the surface's own).
@@ -19,7 +19,7 @@ rigid engines and the FEM start from one state:
 - **swung bodies** (the bat): a :class:`KinematicBody` turning at the swing's constant
   rate about its pivot and axis (:class:`ConstantSpin`); the FEM pins only its handle.
 - **obstacles**: plane -> :class:`Plane`, box -> :class:`Box`, torus -> :class:`Torus`, bin ->
-  five :class:`Box` es (floor and four walls, the boxes of ``rbadv.scenes.geometry.bin_mesh``),
+  five :class:`Box` es (floor and four walls, the boxes of ``rbadv.scene.geometry.bin_mesh``),
   mesh -> :class:`StaticMesh`.
 - **stepping**: scene dt = the stage's h; the engines take ``substeps`` steps per h
   (default: the engine step closest to :data:`ENGINE_STEP`, 1e-4 s); samples every h from 0
@@ -30,9 +30,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from rbadv.errors import check_finite
-from rbadv.moments import moments as tet_moments
-from rbadv.moments import second_moment_matrix
+from rbadv.runtime.errors import check_finite
+from rbadv.moments.matrix import moments as tet_moments
+from rbadv.moments.matrix import second_moment_matrix
 from rbadv.rigid.kinematics import quat_from_matrix, rigid_from_moments
 from rbadv.rigid.spec import (
     Box,
@@ -123,7 +123,7 @@ def body_masses(stage_model, which: str = "reference", field=None) -> list[np.nd
 
 def body_frame_moments(stage_model, which: str = "reference", field=None) -> list[np.ndarray]:
     """Per body, its ten moments (10,) about its mesh-frame origin (the volume centroid at the
-    stage start; world axes): m0 [kg], m1 [kg m], m2 [kg m²] (``rbadv.moments`` order)."""
+    stage start; world axes): m0 [kg], m1 [kg m], m2 [kg m²] (``rbadv.moments.matrix`` order)."""
     out = []
     for b, w in zip(stage_model.bodies, body_masses(stage_model, which, field)):
         out.append(tet_moments(b.mesh.vertices - _centroid(b.mesh), b.mesh.tets, w))
@@ -138,7 +138,7 @@ def _box_quat(rotation_deg) -> np.ndarray:
 
 def stage_rigid_obstacles(scene, stage) -> list:
     """The stage's static obstacles as rigid-scene obstacles (see the module docstring)."""
-    from rbadv.scenes.geometry import bin_mesh
+    from rbadv.scene.geometry import bin_mesh
 
     out = []
     for o in stage.obstacles:
@@ -157,7 +157,7 @@ def stage_rigid_obstacles(scene, stage) -> list:
         elif o.type == "mesh":
             from pathlib import Path
 
-            from rbadv.mesh import read_surface
+            from rbadv.mesh.io import read_surface
 
             path = Path(p["path"])
             if not path.is_absolute():

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from rbadv.errors import check_finite
+from rbadv.runtime.errors import check_finite
 
 
 def _as_quat(q, name: str = "quat") -> np.ndarray:

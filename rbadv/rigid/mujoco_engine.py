@@ -1,6 +1,6 @@
 """Run a :class:`~rbadv.rigid.spec.RigidScene` in MuJoCo (mujoco 4.0.1).
 
-Mapping (see :func:`build_mjcf`; checked in tests/test_rigid.py):
+Mapping (see :func:`build_mjcf`; checked in tests/rigid/test_rigid.py):
 
 - a dynamic body is a MuJoCo body with a free joint (``align="false"``) whose frame sits at
   the centre of mass with the mesh frame's orientation, so ``qpos[:3]`` is the com,
@@ -26,12 +26,12 @@ from __future__ import annotations
 
 import numpy as np
 
-from rbadv.errors import SimulationError
+from rbadv.runtime.errors import SimulationError
 from rbadv.rigid.kinematics import quat_continuous, quat_from_matrix, quat_to_matrix, quat_z_to
 from rbadv.rigid.engines import params_or_default
 from rbadv.rigid.mujoco_params import MujocoContactParams
 from rbadv.rigid.spec import Box, KinematicBody, Plane, RigidScene, StaticMesh, Torus
-from rbadv.trajectory import RigidTrajectory
+from rbadv.recording.trajectory import RigidTrajectory
 
 # Contacts come only from explicit <pair> elements (every geom has contype = conaffinity
 # = 0): dynamic geoms against everything else, static and kinematic geoms only against

@@ -10,7 +10,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from rbadv.checks import positive
+from rbadv.runtime.checks import positive
 
 
 @dataclass(frozen=True)

@@ -1,6 +1,6 @@
 """Run a :class:`~rbadv.rigid.spec.RigidScene` in PyBullet (3.2.7), DIRECT mode.
 
-Mapping (checked in tests/test_rigid.py):
+Mapping (checked in tests/rigid/test_rigid.py):
 
 - every call opens its own DIRECT client (so several simulations can run side by side) and
   closes it; nothing is loaded from files except a convex decomposition (a temporary OBJ
@@ -38,7 +38,7 @@ import tempfile
 
 import numpy as np
 
-from rbadv.errors import SimulationError
+from rbadv.runtime.errors import SimulationError
 from rbadv.rigid.kinematics import (
     principal_frame,
     quat_conjugate,
@@ -51,7 +51,7 @@ from rbadv.rigid.kinematics import (
 from rbadv.rigid.engines import params_or_default
 from rbadv.rigid.pybullet_params import PybulletContactParams
 from rbadv.rigid.spec import Box, KinematicBody, Plane, RigidScene, StaticMesh, Torus
-from rbadv.trajectory import RigidTrajectory
+from rbadv.recording.trajectory import RigidTrajectory
 
 _GROUP_DYN, _GROUP_STATIC = 1, 2
 _MAX_COMPOUND = 16

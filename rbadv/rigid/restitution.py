@@ -3,7 +3,7 @@
 Neither rigid engine takes a restitution the way the FEM produces it, so each engine's
 contact parameter is calibrated per scene (on the uniform reference object only) so that
 its first rebound matches the stiff FEM baseline's. The measurement works on any
-:class:`~rbadv.trajectory.RigidTrajectory` (rigid engine or read off an FEM body), from the
+:class:`~rbadv.recording.trajectory.RigidTrajectory` (rigid engine or read off an FEM body), from the
 centre-of-mass velocity alone:
 
 - the impact is the first run of sample intervals whose mean acceleration departs from
@@ -28,10 +28,10 @@ from typing import Callable
 
 import numpy as np
 
-from rbadv.errors import check_finite
+from rbadv.runtime.errors import check_finite
 from rbadv.rigid.engines import ENGINES, get_engine
 from rbadv.rigid.spec import Plane, RigidScene
-from rbadv.trajectory import RigidTrajectory
+from rbadv.recording.trajectory import RigidTrajectory
 
 
 @dataclass(frozen=True)

@@ -7,7 +7,7 @@ and :class:`KinematicBody` objects that follow a prescribed motion (the bat's sw
 Every engine maps the same description; engine-specific contact modelling lives in each
 engine's parameters module (``rbadv.rigid.mujoco_params``, ``rbadv.rigid.pybullet_params``,
 both named in the registry ``rbadv.rigid.engines``; re-exported here). The :class:`Plane`
-is the one of ``rbadv.plane``, which the simulator's model uses too.
+is the one of ``rbadv.sim.plane``, which the simulator's model uses too.
 
 Frames: each body's surface is given in its *mesh frame* (its rest frame). The body's
 pose is that frame's world position and orientation (w, x, y, z); trajectories report the
@@ -22,9 +22,9 @@ from typing import Callable, Protocol, Sequence, Union
 
 import numpy as np
 
-from rbadv.checks import direction, positive, quaternion, surface_mesh, vector
-from rbadv.errors import check_finite
-from rbadv.plane import Plane
+from rbadv.runtime.checks import direction, positive, quaternion, surface_mesh, vector
+from rbadv.runtime.errors import check_finite
+from rbadv.sim.plane import Plane
 from rbadv.rigid.kinematics import (
     quat_from_axis_angle,
     quat_multiply,

@@ -3,23 +3,15 @@ from __future__ import annotations
 
 import numpy as np
 
-from .model import BodySpec, Plane, SimOptions, build_model
-from .simulator import Material, Simulator
+from rbadv.sim.model import BodySpec, Plane, SimOptions, build_model
+from rbadv.sim.simulator import Material, Simulator
 
 
 def sphere_mesh(radius: float, target_tets: int):
-    """A tetrahedralised sphere near ``target_tets`` tets (rbadv.meshgen when present)."""
-    try:
-        from ..meshgen import generate
+    """A tetrahedralised sphere near ``target_tets`` tets (``rbadv.mesh.generators``)."""
+    from rbadv.mesh.generators import generate
 
-        return generate("sphere", radius=radius, target_tets=target_tets)
-    except ImportError:  # pragma: no cover - meshgen is part of the package
-        import trimesh
-
-        from ..mesh import tetrahedralize
-
-        s = trimesh.creation.icosphere(subdivisions=3, radius=radius)
-        return tetrahedralize(s.vertices, s.faces, max_volume=4 / 3 * np.pi * radius**3 / target_tets * 1.9)
+    return generate("sphere", radius=radius, target_tets=target_tets)
 
 
 def drop_simulator(*, radius=0.121, target_tets=9000, height=0.02, speed=5.0, E=6.5e10, nu=0.3, rho=2500.0,

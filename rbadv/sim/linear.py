@@ -8,7 +8,7 @@ its factorisations (a factor's identity, for sharing snapshots of it).
 CHOLMOD's triangular solves run their BLAS on one thread (:func:`serial_blas`): they are a chain of
 small calls, 2.4-2.6x faster on one thread than on this machine's two, at 2k-9k tets
 (docs/speed-accuracy.md). Its factorisations run on the thread policy's BLAS count, 1 unless
-``RBADV_BLAS_THREADS`` says otherwise (``rbadv.threads``).
+``RBADV_BLAS_THREADS`` says otherwise (``rbadv.runtime.threads``).
 """
 from __future__ import annotations
 
@@ -116,6 +116,10 @@ class CholmodSolver:
     def solve(self, b: np.ndarray) -> np.ndarray:
         return _one_blas_thread(self._factor, b)
 
+    def snapshot(self):
+        """A solve b -> A^-1 b with the current factor that survives the next factorisation (None: no factor)."""
+        return None if self._factor is None else serial_blas(self._factor.copy())
+
 
 class CholespySolver:
     name = "cholespy"
@@ -138,6 +142,20 @@ class CholespySolver:
         self._s.solve(np.ascontiguousarray(b), x)
         return x
 
+    def snapshot(self):
+        """A solve with the current factor that survives the next factorisation (None: no factor):
+        each factorisation makes a new cholespy object, so the current one is kept."""
+        s = getattr(self, "_s", None)
+        if s is None:
+            return None
+
+        def solve(b):
+            x = np.zeros_like(b)
+            s.solve(np.ascontiguousarray(b), x)
+            return x
+
+        return solve
+
 
 class ScipySolver:
     name = "scipy"
@@ -156,3 +174,8 @@ class ScipySolver:
 
     def solve(self, b: np.ndarray) -> np.ndarray:
         return self._lu.solve(b)
+
+    def snapshot(self):
+        """A solve with the current factor that survives the next factorisation (None: no factor)."""
+        lu = getattr(self, "_lu", None)
+        return None if lu is None else lu.solve

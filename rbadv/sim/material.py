@@ -8,8 +8,8 @@ This module checks them against their physical
 ranges and turns (E, nu) into stable Neo-Hookean's (mu, lambda).
 
 The vocabulary: ``Material`` is this per-tet input of the simulator; ``MaterialField``
-(``rbadv.material_field``) is the attack's field inside a scene's ``MaterialBounds``, in a
-normalised parameterisation; ``UniformMaterial`` (``rbadv.scenes.schema``) is a scene file's
+(``rbadv.field.material_field``) is the attack's field inside a scene's ``MaterialBounds``, in a
+normalised parameterisation; ``UniformMaterial`` (``rbadv.scene.schema``) is a scene file's
 one (E, nu, rho) of a body (its reference, the stiff baseline); ``MaterialInput``
 (``rbadv.evaluation``) is the evaluation's resolved ``--material`` choice.
 """
@@ -20,7 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-# physical ranges (a scene's attack bounds are narrower: see rbadv.material_field)
+# physical ranges (a scene's attack bounds are narrower: see rbadv.field.material_field)
 PHYSICAL_RANGES = {
     "E": "(0, inf) Pa",
     "nu": "(-1, 0.5)",

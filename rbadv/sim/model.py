@@ -15,11 +15,11 @@ from typing import Callable
 import numpy as np
 import torch
 
-from ..mesh import TetMesh, validate_mesh
-from ..plane import Plane  # the one Plane, shared with rbadv.rigid (re-exported here)
-from .assembly import Pattern
-from .contact import ContactGeometry, ContactSystem
-from .energies import neo_hookean
+from rbadv.mesh.tetmesh import TetMesh, validate_mesh
+from rbadv.sim.plane import Plane  # the one Plane, shared with rbadv.rigid (re-exported here)
+from rbadv.sim.assembly import Pattern
+from rbadv.sim.contact import ContactGeometry, ContactSystem
+from rbadv.sim.energies import neo_hookean
 
 LINEAR_SOLVERS = ("auto", "cholmod", "cholespy", "scipy")
 
@@ -96,7 +96,7 @@ class SimOptions:
     iteration (the next step's preconditioner then is that matrix, the adjoint's is exact);
     False keeps the last factorisation, whichever iteration or step it came from"""
     adaptive: bool = True
-    """adaptive contact stepping (``rbadv.sim.stepping``): internal steps shrink while a
+    """adaptive contact stepping (``rbadv.sim.forward.stepping``): internal steps shrink while a
     contact is being resolved (local-error control of each body's external force and torque,
     and an approach limit before a contact begins) and grow back to h in free flight and
     resting contact; variable-step BDF-2 throughout. Samples stay on the h grid. False: fixed

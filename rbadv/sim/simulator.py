@@ -15,34 +15,21 @@ search (``newton``), Newton's start and the step's motion checks (``initial_gues
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
 
 import numpy as np
 import torch
 
-from ..errors import SimulationError
-from ..trajectory import Trajectory
-from .energies import inertia
-from .initial_guess import InitialGuess
-from .integrator import BDFStep
-from .linear import make_solver
-from .material import Material, stable_neo_hookean_params
-from .model import Model
-from .newton import NewtonSolve
-from .potential import IncrementalPotential
-from .state import State
-from .tape import StepTape, snapshot_solve
-
-PHASES = ("assembly", "factorization", "solve", "contact", "ccd", "line_search", "other")
-
-
-@dataclass
-class StepResult:
-    """One internal step: the new state, its diagnostics and (when recorded) its tape."""
-
-    state: State
-    diagnostics: dict
-    tape: StepTape | None = None
+from rbadv.runtime.errors import SimulationError
+from rbadv.recording.trajectory import Trajectory
+from rbadv.sim.energies import inertia
+from rbadv.sim.forward.initial_guess import InitialGuess
+from rbadv.sim.integrator import BDFStep
+from rbadv.sim.linear import make_solver
+from rbadv.sim.material import Material, stable_neo_hookean_params
+from rbadv.sim.model import Model
+from rbadv.sim.forward.newton import NewtonSolve
+from rbadv.sim.forward.potential import IncrementalPotential
+from rbadv.sim.state import PHASES, State, StepResult, StepTape
 
 
 class Simulator(IncrementalPotential, NewtonSolve, InitialGuess):
@@ -63,7 +50,7 @@ class Simulator(IncrementalPotential, NewtonSolve, InitialGuess):
         self._snapshot = None
         self._col_memo: list = []
         self._kappa_max = float("inf")
-        from .stepping import StepPlan
+        from rbadv.sim.forward.stepping import StepPlan
 
         self.plan = StepPlan(self)
 
@@ -229,8 +216,8 @@ class Simulator(IncrementalPotential, NewtonSolve, InitialGuess):
         det F; a CCD-shortened blend or a handle's prescribed motion need not): without
         handles, the guess moved back along st.q -> q to 0.8 of the first det F = 0 (a point
         of the CCD-checked segment); with handles, ``StepTooLarge`` (the handles must arrive)."""
-        from .energies import nh_kernels
-        from .initial_guess import StepTooLarge
+        from rbadv.sim.energies import nh_kernels
+        from rbadv.sim.forward.initial_guess import StepTooLarge
 
         a = nh_kernels.inversion_free_step(st.q, q - st.q, self.model.tets, self._k_dmi, 1.0)
         if self.model.handles:
@@ -251,11 +238,11 @@ class Simulator(IncrementalPotential, NewtonSolve, InitialGuess):
         return tape
 
     def _factor_snapshot(self):
-        """``snapshot_solve`` of the solver's current factor, one copy per factorisation (steps
+        """``solver.snapshot()`` of the current factor, one copy per factorisation (steps
         that factorised nothing share the snapshot of the factor they solved with)."""
         key = (id(self.solver), self.solver.count)
         if self._snapshot is None or self._snapshot[0] != key:
-            self._snapshot = (key, snapshot_solve(self.solver))
+            self._snapshot = (key, self.solver.snapshot())
         return self._snapshot[1]
 
 

@@ -4,7 +4,7 @@ A spec (TOML) has ``[base]`` (``rbadv attack``'s options, underscores for dashes
 (lists: the grid, their product), optionally ``[random]`` (``samples`` draws of distributions,
 seeded by ``rng_seed``, crossed with the grid) and ``[sweep]`` (``name``, ``cpus_per_trial``,
 ``max_concurrent``). Every point is validated here, on the driver, by ``rbadv attack``'s own
-parser and :class:`rbadv.attack.AttackConfig` before anything runs.
+parser and :class:`rbadv.attack.run.AttackConfig` before anything runs.
 
 A trial (:func:`attack_trial`, in a Ray worker) calls what ``rbadv attack`` calls
 (``config_from_args`` + ``run_attack``) with its own thread policy (1 thread per trial CPU),
@@ -28,12 +28,11 @@ from rbadv.sweep.spec import (
     attack_namespace,
     attack_options,
     load_spec,
-    robust_route,
 )
 from rbadv.sweep.trial import attack_trial, flipped_fraction, write_atomic
 
 __all__ = [
     "DISTRIBUTIONS", "MANAGED", "Option", "Spec", "SpecError", "SweepResult", "attack_namespace", "attack_options",
-    "attack_trial", "collect_trial", "flipped_fraction", "init_ray", "load_spec", "plot", "robust_route", "row",
+    "attack_trial", "collect_trial", "flipped_fraction", "init_ray", "load_spec", "plot", "row",
     "run_calls", "run_sweep", "write_atomic", "write_tables",
 ]

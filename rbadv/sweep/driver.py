@@ -45,7 +45,7 @@ def init_ray(address: str | None = None) -> bool:
 
     if ray.is_initialized():
         return False
-    from rbadv.threads import available_cores
+    from rbadv.runtime.threads import available_cores
 
     kw = dict(log_to_driver=False, logging_level=logging.WARNING)
     if address:
@@ -362,7 +362,7 @@ def _call_trial(config: dict, fn=None) -> None:
     """A trial that calls ``fn(**kwargs)`` and reports its JSON-able result (run_calls)."""
     from ray import tune
 
-    from rbadv.threads import apply_thread_policy, ray_task_cpus
+    from rbadv.runtime.threads import apply_thread_policy, ray_task_cpus
 
     apply_thread_policy(ray_task_cpus() or 1)
     res = fn(**config["point"]["kwargs"])

@@ -1,5 +1,5 @@
 """A sweep's spec: ``[base]``, ``[axes]``, ``[random]`` and ``[sweep]`` of a TOML file, every
-point validated by ``rbadv attack``'s own parser and ``rbadv.attack.AttackConfig`` before
+point validated by ``rbadv attack``'s own parser and ``rbadv.attack.run.AttackConfig`` before
 anything runs (:func:`load_spec` -> :class:`Spec`), and the names of what a sweep folder holds."""
 from __future__ import annotations
 
@@ -51,7 +51,7 @@ class Option:
 
 
 def _attack_parser() -> argparse.ArgumentParser:
-    from rbadv.commands import attack
+    from rbadv.cli import attack
 
     p = argparse.ArgumentParser(prog="rbadv attack", add_help=False)
     attack.add_arguments(p)
@@ -74,25 +74,6 @@ def attack_options() -> dict[str, Option]:
             kind = "str"
         out[a.dest] = Option(a.dest, kind, tuple(a.choices) if a.choices else None)
     return out
-
-
-def robust_route() -> str | None:
-    """Where a spec's ``robust`` (K) goes in this rbadv: "attack" (an AttackConfig field or a
-    run_attack keyword: the attack's own evaluation uses it), "evaluate" (only
-    ``rbadv.evaluation.evaluate`` takes it: the trial evaluates its best field itself), or None
-    (no robust option yet: a spec naming it is refused)."""
-    import inspect
-    from dataclasses import fields
-
-    from rbadv.attack import AttackConfig, run_attack
-
-    if "robust" in {f.name for f in fields(AttackConfig)} or "robust" in inspect.signature(run_attack).parameters:
-        return "attack"
-    try:
-        from rbadv.evaluation import evaluate
-    except ImportError:
-        return None
-    return "evaluate" if "robust" in inspect.signature(evaluate).parameters else None
 
 
 def _check_value(file, key: str, opt: Option, v) -> None:
@@ -140,19 +121,19 @@ def _resolve_path(value: str, spec_dir: Path) -> Path | None:
 def _normalise_paths(file, key: str, params: dict, spec_dir: Path) -> None:
     """Scene and init_field paths made absolute (a trial runs in its own working directory):
     relative to the spec's folder, else to the current one."""
-    from rbadv.scenes import ENVS_DIR
+    from rbadv.scene import SCENES_DIR
 
     sc = params.get("scene")
-    if isinstance(sc, str) and not (ENVS_DIR / f"{sc}.toml").is_file():
+    if isinstance(sc, str) and not (SCENES_DIR / f"{sc}.toml").is_file():
         p = _resolve_path(sc, spec_dir)
         if p is None:
-            known = ", ".join(sorted(x.stem for x in ENVS_DIR.glob("*.toml")))
+            known = ", ".join(sorted(x.stem for x in SCENES_DIR.glob("*.toml")))
             raise SpecError(file, f"{key}.scene", f"{sc!r} is neither a scene name nor an existing file",
                             f"{known} or a .toml path (relative to the spec's folder or the current one)")
         params["scene"] = str(p)
     fld = params.get("init_field")
     if isinstance(fld, str):
-        from rbadv.structured_fields import is_spec
+        from rbadv.field.structured import is_spec
 
         if not is_spec(fld):
             p = _resolve_path(fld, spec_dir)
@@ -255,11 +236,6 @@ def load_spec(path: str | os.PathLike) -> Spec:
                 continue
             if k in MANAGED:
                 raise SpecError(file, f"{table}.{k}", "set by rbadv sweep itself (per trial)", allowed)
-            if k == "robust":
-                if robust_route() is None:
-                    raise SpecError(file, f"{table}.{k}", "this rbadv's attack/evaluate has no robust option yet",
-                                    allowed)
-                opts.setdefault("robust", Option("robust", "int"))
             if k not in opts:
                 raise SpecError(file, f"{table}.{k}", "not an option of rbadv attack", allowed)
             if k in seen:
@@ -279,7 +255,7 @@ def load_spec(path: str | os.PathLike) -> Spec:
     if not (isinstance(rng_seed, int) and not isinstance(rng_seed, bool)):
         raise SpecError(file, "random.rng_seed", f"got {rng_seed!r}", "an integer")
     if "scene" not in seen:
-        raise SpecError(file, "scene", "missing", "a scene name (envs/NAME.toml) or a .toml path, in [base] or [axes]")
+        raise SpecError(file, "scene", "missing", "a scene name (scenes/NAME.toml) or a .toml path, in [base] or [axes]")
     rng = np.random.default_rng(rng_seed)
     draws = [{k: _sample(file, k, opts[k], d, rng) for k, d in rnd.items()} for _ in range(samples or 1)]
     spec = Spec(path=path, text=text, base=dict(base), axes=dict(axes), random=dict(data.get("random", {})),
@@ -305,8 +281,8 @@ _SCENES_OK: set = set()
 
 
 def _validate_point(file, params: dict, where: dict) -> None:
-    from rbadv.commands.attack import config_from_args
-    from rbadv.scenes import SceneError, load_scene
+    from rbadv.cli.attack import config_from_args
+    from rbadv.scene import SceneError, load_scene
 
     try:
         cfg, _ = config_from_args(attack_namespace(params, out="unused"))
@@ -320,4 +296,4 @@ def _validate_point(file, params: dict, where: dict) -> None:
         _SCENES_OK.add(params["scene"])
     except (SceneError, ValueError, OSError) as e:
         raise SpecError(file, where["scene"], f"{params['scene']!r}: {str(e).splitlines()[0]}",
-                        "a valid scene (see envs/*.toml)") from None
+                        "a valid scene (see scenes/*.toml)") from None

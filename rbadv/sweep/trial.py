@@ -12,13 +12,13 @@ import tempfile
 import time
 from pathlib import Path
 
-from rbadv.sweep.spec import TRIAL_INFO, attack_namespace, robust_route
+from rbadv.sweep.spec import TRIAL_INFO, attack_namespace
 
 
 # ---------------------------------------------------------------------------------------- files
 def write_atomic(path: Path, data: bytes | str) -> None:
-    """Write ``path`` through a partial file renamed into place (rbadv.logging.atomic)."""
-    from rbadv.logging.atomic import commit, prepare
+    """Write ``path`` through a partial file renamed into place (rbadv.recording.atomic)."""
+    from rbadv.recording.atomic import commit, prepare
 
     final, part = prepare(path)
     with open(part, "wb") as fh:
@@ -27,9 +27,9 @@ def write_atomic(path: Path, data: bytes | str) -> None:
 
 
 def _write_json(path: Path, data) -> None:
-    from rbadv.attack import _jsonable
+    from rbadv.runtime.jsonable import jsonable
 
-    write_atomic(path, json.dumps(_jsonable(data), indent=1))
+    write_atomic(path, json.dumps(jsonable(data), indent=1))
 
 
 def _read_json(path: Path):
@@ -83,7 +83,7 @@ def attack_trial(config: dict) -> None:
     resumes from it."""
     from ray import tune
 
-    from rbadv.threads import apply_thread_policy, ray_task_cpus
+    from rbadv.runtime.threads import apply_thread_policy, ray_task_cpus
 
     pol = apply_thread_policy(ray_task_cpus() or 1)
     point = config["point"]
@@ -95,12 +95,10 @@ def attack_trial(config: dict) -> None:
 
 
 def _attack_trial(point: dict, run: Path, threads: int) -> None:
-    import inspect
-
     from ray import tune
 
-    from rbadv.attack import CHECKPOINT, SUMMARY, run_attack
-    from rbadv.commands.attack import config_from_args
+    from rbadv.attack.run import CHECKPOINT, SUMMARY, run_attack
+    from rbadv.cli.attack import config_from_args
 
     params = point["params"]
     ck = tune.get_checkpoint()
@@ -123,16 +121,6 @@ def _attack_trial(point: dict, run: Path, threads: int) -> None:
         cfg, out = config_from_args(attack_namespace({}, resume=run))
     else:
         cfg, out = config_from_args(attack_namespace(params, out=run))
-    extra, robust_here = {}, None
-    if "robust" in params:
-        if robust_route() == "attack":
-            if "robust" in inspect.signature(run_attack).parameters:
-                extra["robust"] = params["robust"]
-            elif hasattr(cfg, "robust"):
-                cfg.robust = params["robust"]
-        elif not params.get("no_evaluate", False):
-            robust_here = params["robust"]
-
     def on_iteration(rec: dict) -> None:
         m = dict(final=False, iteration=rec["iteration"], objective=rec["objective"], reward=rec["reward"],
                  best_reward=rec["best_reward"], max_moment_residual=rec["max_moment_residual"],
@@ -140,42 +128,16 @@ def _attack_trial(point: dict, run: Path, threads: int) -> None:
         ckpt = tune.Checkpoint.from_directory(str(run)) if rec["checkpoint_saved"] else None
         tune.report({k: v for k, v in m.items() if v is not None and v == v}, checkpoint=ckpt)
 
-    evaluate = not params.get("no_evaluate", False) and robust_here is None
-    summary = run_attack(cfg, out, resume=resume, progress=False, evaluate=evaluate,
-                         log=lambda msg: print(msg, file=sys.stderr), on_iteration=on_iteration, **extra)
-    if robust_here is not None:
-        summary["evaluation"] = _robust_evaluation(cfg, out, robust_here)
-        _write_json(out / SUMMARY, summary)
+    summary = run_attack(cfg, out, resume=resume, progress=False, evaluate=not params.get("no_evaluate", False),
+                         log=lambda msg: print(msg, file=sys.stderr), on_iteration=on_iteration)
     t1 = time.time()
     import ipctk
     import torch
 
-    from rbadv.threads import library_threads
+    from rbadv.runtime.threads import library_threads
 
     info["attempts"][-1].update(ended=t1, torch_threads=torch.get_num_threads(), ipctk_threads=ipctk.get_num_threads(),
                                 libraries={path: n for _, n, path in library_threads()})
     info.update(finished=t1, wall_s=t1 - t0)
     _write_json(run / TRIAL_INFO, info)
     tune.report(_final_metrics(summary, info), checkpoint=tune.Checkpoint.from_directory(str(run)))
-
-
-def _robust_evaluation(cfg, out: Path, k: int) -> dict:
-    """``rbadv evaluate --robust K`` on the run's best field (when only the evaluation takes
-    ``robust``): writes ``out/evaluation/`` and returns the compact summary ``rbadv attack``
-    keeps (its keys, plus the report's ``flipped_fraction`` when it has one)."""
-    from rbadv.errors import SimulationError
-    from rbadv.evaluation import evaluate, write_outputs
-
-    try:
-        ev = evaluate(cfg.scene, str(out / "best_field.npz"), size=cfg.size, robust=k)
-    except (SimulationError, ValueError) as e:
-        return dict(error=str(e))
-    files = write_outputs(ev, out / "evaluation")
-    rep = ev.report
-    keys = ("rigid_reference_vs_adversarial_max_m", "angle_rule", "angles_deg", "angles_after_impact_deg",
-            "outcomes_agree", "flipped_fraction", "robust")
-    summary = {k_: rep.get(k_) for k_ in keys if k_ in rep}
-    summary["outcomes"] = {name: (r.get("outcome") or {}).get("label", r.get("status"))
-                           for name, r in rep.get("runs", {}).items()}
-    summary["files"] = files
-    return summary

@@ -12,7 +12,7 @@ from rbadv.sim.contact import ContactGeometry, ContactSystem
 RESCALING = 0.8
 """Tight-Inclusion's conservative rescaling of the time of impact (ipctk's default)"""
 
-# A stiff 6-tet box grazing a 4-m triangle ground (tests/test_stability.py::test_impact_on_ground,
+# A stiff 6-tet box grazing a 4-m triangle ground (tests/sim/test_stability.py::test_impact_on_ground,
 # one Newton step of a logged example): vertex 0 crosses z = 0 from 7.4e-8 m to -5.5e-8 m. At
 # ipctk's default cap this one query took 8.3 s (capped at 1e5: 70 ms).
 V0 = np.array([[0.39200430835254385, 0.020791161507720993, 7.446582474257557e-08],

@@ -9,7 +9,7 @@ from fdchain import check_chain
 from scipy.spatial.transform import Rotation
 from simhelpers import ball, grid_box
 
-from rbadv.sim.adjoint import differentiable_rollout
+from rbadv.sim.adjoint.rollout import differentiable_rollout
 from rbadv.sim.assembly import Pattern
 from rbadv.sim.energies import damping
 from rbadv.sim.energies.neo_hookean import rest_shape_inverse

@@ -10,7 +10,7 @@ import pytest
 from rbadv.sim.integrator import BDFStep
 
 from fdchain import check_chain, fd_jacobian
-from test_barrier import KAPPA, _body, _system
+from contact_cases import KAPPA, contact_box, contact_system
 
 MU = 0.4
 """Coulomb coefficient"""
@@ -23,8 +23,8 @@ EPS_V = 1e-3
 def _friction(obstacle: str, seed: int):
     """The contact system, the lagged friction (potential, tangential collisions) built at the
     body's hovering position, and the body's vertex count."""
-    mesh, q_lag = _body(seed)
-    c = _system(mesh, obstacle)
+    mesh, q_lag = contact_box(seed)
+    c = contact_system(mesh, obstacle)
     V_lag = c.collision_vertices(q_lag)
     col = c.collisions(c.candidates(V_lag), V_lag)
     tcol = c.friction_collisions(col, V_lag, c.barrier(KAPPA), MU)

@@ -3,7 +3,7 @@ finite-difference chain energy -> gradient -> Hessian of the torch energy and th
 with the barrier active on some tets, kernels = torch, the projected Hessian PSD, and the line
 search's bound ``nh_kernels.inversion_free_step`` against a brute-force scan of det F, and a soft
 box's impact that inverts tets without the barrier and not with it. (Its adjoint through an impact:
-tests/test_adjoint.py, scene "barrier".)"""
+tests/sim/test_adjoint.py, scene "barrier".)"""
 from __future__ import annotations
 
 import numpy as np
@@ -14,7 +14,7 @@ from rbadv.sim.energies import neo_hookean as nh
 from rbadv.sim.energies import nh_kernels
 
 from fdchain import check_chain, relative_error
-from test_neo_hookean import H_FD, _body, _kernel_args, _pattern
+from nh_cases import H_FD, stretched_box, kernel_args, hessian_pattern
 
 JHAT = 0.9
 """barrier threshold: the test bodies' tets have det F 0.3-1.3, so it is active on some"""
@@ -34,7 +34,7 @@ def _torch(b, jhat=JHAT, bmod=None):
                            jhat, bmod).numpy()
 
     def hessian(q, project_psd=False):
-        pat = _pattern(b)
+        pat = hessian_pattern(b)
         blocks = nh.hessian_blocks(torch.tensor(q), b["tets"], b["dm_inv"], b["vol"], b["mu"], b["lam"], b["a3"],
                                    project_psd=project_psd, jhat=jhat, bmod=bmod)
         return pat.matrix(pat.scatter_blocks(blocks.numpy()))
@@ -43,8 +43,8 @@ def _torch(b, jhat=JHAT, bmod=None):
 
 
 def _kernels(b, jhat=JHAT, bmod=None):
-    args = _kernel_args(b)
-    pat = _pattern(b)
+    args = kernel_args(b)
+    pat = hessian_pattern(b)
     bm = None if bmod is None else bmod.numpy()
 
     def energy(q):
@@ -66,7 +66,7 @@ def _kernels(b, jhat=JHAT, bmod=None):
 
 
 def _compressed(seed):
-    b = _body(seed, stretch=0.15, min_det=0.1)
+    b = stretched_box(seed, stretch=0.15, min_det=0.1)
     J = _dets(b, b["q"])
     assert (J < JHAT).any() and (J > JHAT).any()  # the barrier is on for some tets, off for others
     return b
@@ -113,7 +113,7 @@ def test_barrier_kernels_match_torch_and_add_energy(seed, own):
 def test_barrier_off_is_the_plain_energy_and_inverted_is_infinite():
     b = _compressed(4)
     q = b["q"]
-    args = _kernel_args(b)
+    args = kernel_args(b)
     assert nh_kernels.energy(q, *args, 0.0) == nh_kernels.energy(q, *args)
     q_inv = q.copy()
     t0 = b["tets"][0].numpy()
@@ -127,7 +127,7 @@ def test_barrier_off_is_the_plain_energy_and_inverted_is_infinite():
 def test_inversion_free_step_is_the_first_zero_of_det_f(seed):
     """Against det F sampled at 20,001 points of the line: positive on every sample before the
     returned fraction, and some tet at 0 there (when it is below alpha_max)."""
-    b = _body(seed)
+    b = stretched_box(seed)
     rng = np.random.default_rng(seed)
     q = b["q"]
     dq = 0.1 * rng.normal(size=q.shape) * (seed + 1) / 3

@@ -7,38 +7,13 @@ import numpy as np
 import pytest
 import torch
 
-from rbadv.sim.assembly import Pattern
 from rbadv.sim.energies import neo_hookean as nh
 from rbadv.sim.energies import nh_kernels
 from rbadv.sim.material import stable_neo_hookean_params
 
 from fdchain import check_chain, relative_error
 from simhelpers import grid_box
-
-H_FD = 1e-7
-"""central-difference step [m] (the box is 0.1 m)"""
-
-
-def _body(seed: int, stretch: float = 0.08, min_det: float = 0.3):
-    """A 0.1 m box of 6 tets, its vertices moved by up to ``stretch`` of its size (no tet
-    inverted), with per-tet (mu, lambda) of random (E, nu) and alpha^3 scales."""
-    rng = np.random.default_rng(seed)
-    mesh = grid_box(cells=(1, 1, 1))
-    rest = torch.tensor(mesh.vertices)
-    tets = torch.tensor(mesh.tets)
-    dm_inv, vol = nh.rest_shape_inverse(rest, tets)
-    T = mesh.num_tets
-    E = torch.tensor(rng.uniform(1e6, 1e8, T))
-    nu = torch.tensor(rng.uniform(0.2, 0.45, T))
-    mu, lam = stable_neo_hookean_params(E, nu)
-    a3 = torch.tensor(rng.uniform(0.3, 1.0, T)) ** 3
-    q = mesh.vertices + stretch * 0.1 * rng.uniform(-1, 1, mesh.vertices.shape)
-    assert float(nh.det3(nh.deformation_gradient(torch.tensor(q), tets, dm_inv)).min()) > min_det
-    return dict(q=q, tets=tets, dm_inv=dm_inv, vol=vol, mu=mu, lam=lam, a3=a3, N=len(q))
-
-
-def _pattern(b) -> Pattern:
-    return Pattern(b["tets"].numpy(), np.arange(3 * b["N"]))
+from nh_cases import H_FD, hessian_pattern, kernel_args, stretched_box
 
 
 def _torch_energy(b):
@@ -51,7 +26,7 @@ def _torch_gradient(b):
 
 
 def _torch_hessian(b, project_psd: bool = False):
-    pat = _pattern(b)
+    pat = hessian_pattern(b)
 
     def hess(q):
         blocks = nh.hessian_blocks(torch.tensor(q), b["tets"], b["dm_inv"], b["vol"], b["mu"], b["lam"], b["a3"],
@@ -61,16 +36,11 @@ def _torch_hessian(b, project_psd: bool = False):
     return hess
 
 
-def _kernel_args(b):
-    return (b["tets"].numpy(), np.ascontiguousarray(b["dm_inv"].numpy()), (b["vol"] * b["a3"]).numpy(),
-            b["mu"].numpy(), b["lam"].numpy())
-
-
 def _kernel_grad_hess(b, q, weight: float = 1.0, project: bool = False):
-    pat = _pattern(b)
+    pat = hessian_pattern(b)
     grad = np.zeros((b["N"], 3))
     data = np.zeros(pat.nnz + 1)
-    nh_kernels.gradient_and_hessian(np.ascontiguousarray(q), *_kernel_args(b), weight,
+    nh_kernels.gradient_and_hessian(np.ascontiguousarray(q), *kernel_args(b), weight,
                                     pat.block_pos.reshape(-1, 144), grad, data, project)
     return grad, pat.matrix(data[:pat.nnz])
 
@@ -78,12 +48,12 @@ def _kernel_grad_hess(b, q, weight: float = 1.0, project: bool = False):
 @pytest.mark.parametrize("seed", [0, 1, 2])
 def test_torch_energy_gradient_hessian_chain(seed):
     """energy -> gradient -> exact Hessian (``project_psd=False``) of the torch energy."""
-    b = _body(seed)
+    b = stretched_box(seed)
     check_chain(_torch_energy(b), _torch_gradient(b), _torch_hessian(b), b["q"], H_FD)
 
 
 def test_torch_gradient_is_autograd_of_the_energy():
-    b = _body(3)
+    b = stretched_box(3)
     q = torch.tensor(b["q"], requires_grad=True)
     nh.energy(q, b["tets"], b["dm_inv"], b["vol"], b["mu"], b["lam"], b["a3"]).backward()
     assert relative_error(_torch_gradient(b)(b["q"]), q.grad.numpy()) < 1e-12
@@ -92,8 +62,8 @@ def test_torch_gradient_is_autograd_of_the_energy():
 @pytest.mark.parametrize("seed", [0, 1, 2])
 def test_kernel_energy_gradient_hessian_chain(seed):
     """The same chain through the compiled kernels (what the forward simulator runs)."""
-    b = _body(seed)
-    args = _kernel_args(b)
+    b = stretched_box(seed)
+    args = kernel_args(b)
 
     def energy(q):
         return nh_kernels.energy(np.ascontiguousarray(q), *args)
@@ -110,9 +80,9 @@ def test_kernel_energy_gradient_hessian_chain(seed):
 def test_kernels_match_the_torch_energy(seed):
     """Energy, gradient, exact and PSD-projected Hessian, min det F: kernels = torch to round-off;
     ``gradient_and_hessian`` scales its Hessian by ``weight`` (its gradient is unweighted)."""
-    b = _body(seed)
+    b = stretched_box(seed)
     q = b["q"]
-    args = _kernel_args(b)
+    args = kernel_args(b)
     e_t = _torch_energy(b)(q)
     assert abs(nh_kernels.energy(q, *args) - e_t) <= 1e-12 * abs(e_t)
     g_t = _torch_gradient(b)(q)
@@ -131,7 +101,7 @@ def test_kernels_match_the_torch_energy(seed):
 def test_projected_hessian_is_psd_and_exact_where_the_exact_one_is():
     """Deformed far enough that some tets' exact Hessians are indefinite, the projection clamps
     just the negative eigenvalues: PSD, and equal to the exact Hessian on the tets that are PSD."""
-    b = _body(4, stretch=0.15, min_det=0.02)
+    b = stretched_box(4, stretch=0.15, min_det=0.02)
     q = torch.tensor(b["q"])
     exact = nh.hessian_blocks(q, b["tets"], b["dm_inv"], b["vol"], b["mu"], b["lam"], b["a3"], project_psd=False)
     proj = nh.hessian_blocks(q, b["tets"], b["dm_inv"], b["vol"], b["mu"], b["lam"], b["a3"], project_psd=True)
@@ -165,14 +135,14 @@ def test_parallel_kernel_equals_the_serial_one_bit_for_bit(project, jhat):
     b = dict(tets=tets, dm_inv=dm_inv, vol=vol, mu=mu, lam=lam, a3=torch.tensor(rng.uniform(0.3, 1.0, T)) ** 3,
              N=len(mesh.vertices))
     q = mesh.vertices + 0.15 * (mesh.vertices.max() / 8) * rng.uniform(-1, 1, mesh.vertices.shape)
-    pat = _pattern(b)
+    pat = hessian_pattern(b)
     out = []
     before = numba.get_num_threads()
     try:
         for threads in (1, 2):
             numba.set_num_threads(threads)
             grad, data = np.zeros((b["N"], 3)), np.zeros(pat.nnz + 1)
-            md = nh_kernels.gradient_and_hessian(np.ascontiguousarray(q), *_kernel_args(b), 0.7,
+            md = nh_kernels.gradient_and_hessian(np.ascontiguousarray(q), *kernel_args(b), 0.7,
                                                  pat.block_pos.reshape(-1, 144), grad, data, project, jhat=jhat)
             out.append((grad, data[:pat.nnz], md))
     finally:

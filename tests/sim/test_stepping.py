@@ -1,12 +1,12 @@
-"""The stepping plan (rbadv.sim.stepping): adaptive internal steps, physical barrier
+"""The stepping plan (rbadv.sim.forward.stepping): adaptive internal steps, physical barrier
 stiffness, retries, CCD-checked handles, friction from the first contact step, energy at impacts."""
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from rbadv.errors import SimulationError
-from rbadv.scenes.outcome import rigid_motion
+from rbadv.runtime.errors import SimulationError
+from rbadv.scene.outcome import rigid_motion
 from rbadv.sim.drop import drop_simulator
 from rbadv.sim.model import BodySpec, Handle, Plane, SimOptions, build_model
 from rbadv.sim.simulator import Material, Simulator
@@ -28,7 +28,7 @@ def test_adaptive_steps_resolve_the_drop_bounce():
     makes of it (e = 0.44 with fixed steps); the plan resolves it in internal steps (measured
     e = 0.987; converged 0.989 at step_tol 1.5e-5), keeps the samples on the h grid, grows the
     step back to h in free flight, and the differentiable rollout takes the same steps."""
-    from rbadv.sim.adjoint import differentiable_rollout
+    from rbadv.sim.adjoint.rollout import differentiable_rollout
 
     e, diags = {}, {}
     for adaptive in (False, True):

@@ -26,7 +26,7 @@ import numpy as np
 import torch
 from numba import njit
 
-from .nh_kernels import _deformation, _jacobi_eig
+from rbadv.sim.energies.nh_kernels import _deformation, _jacobi_eig
 
 
 @njit(cache=True)

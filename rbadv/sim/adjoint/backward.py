@@ -1,0 +1,194 @@
+"""The linear algebra of one step's adjoint (used by ``rbadv.sim.adjoint.rollout``).
+
+One internal step solves r(q; theta, history) = grad_q E = 0 for q_{n+1}, with
+
+    r = M(w) (q - q~(q_n, v_n, q_{n-1}, v_{n-1})) + c (grad Psi(q; mu, lam, alpha^3) + grad R(q; q_n, q_{n-1}, alpha^3 eta)
+        - m(w) g + kappa grad B(q)) + grad_U D(U(q, q_n, q_{n-1}); lagged at q_lag)
+
+(w = rho alpha V per tet, c the step's BDF weight, R the material damping on the strain rate of
+q_{n-1}, q_n, q, U = h v(q) the friction displacement).
+The backward solves H lambda = g with H the exact Hessian of E at the converged q_{n+1}:
+conjugate gradients on H, assembled (the forward's compiled strain kernel unprojected, the mass
+matrix and ipctk's unprojected contact Hessians), preconditioned by the forward's last
+(PSD-projected) factor: the step's converged matrix (``SimOptions.step_end_factorization``),
+which is H itself where the projection changed nothing (CG then stops after one or two
+products), or an earlier iteration's. The parameters' gradients -lambda^T dr/dy are one torch
+VJP of the smooth residual. Friction's dependence on the lagged positions goes through ipctk's
+friction-force Jacobian.
+"""
+from __future__ import annotations
+
+import numpy as np
+import scipy.sparse as sp
+import torch
+from torch.autograd.function import once_differentiable
+
+from rbadv.sim.material import stable_neo_hookean_params
+from rbadv.sim.energies import gravity as grav
+from rbadv.sim.energies import damping, inertia, neo_hookean, nh_kernels
+from rbadv.sim.integrator import BDFStep
+from rbadv.sim.model import Model
+from rbadv.sim.state import StepTape
+
+
+def smooth_residual(model: Model, bdf: BDFStep, gravity: torch.Tensor | None, q1, q_n, v_n, q_prev, v_prev,
+                    E, nu, rho, alpha, viscosity=None) -> torch.Tensor:
+    """Inertia + weighted (strain + damping + gravity) part of grad_q E, shape (N, 3) [kg m] (= N s^2).
+
+    Differentiable in every argument (the strain part is ``CompiledStrainGradient`` when q1 does
+    not require grad, the torch reference when it does): q1 (N, 3) [m] the new positions,
+    q_n, v_n (N, 3) [m], [m/s] the current state, q_prev, v_prev the previous one (None
+    for BDF-1), E [Pa], nu, rho [kg/m^3], alpha, viscosity [Pa s] per tet (T,) (viscosity None:
+    undamped; zeros still give its gradient). Equals the simulator's ``_smooth_gradient`` (tested).
+    """
+    mu, lam = stable_neo_hookean_params(E, nu)
+    w = rho * alpha * model.volumes
+    q_tilde = bdf.predictor(q_n, v_n, q_prev, v_prev)
+    r = inertia.mass_times(q1 - q_tilde, model.tets_t, w)
+    kb = model.options.inversion_barrier_stiffness
+    bmod = None if kb == 0 else kb / alpha**3
+    if q1.requires_grad:  # the torch reference, differentiable in the positions too
+        g_strain = neo_hookean.gradient(q1, model.tets_t, model.dm_inv, model.volumes, mu, lam, alpha**3,
+                                        model.num_vertices, model.options.inversion_barrier, bmod)
+    else:
+        g_strain = CompiledStrainGradient.apply(q1, model, mu, lam, alpha**3, bmod)
+    r = r + bdf.weight * g_strain
+    if viscosity is not None:
+        coef = model.volumes * alpha**3 * viscosity
+        r = r + bdf.weight * damping.gradient_torch(q1, q_n, q_prev, bdf.coefficients, bdf.h, model.tets_t,
+                                                    model.dm_inv, coef, model.num_vertices)
+    if gravity is not None:
+        r = r + bdf.weight * grav.gravity_gradient(inertia.lumped_masses(model.tets_t, w, model.num_vertices), gravity)
+    return r
+
+
+class CompiledStrainGradient(torch.autograd.Function):
+    """The strain gradient (N, 3) of ``neo_hookean.gradient`` at fixed positions, from the compiled
+    kernel (``nh_kernels``), differentiable in mu, lam, stiff_scale and bmod (T,) through
+    ``nh_kernels.gradient_parameter_vjp``; the backward's parameter VJP uses it (the positions'
+    derivative there is the assembled Hessian)."""
+
+    @staticmethod
+    def forward(ctx, q, model, mu, lam, stiff_scale, bmod):
+        jhat = model.options.inversion_barrier
+        qn = q.detach().numpy()
+        dmi = np.ascontiguousarray(model.dm_inv.numpy())
+        vol = model.volumes.numpy()
+        args = [x.detach().numpy() for x in (mu, lam, stiff_scale)]
+        bm = None if bmod is None else bmod.detach().numpy()
+        out = np.zeros_like(qn)
+        nh_kernels.gradient(qn, model.tets, dmi, vol * args[2], args[0], args[1], out, jhat, bm)
+        ctx.stash = (qn, model, dmi, vol, args, bm, jhat)
+        return torch.from_numpy(out)
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, grad_out):
+        qn, model, dmi, vol, (mu, lam, st), bm, jhat = ctx.stash
+        g = nh_kernels.gradient_parameter_vjp(qn, np.ascontiguousarray(grad_out.numpy()), model.tets, dmi, vol, st,
+                                              mu, lam, jhat, bm)
+        g_mu, g_lam, g_st, g_bm = (torch.from_numpy(x) for x in g)
+        return None, None, g_mu, g_lam, g_st, (g_bm if bm is not None else None)
+
+
+class StepBackward:
+    """Exact H products, the contact/friction pieces of r and their Jacobians for one tape."""
+
+    def __init__(self, sim, tape: StepTape, friction_lag: str):
+        self.sim, self.tape, self.model = sim, tape, sim.model
+        self.free = self.model.free_index >= 0
+        self.friction_lag = friction_lag
+        c = self.model.contact
+        if c is not None and tape.col is None:  # checkpoint mode: recompute the active set
+            tape.V = c.collision_vertices(tape.q_new, tape.obstacle)
+            tape.col = c.collisions(c.candidates(tape.V), tape.V)
+        self.Hc = None  # exact contact Hessian over the free DOFs
+        self.HD = None  # exact friction Hessian in collision-mesh DOFs (d^2 D / dU^2)
+        if c is not None:
+            none = c.ipctk.PSDProjectionMethod.NONE
+            H = None
+            if not tape.col.empty():
+                H = c.to_full_hess(tape.pot.hessian(tape.col, c.mesh, tape.V, none))
+            if tape.fric is not None:
+                fp, tcol = tape.fric
+                self.U = self._friction_U()
+                self.HD = fp.hessian(tcol, c.mesh, self.U, none)
+                Hf = tape.bdf.velocity_gain * c.to_full_hess(self.HD)
+                H = Hf if H is None else H + Hf
+            if H is not None:
+                idx = np.flatnonzero(self.free)
+                self.Hc = sp.csr_matrix(H[idx][:, idx] if len(idx) != H.shape[0] else H)
+
+    def _friction_U(self):
+        t, c = self.tape, self.model.contact
+        U = t.bdf.velocity(t.q_new, t.q_n, t.q_prev) * t.bdf.h
+        return c.collision_vertices(U, np.zeros_like(t.obstacle) if t.obstacle is not None else None)
+
+    def contact_gradient(self) -> np.ndarray:
+        """Barrier + friction part of r at q_{n+1}, (N, 3) (for the residual check)."""
+        t, c = self.tape, self.model.contact
+        g = np.zeros_like(t.q_new)
+        if c is None:
+            return g
+        if not t.col.empty():
+            g = g + c.barrier_grad(t.pot, t.col, t.V)
+        if t.fric is not None:
+            fp, tcol = t.fric
+            g = g + c.to_full_grad(fp.gradient(tcol, c.mesh, self.U))
+        return g
+
+    def exact_matrix(self) -> sp.csc_matrix:
+        """The exact Hessian of E at q_{n+1} over the free DOFs, assembled: mass + weight x the
+        unprojected strain blocks (the forward's compiled kernel) + the exact contact/friction part."""
+        sim, mdl, t = self.sim, self.model, self.tape
+        pat = mdl.pattern
+        data = np.zeros(pat.nnz + 1)
+        nh_kernels.gradient_and_hessian(t.q_new, mdl.tets, sim._k_dmi, sim._k_scale, sim._k_mu, sim._k_lam,
+                                        t.bdf.weight, pat.block_pos.reshape(-1, 144), np.zeros_like(t.q_new), data,
+                                        False, mdl.options.inversion_barrier, sim._k_bmod)
+        damp = sim._damping_history(t.bdf, t.q_n, t.q_prev)
+        if damp is not None:
+            damping.gradient_and_hessian(t.q_new, mdl.tets, sim._k_dmi, sim._k_visc, damp[0], damp[1], t.bdf.weight,
+                                         pat.block_pos.reshape(-1, 144), np.zeros_like(t.q_new), data, False)
+        data = data[:pat.nnz] + sim._mass_data()
+        if self.Hc is not None:
+            data = pat.add_sparse(data, self.Hc)
+        return pat.matrix(data)
+
+    def projected_matrix(self, v_n, v_prev) -> sp.csc_matrix:
+        """The forward's (PSD-projected) Newton matrix at q_{n+1} (fallback preconditioner)."""
+        from rbadv.sim.state import PHASES
+
+        t = self.tape
+        ctx = dict(q_tilde=t.bdf.predictor(t.q_n, v_n, t.q_prev, v_prev), q_n=t.q_n, q_prev=t.q_prev, bdf=t.bdf,
+                   pot=t.pot, fric=t.fric, obstacle=t.obstacle,
+                   damp=self.sim._damping_history(t.bdf, t.q_n, t.q_prev))
+        _, data = self.sim._grad_hess(t.q_new, ctx, t.col, t.V, {k: 0.0 for k in PHASES})
+        return self.model.pattern.matrix(data)
+
+    def friction_vjp(self, y: np.ndarray):
+        """y^T d r_friction / d(q_n, q_prev, q_lag) for y (N, 3): three arrays (N, 3) or None.
+
+        Through U = a0 q_{n+1} - a1 q_n + a2 q_{n-1}: -a1 HD y and a2 HD y; through the lagged
+        normal forces and tangent bases (``friction_lag="differentiate"``): -J^T y with J
+        ipctk's friction-force Jacobian with respect to the lagged positions."""
+        t, c = self.tape, self.model.contact
+        if c is None or t.fric is None:
+            return None, None, None
+        fp, tcol = t.fric
+        y_col = np.asarray(c.mesh.vertices(np.asfortranarray(
+            np.concatenate([y, np.zeros((c.K, 3))]) if c.K else y))).reshape(-1)
+        hy = self.HD @ y_col
+        _, a1, a2 = t.bdf.coefficients
+        g_qn = c.to_full_grad(-a1 * hy)
+        g_qp = c.to_full_grad(a2 * hy) if t.bdf.order == 2 else None
+        g_lag = None
+        if self.friction_lag == "differentiate":
+            V_lag = c.collision_vertices(t.q_lag, t.obstacle)
+            rest = c.mesh.rest_positions
+            J = fp.force_jacobian(tcol, c.mesh, rest, np.asfortranarray(V_lag - rest), self.U, t.pot_lag,
+                                  fp.LAGGED_DISPLACEMENTS)
+            g_lag = c.to_full_grad(-(J.T @ y_col))  # r_f = -force(x_lag, U)
+        return g_qn, g_qp, g_lag
+
+

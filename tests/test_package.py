@@ -1,0 +1,114 @@
+"""The package as a whole: imports run one way (no cycles), ``import rbadv`` gives the public
+names, and the README's library example runs as written."""
+from __future__ import annotations
+
+import ast
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import rbadv
+
+REPO = Path(__file__).resolve().parents[1]
+PACKAGE = REPO / "rbadv"
+
+
+def _module_graph() -> dict[str, set[str]]:
+    """module -> the rbadv modules it imports (read from the source, lazy imports included)."""
+    mods = {}
+    for f in PACKAGE.rglob("*.py"):
+        rel = f.relative_to(REPO).with_suffix("")
+        mods[".".join(rel.parts[:-1] if rel.name == "__init__" else rel.parts)] = f
+    edges = {m: set() for m in mods}
+    for m, f in mods.items():
+        for node in ast.walk(ast.parse(f.read_text())):
+            if isinstance(node, ast.ImportFrom):
+                assert node.level == 0, f"{f}: relative import (the package imports absolutely)"
+                base = node.module or ""
+                names = [base] + [f"{base}.{a.name}" for a in node.names]
+            elif isinstance(node, ast.Import):
+                names = [a.name for a in node.names]
+            else:
+                continue
+            edges[m].update(n for n in names if n in mods and n != m)
+    return edges
+
+
+def _cycles(edges: dict[str, set[str]]) -> list[list[str]]:
+    """Strongly connected components with more than one module (Tarjan), leaving out a package's
+    ``__init__`` that re-exports its own children."""
+    index, low, stack, on, out = {}, {}, [], set(), []
+
+    def visit(v):
+        index[v] = low[v] = len(index)
+        stack.append(v)
+        on.add(v)
+        for w in edges[v]:
+            if w not in index:
+                visit(w)
+                low[v] = min(low[v], low[w])
+            elif w in on:
+                low[v] = min(low[v], index[w])
+        if low[v] == index[v]:
+            comp = []
+            while True:
+                w = stack.pop()
+                on.discard(w)
+                comp.append(w)
+                if w == v:
+                    break
+            if len(comp) > 1:
+                out.append(sorted(comp))
+
+    sys.setrecursionlimit(10000)
+    for v in edges:
+        if v not in index:
+            visit(v)
+    return [c for c in out if not all(x == c[0] or x.startswith(c[0] + ".") for x in c)]
+
+
+def test_no_import_cycles():
+    """No two modules import each other, directly or around a ring (an edge added to make one
+    would show here)."""
+    edges = _module_graph()
+    assert len(edges) > 100  # the whole package was read
+    assert _cycles(edges) == []
+    # the check can fail: a ring made on purpose is found
+    ring = dict(edges, **{"rbadv.sim.state": edges["rbadv.sim.state"] | {"rbadv.sim.simulator"}})
+    assert any("rbadv.sim.state" in c for c in _cycles(ring))
+
+
+def test_foundations_import_nothing_above_them():
+    """runtime and recording sit under every stage: they import no sim, scene, field, attack, ..."""
+    above = ("rbadv.sim", "rbadv.scene", "rbadv.field", "rbadv.moments", "rbadv.attack", "rbadv.gym",
+             "rbadv.evaluation", "rbadv.rigid", "rbadv.sweep", "rbadv.cli", "rbadv.mesh")
+    for m, deps in _module_graph().items():
+        if m.startswith(("rbadv.runtime", "rbadv.recording")):
+            bad = sorted(d for d in deps if d.startswith(above))
+            assert not bad, f"{m} imports {bad}"
+
+
+def test_public_names_resolve():
+    """Every name in ``rbadv.__all__`` is importable from the top (and lazily: the heavy ones are not
+    imported by ``import rbadv`` itself)."""
+    code = ("import sys, rbadv; heavy = [m for m in ('rbadv.sim.simulator', 'rbadv.attack.problem') if m in sys.modules];"
+            "print(heavy); [getattr(rbadv, n) for n in rbadv.__all__]; print('ok')")
+    r = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.split() == ["[]", "ok"], r.stdout
+    assert {"load_scene", "build_stage", "differentiable_rollout", "AttackProblem", "MaterialField"} <= set(rbadv.__all__)
+
+
+def test_readme_library_example_runs():
+    """The README's library example, run as written: a torch loss on a rollout, backpropagated to
+    Young's modulus, gives a finite non-zero gradient."""
+    text = (REPO / "README.md").read_text()
+    m = re.search(r"<!-- library example -->\s*```python\n(.*?)```", text, re.S)
+    assert m, "README.md: no python block after <!-- library example -->"
+    code = m.group(1)
+    assert len(code.strip().splitlines()) <= 14
+    r = subprocess.run([sys.executable, "-c", code + "\nassert torch.isfinite(E.grad).all() and E.grad.abs().max() > 0\n"],
+                       cwd=REPO, capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert "loss" in r.stdout
