@@ -19,10 +19,10 @@ other modules' hypothesis tests keep their own settings. (hypothesis' own
 before test modules are imported, and tests/conftest.py is not ours to edit.)
 
 "Derandomised" needs one more thing: hypothesis (6.13x on) mixes constants mined from every
-local module in ``sys.modules`` into its draws, so the examples of a property depended on
-which rbadv modules the tests before it had imported (alone: 5-14 s; in the full suite the
-same property drew other examples and took 111-131 s). ``load_the_package`` imports all of
-rbadv first, so the pool, and the examples, are the same alone and in the suite.
+local module in ``sys.modules`` into its draws, so the examples of a property depend on which
+rbadv modules the tests before it have imported (docs/reliability.md#6-stability-suite).
+``load_the_package`` imports all of rbadv first, so the pool, and the examples, are the same
+alone and in the suite.
 """
 from __future__ import annotations
 
@@ -78,7 +78,7 @@ def stability_settings(max_examples: int) -> settings:
         deadline=None,
         derandomize=not thorough,
         # no shrinking in the default (CI) profile: a failing case is reported as found,
-        # instead of spending minutes shrinking it (seen: 5 min on one case)
+        # instead of spending minutes shrinking it
         phases=list(Phase) if thorough else [Phase.explicit, Phase.reuse, Phase.generate],
         database=None,
         print_blob=True,
@@ -89,19 +89,18 @@ def stability_settings(max_examples: int) -> settings:
 # ---------------------------------------------------------------- the environments (tests/gym/test_env_stability.py)
 ENV_FULL_CHECK = dict(default=("star", "ball"), thorough=("star", "ball", "cubes", "bunny", "bat"))
 """scenes whose environment gymnasium's ``check_env`` runs at the full construct stage (small
-meshes). One check is five attempts plus the reference run; measured per attempt on the shared
-2 cores (load 5-7), a whole check: star 24-39 s, ball 35-38 s, cubes 191 s, bunny 436 s, bat
-793 s, so bunny, cubes and bat are checked at full length in the thorough profile only (at one
-construct step in the default: tests/gym/test_gym_env.py::test_check_env)"""
+meshes). One check is five attempts plus the reference run, minutes for bunny, cubes and bat
+(docs/reliability.md#6-stability-suite), so those are checked at full length in the thorough
+profile only (at one construct step in the default: tests/gym/test_gym_env.py::test_check_env)"""
 
 FUZZ_ACTIONS = dict(default=dict(star=3, ball=3, cubes=1, bunny=0, bat=0),
                     thorough=dict(star=8, ball=8, cubes=4, bunny=3, bat=2))
-"""random Box actions simulated per scene (full construct stage, small meshes); measured per
-action: star, ball 3-6 s, cubes 15-24 s, bunny 43-65 s, bat 84-105 s"""
+"""random Box actions simulated per scene (full construct stage, small meshes; time per action:
+docs/reliability.md#6-stability-suite)"""
 
 STIFF_CONSTRUCT = dict(default=("star", "ball", "cubes", "bunny"), thorough=("star", "ball", "cubes", "bunny", "bat"))
-"""scenes whose construct stage the stiff baseline (E = 1e13 Pa) must complete (measured: star,
-ball ~5 s, cubes ~9 s, bunny ~21 s; bat 213 s at load 7)"""
+"""scenes whose construct stage the stiff baseline (E = 1e13 Pa) must complete (the bat's takes
+minutes: thorough profile only; docs/reliability.md#6-stability-suite)"""
 
 
 def env_profile(table: dict):

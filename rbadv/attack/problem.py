@@ -54,7 +54,7 @@ from rbadv.attack.objective import Objective
 from rbadv.moments.projection import MomentProjection, mass_bounds, project_material_field
 from rbadv.scene import load_scene
 from rbadv.scene.build import build_stage, template_mesh
-from rbadv.scene.outcome import rigid_motion
+from rbadv.scene.outcome import angle_between_deg, rigid_motion
 from rbadv.sim.energies import inertia, neo_hookean
 from rbadv.sim.simulator import Material
 from rbadv.recording.trajectory import Trajectory
@@ -450,7 +450,5 @@ class AttackProblem:
         rotvec = R.as_rotvec()
         rigid = dict(com=adv.com[-1] - rm.com[-1], rotvec=rotvec, vel=adv.lin_vel[-1] - rm.lin_vel[-1],
                      angvel=adv.ang_vel[-1] - rm.ang_vel[-1])
-        a, b = adv.lin_vel[-1], rm.lin_vel[-1]
-        na, nb = np.linalg.norm(a), np.linalg.norm(b)
-        direction = float(np.degrees(np.arccos(np.clip(a @ b / (na * nb), -1.0, 1.0)))) if na > 0 and nb > 0 else 0.0
+        direction = angle_between_deg(adv.lin_vel[-1], rm.lin_vel[-1])
         return rigid, float(np.degrees(np.linalg.norm(rotvec))), direction

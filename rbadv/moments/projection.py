@@ -106,8 +106,8 @@ def project_moments(
 
     # re-centre at the target's centre of mass, scale by the size about it
     c = m_ref[1:4] / m0
-    # numpy's threaded OpenBLAS stalled for milliseconds on a busy 2-core machine (a 13k-long ddot
-    # took ~7 ms): the loop below uses einsum, which never spawns threads, for its O(T) vector products
+    # numpy's threaded OpenBLAS can stall for milliseconds on a busy machine (docs/threads.md):
+    # the loop below uses einsum, which never spawns threads, for its O(T) vector products
     x2 = A[4:7].sum(axis=0) - 2.0 * np.einsum("i,it->t", c, A[1:4]) + c @ c  # mean ‖x - c‖² per tet
     ell = float(np.sqrt(max(x2.max(), 0.0))) or L
     G = _recentring_matrix(c, ell)

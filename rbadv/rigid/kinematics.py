@@ -137,19 +137,6 @@ def quat_angle(a, b) -> np.ndarray:
     return 2.0 * np.arctan2(np.linalg.norm(rel[..., 1:], axis=-1), np.abs(rel[..., 0]))
 
 
-def vector_angle(u, v) -> np.ndarray:
-    """Angle [rad] in [0, π] between direction vectors u and v (..., 3) (nonzero)."""
-    u = np.asarray(u, dtype=np.float64)
-    v = np.asarray(v, dtype=np.float64)
-    check_finite("u", u)
-    check_finite("v", v)
-    nu = np.linalg.norm(u, axis=-1)
-    nv = np.linalg.norm(v, axis=-1)
-    if np.any(nu < 1e-300) or np.any(nv < 1e-300):
-        raise ValueError("u, v: zero-length direction (allowed: nonzero vectors)")
-    return np.arctan2(np.linalg.norm(np.cross(u, v), axis=-1), np.sum(u * v, axis=-1))
-
-
 def rigid_from_moments(m0: float, m1, m2) -> tuple[float, np.ndarray, np.ndarray]:
     """Mass, centre of mass and inertia about the centre of mass from the ten moments.
 

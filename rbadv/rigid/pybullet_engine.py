@@ -28,7 +28,7 @@ Mapping (checked in tests/rigid/test_rigid.py):
 - contact: ``contactSlop = 0`` (Bullet's 1e-5 m slop took up to 1e-5/h m/s off a rebound),
   a tiny ``contactBreakingThreshold`` (see :class:`PybulletContactParams`), ``contactERP``
   0 by default (the multibody solver has no split impulse). Rotation is integrated to first
-  order (L drifts ≈ 1.7·h per second relative at |ω| ≈ 6 rad/s); the com is exact
+  order (L drifts by O(h) per second; docs/reliability.md §5); the com is exact
   semi-implicit Euler: x(t) = x0 + v0 t + ½ g t² + ½ g h t.
 """
 from __future__ import annotations
@@ -45,7 +45,6 @@ from rbadv.rigid.kinematics import (
     quat_continuous,
     quat_from_matrix,
     quat_multiply,
-    quat_to_matrix,
     quat_z_to,
 )
 from rbadv.rigid.engines import params_or_default
@@ -55,8 +54,8 @@ from rbadv.recording.trajectory import RigidTrajectory
 
 _GROUP_DYN, _GROUP_STATIC = 1, 2
 _MAX_COMPOUND = 16
-# btMultiBody clamps every coordinate velocity (base included) to 100 by default: a body
-# thrown at 150 m/s or spun at 150 rad/s came out at 100
+# btMultiBody clamps every coordinate velocity (base included) to 100 (m/s, rad/s) by default;
+# lifted far above any scene's speed (docs/reliability.md §5)
 _MAX_SPEED = 1.0e6
 
 

@@ -27,7 +27,7 @@ class PybulletContactParams:
     erp: float = 0.0
     """contactERP: fraction of the penetration removed per step, in [0, 1]. Bullet's
     multibody solver turns that correction into velocity (its split impulse is disabled),
-    which adds ≈ erp·depth/h to every rebound (+0.025 in e at 3.9 m/s for erp = 0.2). With
+    which adds ≈ erp·depth/h to every rebound (docs/reliability.md §5). With
     0 a penetration (≈ v·h after an impact) stays as it is instead. (Maximal coordinates,
     whose split impulse works, mishandled the inertial frame: not offered.)"""
     restitution_velocity_threshold: float = 1e-3

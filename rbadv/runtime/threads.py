@@ -15,8 +15,8 @@ already loaded, ``torch.set_num_threads`` and, while torch still allows it, its 
 The BLAS libraries (numpy's OpenBLAS and CHOLMOD's; ``OPENBLAS_NUM_THREADS``/``MKL_NUM_THREADS``
 for those loaded later) get 1 thread whatever N is (``RBADV_BLAS_THREADS`` sets another count). Their
 thread count changes CHOLMOD's factors and numpy's dot products above 10k entries in round-off, and
-with them a run's results, while a second thread buys a factorisation nothing at 9k tets and 18 % at
-40k. With BLAS on one thread an evaluation gives the same objective and gradient at any N
+with them a run's results, while a second thread buys a factorisation little at the scenes' sizes.
+With BLAS on one thread an evaluation gives the same objective and gradient at any N
 (docs/threads.md).
 
 N, first match wins: the ``threads`` argument (``rbadv --threads N``), ``$RBADV_THREADS``, the
@@ -207,8 +207,8 @@ def apply_thread_policy(threads: int | None = None, *, register: bool = False, i
 
     ``register``: first hold this process's lock file (:func:`register_job`), so it counts itself
     and later jobs count it (the CLI does this; a Ray trial does not). ``import_torch=False``: a
-    process that may never need torch (``rbadv sweep``'s driver) imports neither torch (2-3 s)
-    nor ipctk; if torch loads later its intra-op pool reads ``OMP_NUM_THREADS`` (its inter-op
+    process that may never need torch (``rbadv sweep``'s driver) imports neither torch (seconds:
+    docs/threads.md) nor ipctk; if torch loads later its intra-op pool reads ``OMP_NUM_THREADS`` (its inter-op
     pool keeps its default). Safe to call again: the intra-op and BLAS limits follow each call; torch's inter-op
     pool keeps its first size."""
     if register:

@@ -1,4 +1,5 @@
-"""Declarative scenes (scenes/*.toml): loading, validation, building stages, outcomes."""
+"""Declarative scenes (scenes/*.toml): the schema and its validation (``schema``), stages built
+into simulator models (``build``), outcome rules (``outcome``) and perturbed copies (``perturb``)."""
 from __future__ import annotations
 
 from pathlib import Path
@@ -7,6 +8,9 @@ from rbadv.scene.schema import SIZES, Scene, SceneError, check_size, parse_scene
 
 SCENES_DIR = Path(__file__).resolve().parents[2] / "scenes"
 PAPER_SCENES = ("ball", "star", "bunny", "cubes", "bat")
+
+__all__ = ["PAPER_SCENES", "SCENES_DIR", "SIZES", "Scene", "SceneError", "build_stage", "check_size", "load_scene",
+           "parse_scene", "read_toml", "scene_path", "template_mesh"]
 
 
 def scene_path(name_or_path: str | Path) -> Path:

@@ -63,7 +63,12 @@ def motion_direction(rt: RigidTrajectory, after: float) -> np.ndarray:
 
 
 def angle_between_deg(a: np.ndarray, b: np.ndarray) -> float:
-    return float(np.degrees(np.arccos(np.clip(np.dot(a, b) / (np.linalg.norm(a) * np.linalg.norm(b)), -1, 1))))
+    """The angle [deg] in [0, 180] between two nonzero vectors (3,): atan2(|a x b|, a . b), exact
+    for small angles where arccos of the cosine is not; 0 when either is zero."""
+    a, b = np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64)
+    if not (np.linalg.norm(a) > 0 and np.linalg.norm(b) > 0):
+        return 0.0
+    return float(np.degrees(np.arctan2(np.linalg.norm(np.cross(a, b)), np.dot(a, b))))
 
 
 def evaluate_outcome(outcome: dict, motions: dict[str, RigidTrajectory]) -> dict:

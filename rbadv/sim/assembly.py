@@ -1,8 +1,8 @@
 """Sparse assembly into a fixed CSC pattern over the free degrees of freedom.
 
 The pattern is built once per model from the tets (12x12 blocks); per-tet values are
-scattered into its data array with precomputed indices (np.bincount), which is ~10x
-cheaper than building a coo matrix every Newton iteration. Contact entries outside
+scattered into its data array with precomputed indices (np.bincount), far cheaper than
+building a coo matrix every Newton iteration (docs/speed-accuracy.md). Contact entries outside
 the pattern (coupling between different bodies) extend it; the linear solver then
 redoes its symbolic analysis, and only then.
 DOF order: vertex-major, (x, y, z) per vertex, as ipctk uses.
@@ -30,7 +30,7 @@ class Pattern:
         # scatter map for per-tet 12x12 blocks (flattened), -1 where pinned
         key = np.where(keep, cols * self.n + rows, -1)
         pos = np.searchsorted(self.keys, np.where(key >= 0, key, 0))
-        # int32: the kernel's scatter streams this map (T x 144) every assembly, 20 % faster than int64
+        # int32: the kernel's scatter streams this map (T x 144) every assembly, faster than int64
         self.block_pos = np.where(keep, pos, self.nnz).astype(np.int32)  # dump slot at index nnz
         self.version = 0
 

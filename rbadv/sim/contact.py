@@ -22,11 +22,9 @@ import scipy.sparse as sp
 
 CCD_MAX_ITERATIONS = 100_000
 """Tight-Inclusion CCD's iteration cap per query (ipctk's default: 1e7). A query that reaches it
-returns the lower bound of its earliest interval: a smaller, still collision-free step. Measured
-on a stiff box grazing a 4-m triangle ground (tests/sim/test_ccd.py): 17 queries of 8 candidates
-took 31.8 s at the default (up to 8.3 s each) and 1.2 s here, steps smaller by at most 2e-4
-(relative); ordinary queries against that ground (10-100 ms each) return what the default does.
-A cap of 1e4 was 10x faster again but shortened ordinary steps too (by 8e-4)."""
+returns the lower bound of its earliest interval: a smaller, still collision-free step. At the
+default a grazing query can take seconds; at 1e5 ordinary queries return what the default does,
+while lower caps shorten ordinary steps too (docs/reliability.md#6-stability-suite)."""
 
 
 @dataclass

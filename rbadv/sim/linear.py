@@ -6,9 +6,9 @@ the pattern version is unchanged and redoes only the numeric factorisation; ``co
 its factorisations (a factor's identity, for sharing snapshots of it).
 
 CHOLMOD's triangular solves run their BLAS on one thread (:func:`serial_blas`): they are a chain of
-small calls, 2.4-2.6x faster on one thread than on this machine's two, at 2k-9k tets
-(docs/speed-accuracy.md). Its factorisations run on the thread policy's BLAS count, 1 unless
-``RBADV_BLAS_THREADS`` says otherwise (``rbadv.runtime.threads``).
+small calls, for which waking a second thread costs more than it gives (docs/threads.md). Its
+factorisations run on the thread policy's BLAS count, 1 unless ``RBADV_BLAS_THREADS`` says otherwise
+(``rbadv.runtime.threads``).
 """
 from __future__ import annotations
 
@@ -38,9 +38,10 @@ def _blas_libraries() -> list:
 
 def serial_blas(fn):
     """fn(b) with the BLAS libraries on one thread for the call, their counts restored after (a
-    ctypes call per library: threadpoolctl's ``limit`` context costs ~50 us a call). The
-    libraries are those loaded at the first call, CHOLMOD's among them (sksparse loads it before
-    any factorisation)."""
+    ctypes call per library: threadpoolctl's ``limit`` context is slower,
+    docs/speed-accuracy.md#one-factorisation-for-many-steps-2026-12-24-issue-17). The libraries
+    are those loaded at the first call, CHOLMOD's among them (sksparse loads it before any
+    factorisation)."""
     return lambda b: _one_blas_thread(fn, b)
 
 

@@ -17,75 +17,72 @@ from __future__ import annotations
 import time
 
 import numpy as np
-import torch
 
 from rbadv.runtime.errors import SimulationError
 from rbadv.recording.trajectory import Trajectory
-from rbadv.sim.energies import inertia
+from rbadv.sim.forward.collisions import CollisionQueries
 from rbadv.sim.forward.initial_guess import InitialGuess
 from rbadv.sim.integrator import BDFStep
 from rbadv.sim.linear import make_solver
-from rbadv.sim.material import Material, stable_neo_hookean_params
+from rbadv.sim.material import Material
 from rbadv.sim.model import Model
 from rbadv.sim.forward.newton import NewtonSolve
 from rbadv.sim.forward.potential import IncrementalPotential
+from rbadv.sim.forward.stepping import StepPlan
 from rbadv.sim.state import PHASES, State, StepResult, StepTape
 
 
-class Simulator(IncrementalPotential, NewtonSolve, InitialGuess):
-    """Steps a model with one material field."""
+class Simulator:
+    """Steps a model with one material field, composed of its parts: ``potential`` (the
+    incremental potential, ``rbadv.sim.forward.potential``), ``newton`` (the solve,
+    ``forward.newton``), ``start`` (Newton's start and the motion checks, ``forward.initial_guess``),
+    ``collisions`` (the pairs within dhat, ``forward.collisions``) and ``plan`` (the internal
+    steps of an output step, ``forward.stepping``)."""
 
     def __init__(self, model: Model, material: Material):
         material.validate(model.num_tets)
         self.model = model
         self.material = material
         self.opts = model.options
-        self.g = None if self.opts.gravity is None else torch.tensor(self.opts.gravity, dtype=torch.float64)
-        with torch.no_grad():
-            self._set_material(material)
+        self.collisions = CollisionQueries(model.contact)
+        self.potential = IncrementalPotential(model, material, self.collisions)
         self.solver = make_solver(self.opts.linear_solver)
-        self.iterate_hook = None
-        """optional callable(q (N, 3), collision vertices or None) run on every accepted Newton iterate"""
-        self._project = True
+        self.newton = NewtonSolve(self.potential, self.solver)
+        self.start = InitialGuess(model, self.potential.lumped.numpy(), self.potential.k_dmi)
         self._snapshot = None
-        self._col_memo: list = []
-        self._kappa_max = float("inf")
-        from rbadv.sim.forward.stepping import StepPlan
-
         self.plan = StepPlan(self)
 
-    def _set_material(self, m: Material):
-        mdl = self.model
-        mu, lam = stable_neo_hookean_params(m.E, m.nu)
-        self.mu, self.lam = mu.detach(), lam.detach()
-        self.a3 = (m.alpha**3).detach()
-        self.w = (m.rho * m.alpha * mdl.volumes).detach()  # per-tet mass [kg]
-        self.lumped = inertia.lumped_masses(mdl.tets_t, self.w, mdl.num_vertices)
-        self._mass_cache = None
-        self.avg_mass = float(self.lumped.mean())
-        self._strain_scale = float((mdl.volumes * self.a3 * (2.5 * self.mu + self.lam)).sum())
-        # the forward's numpy side: compiled strain kernels and a sparse consistent mass matrix
-        self._k_mu = self.mu.numpy().astype(np.float64)
-        self._k_lam = self.lam.numpy().astype(np.float64)
-        self._k_scale = (mdl.volumes * self.a3).numpy().astype(np.float64)
-        self._k_dmi = np.ascontiguousarray(mdl.dm_inv.numpy())
-        # the inversion barrier's per-tet modulus before the alpha^3 of the scale (None: mu)
-        kb = self.opts.inversion_barrier_stiffness
-        self._k_bmod = None if kb == 0 else (kb / self.a3).numpy().astype(np.float64)
-        # Kelvin-Voigt damping: c_t = V alpha^3 eta per tet (None: undamped, nothing of it runs)
-        self._k_visc = None
-        if m.damped:
-            self._k_visc = (mdl.volumes * self.a3 * m.viscosity.detach()).numpy().astype(np.float64)
-        self.M = inertia.mass_matrix(mdl.tets, self.w.numpy(), mdl.num_vertices)
-        self._lumped_np = self.lumped.numpy()
-        self._gravity_force = None if self.g is None else self._lumped_np[:, None] * self.g.numpy()[None, :]
+    # the potential's quantities that the step plan, the adjoint and the diagnostics read
+    @property
+    def g(self):
+        """gravity (3,) [m/s^2] as a torch tensor (None without gravity)"""
+        return self.potential.g
 
-    def _mass_data(self) -> np.ndarray:
-        """M scattered into the Hessian pattern (cached per pattern version)."""
-        pat = self.model.pattern
-        if self._mass_cache is None or self._mass_cache[0] != pat.version:
-            self._mass_cache = (pat.version, pat.scatter_blocks(inertia.mass_blocks(self.w.numpy())))
-        return self._mass_cache[1]
+    @property
+    def lumped(self):
+        """lumped vertex masses (N,) [kg], a torch tensor"""
+        return self.potential.lumped
+
+    @property
+    def iterate_hook(self):
+        """optional callable(q (N, 3), collision vertices or None) run on every accepted Newton iterate"""
+        return self.newton.iterate_hook
+
+    @iterate_hook.setter
+    def iterate_hook(self, hook) -> None:
+        self.newton.iterate_hook = hook
+
+    def kinetic_energy(self, v: np.ndarray) -> float:
+        """1/2 v^T M v [J] (consistent mass)."""
+        return self.potential.kinetic_energy(v)
+
+    def mechanical_energy(self, q: np.ndarray, v: np.ndarray) -> float:
+        """kinetic + strain + gravitational potential (relative to z = 0) [J]."""
+        return self.potential.mechanical_energy(q, v)
+
+    def min_det_F(self, q: np.ndarray) -> float:
+        """The smallest det F over the tets (negative: an inverted tet)."""
+        return self.potential.min_det_F(q)
 
     # ---------------------------------------------------------------- initial state
     def initial_state(self) -> State:
@@ -103,30 +100,6 @@ class Simulator(IncrementalPotential, NewtonSolve, InitialGuess):
         iv = self.plan.advance(st, schedule=schedule)
         iv.diagnostics["schedule"] = [r.diagnostics["h"] for r in iv.steps]
         return iv.state, iv.diagnostics
-
-    # ---------------------------------------------------------------- contact queries
-    def _touching(self, q, obstacle) -> set:
-        """The pairs of things (bodies, planes, mesh obstacles) with a pair within dhat at q
-        (``ContactSystem.touching_pairs``)."""
-        V, col = self._collisions_at(q, obstacle)
-        return self.model.contact.touching_pairs(col, V)
-
-    def _collisions_at(self, q, obstacle):
-        """(collision vertices, pairs within dhat) at q with the obstacles at ``obstacle``,
-        remembered for the last few positions: a step's start is asked for by the step control,
-        the barrier stiffness and the friction lag, and was the previous step's solution."""
-        for qk, ok, V, col in self._col_memo:
-            if np.array_equal(qk, q) and (ok is None if obstacle is None else ok is not None and
-                                          np.array_equal(ok, obstacle)):
-                return V, col
-        c = self.model.contact
-        V = c.collision_vertices(q, obstacle)
-        col = c.collisions(c.candidates(V), V)
-        self._remember_collisions(q, obstacle, V, col)
-        return V, col
-
-    def _remember_collisions(self, q, obstacle, V, col) -> None:
-        self._col_memo = [(q.copy(), None if obstacle is None else obstacle.copy(), V, col)] + self._col_memo[:3]
 
     # ---------------------------------------------------------------- one internal step
     def bdf_for(self, st: State, h: float) -> BDFStep:
@@ -146,43 +119,43 @@ class Simulator(IncrementalPotential, NewtonSolve, InitialGuess):
         inside the step raises ``StepTooLarge`` with the safe fraction.
         Friction is lagged at q_n; when contact begins inside the step (no pair at q_n, pairs at
         the solution) it is lagged at the frictionless solution and the step solved again."""
-        mdl, o = self.model, self.opts
+        mdl, o, pot = self.model, self.opts, self.potential
         t_start = time.perf_counter()
         timer = {k: 0.0 for k in PHASES}
         bdf = self.bdf_for(st, h)
         t1 = st.t + h
         q_tilde = bdf.predictor(st.q, st.v, st.q_prev, st.v_prev)
         c = mdl.contact
-        obstacle = self._move_obstacles(st, t1) if c is not None else st.obstacle
-        q = self._initial_guess(st, q_tilde, t1, obstacle, approach)
-        if o.inversion_barrier > 0 and self.min_det_F(q) <= 0:
-            q = self._uninverted_guess(st, q)
+        obstacle = self.start.move_obstacles(st, t1) if c is not None else st.obstacle
+        q = self.start.guess(st, q_tilde, t1, obstacle, approach)
+        if o.inversion_barrier > 0 and pot.min_det_F(q) <= 0:
+            q = self.start.uninverted(st, q)
         ctx = dict(q_tilde=q_tilde, q_n=st.q, q_prev=st.q_prev, bdf=bdf, pot=None, fric=None, obstacle=obstacle,
-                   kappa_ip=0.0, kappa_max_ip=np.inf, damp=self._damping_history(bdf, st.q, st.q_prev))
+                   kappa_ip=0.0, kappa_max_ip=np.inf, damp=pot.damping_history(bdf, st.q, st.q_prev))
         kappa_phys = None
         if c is not None:
             tc0 = time.perf_counter()
-            kappa_phys = self._step_kappa(st, q, ctx)
+            kappa_phys = pot.step_kappa(st, q, ctx)
             ctx["kappa_ip"] = bdf.weight * kappa_phys
-            ctx["kappa_max_ip"] = bdf.weight * self._kappa_max
+            ctx["kappa_max_ip"] = bdf.weight * pot.kappa_max
             ctx["pot"] = c.barrier(ctx["kappa_ip"])
             q_lag = st.q
             if o.friction > 0:
-                ctx["fric"] = self._lagged_friction(q_lag, obstacle, ctx["pot"], h)
+                ctx["fric"] = pot.lagged_friction(q_lag, obstacle, ctx["pot"], h)
             timer["contact"] += time.perf_counter() - tc0
         rec = {} if record else None
-        q, info = self._newton(st, q, ctx, timer, rec)
+        q, info = self.newton.solve(st, q, ctx, timer, rec)
         lag_tape = None
         if c is not None and o.friction > 0 and ctx["fric"] is None and info["min_distance_m"] < o.dhat:
             # contact began inside the step: lag the friction at the frictionless solution, solve again
-            fric = self._lagged_friction(q, obstacle, ctx["pot"], h)
+            fric = pot.lagged_friction(q, obstacle, ctx["pot"], h)
             if fric is not None:
                 if record:
                     lag_tape = self._tape(st, q, bdf, ctx, rec, keep_factor, info)
                 q_lag = q
                 ctx = dict(ctx, fric=fric, pot=c.barrier(ctx["kappa_ip"]))
                 rec = {} if record else None
-                q, info2 = self._newton(st, q, ctx, timer, rec)
+                q, info2 = self.newton.solve(st, q, ctx, timer, rec)
                 for k in ("newton_iterations", "factorizations", "cg_iterations"):
                     info2[k] += info[k]
                 info2["alphas"] = info["alphas"] + info2["alphas"]
@@ -194,8 +167,8 @@ class Simulator(IncrementalPotential, NewtonSolve, InitialGuess):
         kappa_out = None
         if c is not None:  # the physical value, exactly, unless the Newton loop doubled it
             kappa_out = kappa_phys if ctx["kappa_ip"] == bdf.weight * kappa_phys else ctx["kappa_ip"] / bdf.weight
-        diag = dict(info, min_det_F=self.min_det_F(q), energy_J=self.mechanical_energy(q, v_new),
-                    dissipated_J=self.damping_work(q, st.q, ctx["damp"]),
+        diag = dict(info, min_det_F=pot.min_det_F(q), energy_J=pot.mechanical_energy(q, v_new),
+                    dissipated_J=pot.damping_work(q, st.q, ctx["damp"]),
                     kappa=kappa_out if kappa_out is not None else 0.0, bdf_order=bdf.order, h=h, weight=bdf.weight)
         total = time.perf_counter() - t_start
         timer["other"] = max(0.0, total - sum(timer[k] for k in PHASES if k != "other"))
@@ -210,20 +183,6 @@ class Simulator(IncrementalPotential, NewtonSolve, InitialGuess):
             tape.q_lag = q_lag if c is not None else None
             tape.lag_tape = lag_tape
         return StepResult(new, diag, tape)
-
-    def _uninverted_guess(self, st: State, q: np.ndarray) -> np.ndarray:
-        """With the inversion barrier, a Newton start that inverts a tet (the rigid fit keeps
-        det F; a CCD-shortened blend or a handle's prescribed motion need not): without
-        handles, the guess moved back along st.q -> q to 0.8 of the first det F = 0 (a point
-        of the CCD-checked segment); with handles, ``StepTooLarge`` (the handles must arrive)."""
-        from rbadv.sim.energies import nh_kernels
-        from rbadv.sim.forward.initial_guess import StepTooLarge
-
-        a = nh_kernels.inversion_free_step(st.q, q - st.q, self.model.tets, self._k_dmi, 1.0)
-        if self.model.handles:
-            raise StepTooLarge(f"step {st.step}: the handles' prescribed motion would invert a tet within the step",
-                               0.5 * a, cause="inversion")
-        return st.q + 0.8 * a * (q - st.q)
 
     def _tape(self, st, q, bdf, ctx, rec, keep_factor, diag) -> StepTape:
         tape = StepTape(bdf=bdf, q_new=q, v_new=bdf.velocity(q, st.q, st.q_prev), q_n=st.q, v_n=st.v,
@@ -244,7 +203,6 @@ class Simulator(IncrementalPotential, NewtonSolve, InitialGuess):
         if self._snapshot is None or self._snapshot[0] != key:
             self._snapshot = (key, self.solver.snapshot())
         return self._snapshot[1]
-
 
     # ---------------------------------------------------------------- rollout
     def rollout(self, steps: int, state: State | None = None, *, progress: bool = False, callback=None,

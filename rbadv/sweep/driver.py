@@ -36,9 +36,9 @@ def init_ray(address: str | None = None) -> bool:
     """Start Ray here (one CPU per core this process may use; never joining a cluster that runs
     here) or connect to ``address``; True if this call did it (the caller then shuts it down).
 
-    No job-level ``runtime_env`` for the thread variables: it made every worker a fresh process
-    (~5 s more per trial start here); each trial applies the thread policy itself, before torch
-    loads, and threadpoolctl limits the numpy OpenBLAS a worker has already loaded."""
+    No job-level ``runtime_env`` for the thread variables: it makes every worker a fresh process
+    (seconds more per trial start: docs/sweeps.md); each trial applies the thread policy itself,
+    before torch loads, and threadpoolctl limits the numpy OpenBLAS a worker has already loaded."""
     os.environ.setdefault("RAY_AIR_NEW_OUTPUT", "0")  # with verbose=0: no boxes and tables on stdout
     os.environ.setdefault("TUNE_WARN_EXCESSIVE_EXPERIMENT_CHECKPOINT_SYNC_THRESHOLD_S", "0")
     import ray

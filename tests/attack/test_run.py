@@ -1,6 +1,6 @@
 """The attack loop (rbadv.attack.run) and its CLI: Adam ascent, files written, checkpoints and resume.
 
-Runs on the tiny test scene of test_gym_env (80 tets, 5 steps: ~0.5 s per iteration here); the
+Runs on the tiny test scene of test_gym_env (80 tets, 5 steps: well under a second per iteration); the
 evaluation at the end is switched off (it runs the scene's long demo).
 """
 from __future__ import annotations

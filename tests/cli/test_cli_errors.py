@@ -30,8 +30,8 @@ def _one_line(r) -> str:
 
 def test_scene_with_a_missing_key_says_missing(tmp_path, capfd):
     """``rbadv simulate`` on a scene whose outcome lacks its body: one line naming the file and
-    ``outcome.body: missing`` (it used to be a 20-line traceback ending in 'None is not a string');
-    with --debug the SceneError itself, traceback and all."""
+    ``outcome.body: missing`` (not a traceback ending in 'None is not a string': docs/reliability.md
+    §3); with --debug the SceneError itself, traceback and all."""
     from rbadv.scene.schema import SceneError
 
     scene = Path(write_tiny_scene(tmp_path))

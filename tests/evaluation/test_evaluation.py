@@ -134,8 +134,8 @@ def test_reference_and_projected_field_move_identically(stages, scene, engine):
     """Identical moments in, identical motion out: the reference and a random field projected
     onto its moments agree to <= 1e-9 m at every sample (all surface points) in both engines.
     (The star has two equal principal moments, which PyBullet's principal frame must handle;
-    the bunny's run in the bin is chaotic enough that MuJoCo turned 1e-16 into 7e-4 m before
-    the engine inputs were rounded to 12 digits.)"""
+    the bunny's run in the bin is chaotic enough to need the engine inputs rounded to 12 digits:
+    docs/reliability.md#5-rigid-engine-notes-measured-moved-here-from-the-docstrings.)"""
     sm = stages[scene]
     mat = resolve_material(sm.scene, "random:7", "small")
     rs_ref = rigid_scene_from_stage(sm)

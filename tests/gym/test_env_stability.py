@@ -1,8 +1,8 @@
 """Stability of the paper scenes through the attacker environment (issue 18), small meshes:
 
-- gymnasium's ``check_env`` at the full construct stage (the issue: ``check_env`` on
-  ``rbadv/Bunny-v0`` raised ``SimulationError`` at step 17 for a random action, and the suite
-  checked one construct step only); every attempt it makes must converge;
+- gymnasium's ``check_env`` at the full construct stage (not one construct step: a random action
+  can fail later in the stage; docs/reliability.md#6-stability-suite); every attempt it makes
+  must converge;
 - a fuzz of random Box actions (``action_space.sample()``, seeded): ``step`` returns a finite
   observation inside the space and a finite reward, and the simulation converges over the whole
   construct stage; each case prints (``-s``) and logs (``RBADV_STABILITY_LOG``) how many
@@ -12,10 +12,9 @@
   with friction 0.3 onto a table (tests/evaluation/test_evaluation.py's ``SPINNING_BOX_SCENE``).
 
 How much runs depends on the profile (tests/stability_profiles.py: ``ENV_FULL_CHECK``,
-``FUZZ_ACTIONS``, ``STIFF_CONSTRUCT``): the default takes 3.2 min on 2 shared cores (load 5-6;
-5 min measured under heavier load); the thorough profile 38 min (load 6-7);
-``RBADV_HYPOTHESIS_PROFILE=thorough`` covers every scene. Cases not run in the current profile
-are skipped with that reason. A case found to fail in the simulator is kept as an
+``FUZZ_ACTIONS``, ``STIFF_CONSTRUCT``; run times: docs/reliability.md#6-stability-suite): the
+default runs the quick scenes, ``RBADV_HYPOTHESIS_PROFILE=thorough`` covers every scene. Cases not
+run in the current profile are skipped with that reason. A case found to fail in the simulator is kept as an
 ``xfail(strict=True)`` with its reproducer (``KNOWN_FAILURES``).
 """
 from __future__ import annotations
@@ -179,9 +178,9 @@ def test_stiff_baseline_completes_the_construct_stage(scene):
 def test_stiff_baseline_completes_the_spinning_box_corner_contact(tmp_path):
     """The issue's corner contact: a 2 cm box tilted (74, 14, 36 deg) and spinning
     ((-4.8, -7.2, -5.2) rad/s), thrown at 0.3 m/s with friction 0.3 onto a table from 5 cm
-    (the issue: the stiff baseline's Newton failed at the first corner contact, 300 iterations,
-    residual 4e-3 m/s): the stiff baseline completes the whole 0.4 s demo, and the box lands (it
-    reaches the table: a pair within dhat)."""
+    (where the stiff baseline's Newton once failed: docs/reliability.md#6-stability-suite): the
+    stiff baseline completes the whole 0.4 s demo, and the box lands (it reaches the table: a pair
+    within dhat)."""
     from tinyscene import SPINNING_BOX_SCENE
 
     path = tmp_path / "spinning-box.toml"

@@ -4,8 +4,8 @@ envs, the adjoint gradient of the reward against central finite differences, mom
 Registered ids run at their small size with one construct step (``max_steps=1``, the same code
 path as the whole stage) where tests/gym/test_env_stability.py does not run them at full length. The gradient tests use a tiny scene written here: an 80-tet ball with
 soft bounds (E in [1e6, 1e8] Pa, so the divergence is well above the Newton tolerance's noise)
-bouncing on a plane for 5 steps, Newton tolerance 1e-8 m/s. Measured: adjoint and central
-differences agree to ~5e-7 (project mode, both step sizes 1e-4 and 1e-5) and ~3e-8 (penalty).
+bouncing on a plane for 5 steps, Newton tolerance 1e-8 m/s; adjoint and central differences
+must agree to 1e-4 (their measured agreement: docs/measurements/tests.md).
 """
 from __future__ import annotations
 

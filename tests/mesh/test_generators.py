@@ -146,9 +146,8 @@ def test_bat_shape_and_handle_vertices(paper_meshes):
 @pytest.mark.parametrize("target", [1500, 9098])
 def test_bat_barrel_faces_on_the_swing_plane_are_vertical(target):
     """Where the bat meets a ball moving in its swing plane (the barrel's +-y sides), the
-    surface is planar quads with normals in the x-y plane: a staggered ring layout put a
-    zig-zag of triangles tilted ~ +-pi/(2n) there, and the rigid engines' single contact took
-    one of them (the ball left 7-14 degrees out of the plane; the FEM's barrier averaged)."""
+    surface is planar quads with normals in the x-y plane: a zig-zag of tilted triangles there
+    would send the rigid engines' single-contact ball out of the plane (docs/scenes.md#bat)."""
     mesh = bat(target_tets=target)
     V, F = mesh.vertices, mesh.faces
     c = V[F].mean(1)
@@ -291,7 +290,8 @@ def test_marching_tetrahedra_sphere():
 
 
 def test_tetgen_volume_bound_is_applied():
-    """A smaller maximum tet volume gives more tets (the shared tetrahedralize ignores it)."""
+    """A smaller maximum tet volume gives more tets (rbadv.mesh.tetgen passes ``fixedvolume``
+    with it, without which the tetgen wrapper ignores the bound)."""
     v, f = geodesic_sphere(0.1, 4)
     coarse = tetrahedralize_bounded(v, f, None)
     fine = tetrahedralize_bounded(v, f, 4 / 3 * np.pi * 0.1**3 / 2000)

@@ -27,7 +27,7 @@ def test_tetrahedralize_honours_max_volume():
     coarse = tetrahedralize(s.vertices, s.faces, max_volume=1e-4)
     fine = tetrahedralize(s.vertices, s.faces, max_volume=1e-6)
     assert fine.num_tets > 5 * coarse.num_tets
-    assert fine.volumes.max() <= 1.5e-6  # TetGen treats the bound loosely (seen: 1.25x)
+    assert fine.volumes.max() <= 1.5e-6  # TetGen treats the bound loosely (docs/measurements/tests.md)
     validate_mesh(fine)
 
 

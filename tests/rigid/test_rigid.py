@@ -34,7 +34,6 @@ from rbadv.rigid.kinematics import (
     quat_normalize,
     quat_to_matrix,
     rigid_from_moments,
-    vector_angle,
 )
 
 ENGINES = ["mujoco", "pybullet"]
@@ -86,7 +85,10 @@ def test_quaternion_helpers_round_trip():
     assert quat_angle(q, a) < 1e-7
     assert abs(quat_angle(a, quat_multiply(quat_from_axis_angle([0, 0, 1], 0.3), a)) - 0.3) < 1e-12
     assert abs(quat_angle(a, quat_multiply(quat_from_axis_angle([1, 2, 3], 1e-9), a)) - 1e-9) < 1e-16
-    assert abs(vector_angle([1, 0, 0], [1, 1, 0]) - np.pi / 4) < 1e-15
+    from rbadv.scene.outcome import angle_between_deg
+
+    assert abs(angle_between_deg([1, 0, 0], [1, 1, 0]) - 45.0) < 1e-13
+    assert abs(angle_between_deg([1, 0, 0], [1, 1e-9, 0]) - np.degrees(1e-9)) < 1e-20  # arccos gives 0 here
     with pytest.raises(ValueError, match="quat"):
         quat_to_matrix([0, 0, 0, 0])
 
@@ -462,8 +464,7 @@ def test_pybullet_clients_are_independent():
 def _spinning_box_scene(duration=0.4):
     """The issue's small body: a 2 cm box, tilted and spinning, thrown with friction 0.3 onto a
     table from 5 cm. At the engines' elastic ends (MuJoCo damping 0, PyBullet restitution 1) both
-    gain energy in it (measured: MuJoCo +17 % over the first contact and +60 % over 0.4 s,
-    PyBullet +11 %)."""
+    gain energy in it (docs/reliability.md#1-rigid-runs-that-stay-physical)."""
     from scipy.spatial.transform import Rotation
 
     a = 0.02

@@ -217,8 +217,8 @@ def test_adjoint_matches_finite_differences(scene, field):
     eps, tol = EPS[field], TOL
     if scene == "extreme":
         # its light, soft regions bounce on the barrier in microsecond internal steps: v0 needs a
-        # small FD step (1e-4 costs 20 % of truncation error), and the forward's convergence is
-        # round-off-limited there (positions of 0.1 m resolve 1e-15 m), measured 1.1e-4 for alpha
+        # small FD step, and the forward's convergence is round-off-limited there (positions of
+        # 0.1 m resolve 1e-15 m), hence the looser tol (docs/measurements/tests.md)
         eps = 1e-6 if field == "v0" else eps
         tol = 3e-4
     adj, fd = c.compare([field], eps=eps)
@@ -282,8 +282,8 @@ def test_initial_position_gradient():
 
 def test_frozen_friction_lag_costs_accuracy():
     """Holding the lagged normal forces and tangent bases constant ("frozen") is far off
-    FD on a sliding block (measured: relative errors 0.3 to 8), while differentiating
-    them ("differentiate", the default) agrees to 1e-4 (measured ~1e-6)."""
+    FD on a sliding block (worse than 1e-2 relative), while differentiating them
+    ("differentiate", the default) agrees to 1e-4 (measured errors: docs/measurements/tests.md)."""
     full = _check("friction")
     frozen = _check("friction", friction_lag="frozen")
     worst = 0.0
@@ -297,7 +297,7 @@ def test_frozen_friction_lag_costs_accuracy():
 
 def test_adaptive_kappa_held_constant_costs_little():
     """With the adaptive barrier stiffness (kappa depends on the masses, not differentiated)
-    the rho and alpha gradients differ from FD by a measured 1e-4 and 6e-5 (bound 1e-3);
+    the rho and alpha gradients stay within 1e-3 of FD (measured: docs/measurements/tests.md);
     E's is unaffected."""
     c = _check("plane_adaptive")
     for field, tol in (("rho", 1e-3), ("alpha", 1e-3), ("E", TOL)):
@@ -309,8 +309,8 @@ def test_checkpoint_mode_gives_the_same_gradient():
     """Checkpointing (keep states only; in backward factorise the exact Hessian, or reuse a
     later step's factor as CG preconditioner while CG converges within 15 iterations)
     reproduces the default mode's gradients to 1e-6 relative, with contact and friction (the two
-    modes' CG solves differ within CG_RTOL = 1e-10 per step, over ~100 adaptive internal steps:
-    measured 7e-8)."""
+    modes' CG solves differ within CG_RTOL = 1e-10 per step, over ~100 adaptive internal steps;
+    measured: docs/measurements/tests.md)."""
     for name in ("friction", "mesh"):
         a = _check(name)
         b = _Check(name, checkpoint=True)
@@ -436,8 +436,8 @@ def test_gradcheck_one_step():
 
     z = [torch.zeros(T, dtype=torch.float64, requires_grad=True) for _ in range(4)]
     hist = [torch.tensor(x, requires_grad=True) for x in (st.q, st.v, st.q_prev, st.v_prev)]
-    # eps = 1e-7 m: the barrier's curvature scale is the gap (~2e-4 m here), and 1e-6 m
-    # already costs ~1e-4 relative truncation error in the q_n column (measured)
+    # eps = 1e-7 m: the barrier's curvature scale is the gap (~2e-4 m here), and a larger eps
+    # costs truncation error in the q_n column (docs/measurements/tests.md)
     for seed in range(3):
         torch.manual_seed(seed)
         assert torch.autograd.gradcheck(f, (*z, *hist), eps=1e-7, atol=1e-4, rtol=1e-4, fast_mode=True)
@@ -456,8 +456,8 @@ def test_residual_and_exact_hessian_are_consistent():
     r = smooth_residual(mdl, bdf, sim.g, t(new.q), t(st.q), t(st.v), t(st.q_prev), t(st.v_prev), mat.E, mat.nu,
                         mat.rho, mat.alpha)
     q_tilde = bdf.predictor(st.q, st.v, st.q_prev, st.v_prev)
-    ref = sim._smooth_gradient(new.q, q_tilde, st.q, bdf.weight)
-    scale = np.abs(sim.M @ (new.q - q_tilde)).max()  # the terms' size (their sum is ~0 at the solution)
+    ref = sim.potential.smooth_gradient(new.q, q_tilde, st.q, bdf.weight)
+    scale = np.abs(sim.potential.M @ (new.q - q_tilde)).max()  # the terms' size (their sum is ~0 at the solution)
     assert np.abs(r.numpy() - ref).max() <= 1e-10 * scale
     pieces = _StepBackward(sim, tape, "differentiate")
     assert pieces.Hc is not None

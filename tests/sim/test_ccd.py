@@ -1,8 +1,8 @@
 """The simulator's CCD (rbadv.sim.contact.ContactSystem.max_step): ipctk's Tight-Inclusion CCD
 with its iteration cap lowered (``CCD_MAX_ITERATIONS``). On a query that reaches the cap the step
 stays collision free and within 1 % of the exact time of impact; on an ordinary query (a vertex
-0.2 mm above the ground moving 1 mm down: 66 ms at the default cap) it is what ipctk's default
-returns."""
+0.2 mm above the ground moving 1 mm down) it is what ipctk's default returns (timings:
+docs/reliability.md#6-stability-suite)."""
 from __future__ import annotations
 
 import numpy as np
@@ -13,8 +13,8 @@ RESCALING = 0.8
 """Tight-Inclusion's conservative rescaling of the time of impact (ipctk's default)"""
 
 # A stiff 6-tet box grazing a 4-m triangle ground (tests/sim/test_stability.py::test_impact_on_ground,
-# one Newton step of a logged example): vertex 0 crosses z = 0 from 7.4e-8 m to -5.5e-8 m. At
-# ipctk's default cap this one query took 8.3 s (capped at 1e5: 70 ms).
+# one Newton step of a logged example): vertex 0 crosses z = 0 from 7.4e-8 m to -5.5e-8 m, a query
+# that reaches the cap (seconds at ipctk's default: docs/reliability.md#6-stability-suite).
 V0 = np.array([[0.39200430835254385, 0.020791161507720993, 7.446582474257557e-08],
                [0.33491411928000236, -0.038401425147391054, 0.06722237848008268],
                [0.38501773232058006, 0.053104945823505376, 0.022516865788756824],

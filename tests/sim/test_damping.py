@@ -108,9 +108,9 @@ def _spin_energies(viscosity):
 def test_free_spinning_body_keeps_its_kinetic_energy():
     """A box spinning at 20 rad/s (and 3 rad/s about a second axis) for 1 s, with a viscosity of
     1e6 Pa s (a relaxation time eta / E of 15 us, restitution ~0.5 for a 1 m/s drop): the damping
-    changes its kinetic energy by < 1e-6 relative and dissipates < 1e-6 of it. (BDF-2 at h = 10 ms
-    itself takes 18 % of this energy over the second, damped or not: the integrator's, not the
-    material's.)"""
+    changes its kinetic energy by < 1e-6 relative to the same run undamped (BDF-2 at h = 10 ms
+    itself takes part of the energy, damped or not: the integrator's loss, not the material's;
+    docs/measurements/tests.md) and dissipates < 1e-6 of it."""
     ke0, dis0 = _spin_energies(0.0)
     ke1, dis1 = _spin_energies(1e6)
     assert np.all(dis0 == 0.0)

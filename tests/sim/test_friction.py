@@ -71,7 +71,7 @@ def test_friction_energy_gradient_hessian_chain(obstacle, regime, speed):
 @pytest.mark.parametrize("order", [1, 2])
 def test_displacement_gain_is_the_velocity_gain(order):
     """The step's friction term is fp(U(q)) / velocity_gain with U = h v(q): its gradient in q is
-    fp's gradient in U and its Hessian velocity_gain times fp's (``Simulator._grad_hess``)."""
+    fp's gradient in U and its Hessian velocity_gain times fp's (``IncrementalPotential.grad_hess``)."""
     bdf = BDFStep(order, H, omega=0.7)
     rng = np.random.default_rng(2)
     q_n, q_prev = rng.standard_normal((2, 5, 3))

@@ -180,7 +180,7 @@ def test_option_range():
 
 
 def test_an_inverting_newton_start_is_pulled_back():
-    """``Simulator._uninverted_guess``: a start that inverts a tet is moved back along the segment
+    """``InitialGuess.uninverted``: a start that inverts a tet is moved back along the segment
     from the step's start to 0.8 of the first det F = 0 (without handles)."""
     from rbadv.sim.model import BodySpec, SimOptions, build_model
     from rbadv.sim.simulator import Material, Simulator
@@ -196,7 +196,7 @@ def test_an_inverting_newton_start_is_pulled_back():
     top = q[:, 2] > 0.05
     q[top, 2] -= 0.15  # the top face through the bottom: every tet inverted
     assert sim.min_det_F(q) < 0
-    g = sim._uninverted_guess(st, q)
-    a = nh_kernels.inversion_free_step(st.q, q - st.q, model.tets, sim._k_dmi, 1.0)
+    g = sim.start.uninverted(st, q)
+    a = nh_kernels.inversion_free_step(st.q, q - st.q, model.tets, sim.potential.k_dmi, 1.0)
     np.testing.assert_allclose(g, st.q + 0.8 * a * (q - st.q))
     assert 0 < sim.min_det_F(g) < 1

@@ -176,8 +176,8 @@ def test_friction_incline(theta_deg, mu, slides):
     t = tr.times
     k = steps // 3  # the block first falls 0.5 mm (drifting along x) onto the plane
     if not slides:
-        # smoothed static friction creeps at ~eps_v (seen 1.4 eps_v while the lagged normal
-        # force settles); sliding here would cover ~0.8 m/s^2 * t^2 / 2 = 1.6 cm
+        # smoothed static friction creeps at ~eps_v while the lagged normal force settles
+        # (docs/measurements/tests.md); sliding here would cover ~0.8 m/s^2 * t^2 / 2 = 1.6 cm
         assert abs(x[-1] - x[k]) < 2e-4 * (t[-1] - t[k])
     else:
         # fit x = x0 + a t^2 / 2 after the block has settled on the plane
@@ -353,7 +353,7 @@ def test_step_end_factorization_changes_no_trajectory():
 
 
 def test_collision_queries_at_a_step_start_are_remembered():
-    """Simulator._collisions_at: the pairs within dhat at q are computed once per position (a
+    """CollisionQueries.at: the pairs within dhat at q are computed once per position (a
     repeat returns the same objects), a moved q gets its own (as many pairs as a fresh broad
     phase finds), and a step's solution is remembered as the next step's start."""
     m = ball(radius=0.05, center=(0, 0, 0.052))
@@ -362,18 +362,18 @@ def test_collision_queries_at_a_step_start_are_remembered():
     st = sim.initial_state()
     for _ in range(20):  # into contact
         st, _ = sim.step(st)
-        V, col = sim._collisions_at(st.q, st.obstacle)
+        V, col = sim.collisions.at(st.q, st.obstacle)
         if len(col):
             break
     assert len(col) > 0
-    V2, col2 = sim._collisions_at(st.q.copy(), st.obstacle)
+    V2, col2 = sim.collisions.at(st.q.copy(), st.obstacle)
     assert col2 is col and V2 is V
     q1 = st.q + np.array([0.0, 0.0, 0.02])  # lifted out of dhat
-    _, col1 = sim._collisions_at(q1, st.obstacle)
+    _, col1 = sim.collisions.at(q1, st.obstacle)
     Vf = c.collision_vertices(q1, st.obstacle)
     assert len(col1) == len(c.collisions(c.candidates(Vf), Vf)) == 0
     new, _ = sim.step(st)
-    assert any(np.array_equal(qk, new.q) for qk, *_ in sim._col_memo)
+    assert any(np.array_equal(qk, new.q) for qk, *_ in sim.collisions._memo)
 
 
 def test_lagged_solve_converges_or_declines():
@@ -420,26 +420,26 @@ def test_line_search_checks_the_slope_within_round_off():
 
 
 def test_gradient_matches_the_newton_gradient():
-    """The line search's slope uses Simulator._gradient: the same gradient as _grad_hess
+    """The line search's slope uses IncrementalPotential.gradient: the same gradient as _grad_hess
     (inertia, strain, gravity, barrier, lagged friction) at a sliding contact state."""
     m = ball(radius=0.05, center=(0, 0, 0.0515))
     sim = _sim([BodySpec("b", m, velocity=np.array([1.0, 0.0, -0.5]))], planes=[Plane(Z, np.zeros(3))], h=0.005,
                friction=0.5)
     seen = []
-    orig = sim._grad_hess
+    orig = sim.potential.grad_hess
 
     def spy(q, ctx, col, V, timer):
         if ctx["fric"] is not None and col is not None and not col.empty() and not seen:
             seen.append(dict(q=q.copy(), ctx=ctx, col=col, V=V))
         return orig(q, ctx, col, V, timer)
 
-    sim._grad_hess = spy
+    sim.potential.grad_hess = spy
     sim.rollout(8)
     assert seen, "no sliding contact state"
     ctx_seen = seen[0]
     g_newton, _ = orig(ctx_seen["q"], ctx_seen["ctx"], ctx_seen["col"], ctx_seen["V"], {k: 0.0 for k in
                                                                                        ("assembly", "contact")})
-    g = sim._gradient(ctx_seen["q"], ctx_seen["ctx"], ctx_seen["col"], ctx_seen["V"])
+    g = sim.potential.gradient(ctx_seen["q"], ctx_seen["ctx"], ctx_seen["col"], ctx_seen["V"])
     np.testing.assert_array_equal(g, g_newton)
 
 

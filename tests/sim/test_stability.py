@@ -39,18 +39,17 @@ within ``GRAD_FD_RTOL`` + the FD noise; over the full ranges the rollout converg
 backward succeeds and the gradients are finite.
 
 Failures found by this suite and reduced to a minimal case are kept at the end of the
-module as ``xfail(strict=True)`` tests (they flip to failures when the simulator is fixed).
+module: as ``xfail(strict=True)`` tests while the simulator fails them (they flip to failures
+when it is fixed), as plain tests once it passes them.
 
 Profiles (tests/stability_profiles.py): the default runs a few derandomised examples per
-property with Newton capped at 60 iterations per step (this module's share of the suite:
-about 40 s of CPU, under 90 s wall on the shared 2 cores);
+property with Newton capped at 60 iterations per step;
 ``RBADV_HYPOTHESIS_PROFILE=thorough`` runs ``THOROUGH_FACTOR`` times as many, with random
 seeds. Each property prints "<name>: <converged>/<examples> examples converged" (``-s``);
 ``--hypothesis-show-statistics`` shows the same per property as hypothesis ``event``s; with
 ``RBADV_STABILITY_LOG=<path>`` every rollout is appended to <path> as a JSON line (scene,
 material, options, outcome) from which it can be rebuilt, and each property's tally too.
-Measured (2 shared cores): default 8 + 8 + 5 + 4 examples, all converged; thorough
-(see docs/reliability.md, §6 "Stability suite").
+Run times and outcomes: docs/reliability.md#6-stability-suite.
 """
 from __future__ import annotations
 
@@ -101,10 +100,8 @@ strain Newton's last step could hold: ``newton_energy_slack``)"""
 ENERGY_CONTACT_RTOL = 1e-3
 """... plus this fraction of |E_0| in contact scenes, where BDF-1 need not dissipate: it
 does for convex potentials only, and the barrier of a point-edge or edge-edge distance is
-not convex. Measured with the simulator of 2d6b714: at most 4.2e-4 |E_0| (a box edge
-hitting the ridge at 3 m/s within one step; 2.5e-3 with a fixed kappa = 1e7), 1.1e-7 over
-206 random contact examples. Before 2d6b714 an adaptive-kappa jump (x23) with pairs
-inside dhat injected up to 1.3e-3 |E_0|: this bound catches that."""
+not convex. It lies above the gains seen with adaptive kappa and below the gain of a kappa jump
+with pairs inside dhat, which it must catch (figures: docs/reliability.md#6-stability-suite)."""
 
 Z = np.array([0.0, 0.0, 1.0])
 BOXES = ((1, 1, 1), (2, 1, 1), (2, 2, 1))
@@ -266,17 +263,17 @@ class Watch:
 
             self.ccd = ipctk.TightInclusionCCD(1e-6, 10_000_000, 1.0)
         sim.iterate_hook = self.on_iterate
-        if m.contact is not None and hasattr(sim, "_initial_guess"):
-            start = sim._initial_guess
+        if m.contact is not None:
+            start = sim.start.guess
 
-            def checked_start(st, q_tilde, t1, obstacle, *args, **kwargs):  # a private method: pass them through
+            def checked_start(st, q_tilde, t1, obstacle, *args, **kwargs):
                 self.obstacle = obstacle
                 q0 = start(st, q_tilde, t1, obstacle, *args, **kwargs)
                 self.prev = st.q.copy()
                 self.check(q0, None, "Newton start")
                 return q0
 
-            sim._initial_guess = checked_start
+            sim.start.guess = checked_start
 
     def on_iterate(self, q, V):
         self.iterates += 1
@@ -327,7 +324,7 @@ def _check_states(sim: Simulator, tr, watch: Watch) -> None:
         assert np.isfinite(dg[key]).all(), f"diagnostics {key} not finite: {dg[key]}"
     assert (dg["residual"] < o.newton_tol).all(), f"a returned step did not converge: {dg['residual']}"
     assert not np.isnan(dg["min_distance_m"]).any() and (dg["min_distance_m"] > 0).all(), dg["min_distance_m"]
-    stiff = torch.from_numpy(sim.a3.numpy() * sim.material.E.detach().numpy() >= E_STIFF_PA)
+    stiff = torch.from_numpy(sim.potential.a3.numpy() * sim.material.E.detach().numpy() >= E_STIFF_PA)
     for k in range(1, tr.num_samples):
         q = tr.positions[k]
         watch.check(q, None, f"state {k}", segment=False)
@@ -500,7 +497,7 @@ def newton_energy_slack(sim: Simulator, v_max: float, stiff: bool) -> float:
     m_tot = float(sim.lumped.sum())
     slack = ENERGY_ATOL_PER_TOL * m_tot * o.newton_tol * max(v_max, 1.0)
     if stiff:
-        k_max = float((sim.material.E.detach() * sim.a3 * sim.model.volumes ** (1.0 / 3.0)).max())
+        k_max = float((sim.material.E.detach() * sim.potential.a3 * sim.model.volumes ** (1.0 / 3.0)).max())
         slack += 1.5 * sim.model.num_vertices * k_max * (o.newton_tol * o.h) ** 2
     return slack
 
@@ -590,7 +587,7 @@ def _ground(kind: str):
         [("ridge", above_ridge)]
 
 
-@converging_property(max_examples=5)  # 60 in the thorough profile; 8 took 232 s of the default suite
+@converging_property(max_examples=5)  # 60 in the thorough profile; 5 keeps the default short (docs/reliability.md)
 def test_impact_on_ground(data):
     """A rotated box (corner-, edge- or face-first) hits a plane, a triangle ground or a
     ridge at up to 30 m/s, head-on or grazing, with or without friction: no intersection
@@ -845,11 +842,9 @@ def _corner_cubes_with_one_stiff_tet(newton_tol: float) -> Simulator:
 
 def test_converged_step_energy_with_a_stiff_tet():
     """Reduced from test_two_bodies_collide: a converged step must not raise the mechanical
-    energy beyond round-off and the kinetic Newton term (no stiff-strain slack). Was a strict
-    xfail (Newton stopped at max |dq| / h < newton_tol with 6.3e-4 J from 4.9e-4 J: the line
-    search took within-round-off trials past the line minimum); with the slope check of
-    ``backtracking_line_search`` the step at newton_tol = 1e-5 ends at the energy of the
-    1e-8 run (1.95e-4 J vs 1.94e-4 J)."""
+    energy beyond round-off and the kinetic Newton term (no stiff-strain slack). It needs the
+    slope check of ``backtracking_line_search``: without it the line search takes
+    within-round-off trials past the line minimum (docs/reliability.md#6-stability-suite)."""
     sim = _corner_cubes_with_one_stiff_tet(1e-5)
     e0 = sim.mechanical_energy(sim.model.rest, sim.model.initial_velocity)
     tr, err = run_checked(sim, 2)

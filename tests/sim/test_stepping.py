@@ -25,9 +25,9 @@ def _sim(bodies, mat_kw=None, planes=(), handles=(), **opts):
 
 def test_adaptive_steps_resolve_the_drop_bounce():
     """A 65 GPa sphere's contact (~0.2 ms) inside a 10 ms step rebounds with whatever BDF-2
-    makes of it (e = 0.44 with fixed steps); the plan resolves it in internal steps (measured
-    e = 0.987; converged 0.989 at step_tol 1.5e-5), keeps the samples on the h grid, grows the
-    step back to h in free flight, and the differentiable rollout takes the same steps."""
+    makes of it (e < 0.6 with fixed steps); the plan resolves it in internal steps (e near the
+    converged 0.99; measured: docs/measurements/tests.md), keeps the samples on the h grid, grows
+    the step back to h in free flight, and the differentiable rollout takes the same steps."""
     from rbadv.sim.adjoint.rollout import differentiable_rollout
 
     e, diags = {}, {}

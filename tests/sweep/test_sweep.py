@@ -216,7 +216,8 @@ def test_random_samples_are_seeded_and_crossed_with_the_grid(tmp_path):
 @pytest.mark.slow
 def test_tradeoff_grid_gives_the_same_json_through_ray(tmp_path):
     """scripts/bench_tradeoff.py on a tiny grid (drop, bdf_order, 200 tets), sequentially and with
-    --ray, both on one thread: the same tradeoff.json bit for bit but for wall times (~2 min)."""
+    --ray, both on one thread: the same tradeoff.json bit for bit but for wall times (minutes:
+    marked slow)."""
     import subprocess
     import sys
 

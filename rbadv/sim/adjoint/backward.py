@@ -143,14 +143,14 @@ class StepBackward:
         sim, mdl, t = self.sim, self.model, self.tape
         pat = mdl.pattern
         data = np.zeros(pat.nnz + 1)
-        nh_kernels.gradient_and_hessian(t.q_new, mdl.tets, sim._k_dmi, sim._k_scale, sim._k_mu, sim._k_lam,
+        nh_kernels.gradient_and_hessian(t.q_new, mdl.tets, sim.potential.k_dmi, sim.potential.k_scale, sim.potential.k_mu, sim.potential.k_lam,
                                         t.bdf.weight, pat.block_pos.reshape(-1, 144), np.zeros_like(t.q_new), data,
-                                        False, mdl.options.inversion_barrier, sim._k_bmod)
-        damp = sim._damping_history(t.bdf, t.q_n, t.q_prev)
+                                        False, mdl.options.inversion_barrier, sim.potential.k_bmod)
+        damp = sim.potential.damping_history(t.bdf, t.q_n, t.q_prev)
         if damp is not None:
-            damping.gradient_and_hessian(t.q_new, mdl.tets, sim._k_dmi, sim._k_visc, damp[0], damp[1], t.bdf.weight,
+            damping.gradient_and_hessian(t.q_new, mdl.tets, sim.potential.k_dmi, sim.potential.k_visc, damp[0], damp[1], t.bdf.weight,
                                          pat.block_pos.reshape(-1, 144), np.zeros_like(t.q_new), data, False)
-        data = data[:pat.nnz] + sim._mass_data()
+        data = data[:pat.nnz] + sim.potential.mass_data()
         if self.Hc is not None:
             data = pat.add_sparse(data, self.Hc)
         return pat.matrix(data)
@@ -162,8 +162,8 @@ class StepBackward:
         t = self.tape
         ctx = dict(q_tilde=t.bdf.predictor(t.q_n, v_n, t.q_prev, v_prev), q_n=t.q_n, q_prev=t.q_prev, bdf=t.bdf,
                    pot=t.pot, fric=t.fric, obstacle=t.obstacle,
-                   damp=self.sim._damping_history(t.bdf, t.q_n, t.q_prev))
-        _, data = self.sim._grad_hess(t.q_new, ctx, t.col, t.V, {k: 0.0 for k in PHASES})
+                   damp=self.sim.potential.damping_history(t.bdf, t.q_n, t.q_prev))
+        _, data = self.sim.potential.grad_hess(t.q_new, ctx, t.col, t.V, {k: 0.0 for k in PHASES})
         return self.model.pattern.matrix(data)
 
     def friction_vjp(self, y: np.ndarray):

@@ -35,8 +35,8 @@ def deformation_gradient(q: torch.Tensor, tets: torch.Tensor, dm_inv: torch.Tens
 
 
 def det3(F: torch.Tensor) -> torch.Tensor:
-    """det of a batch of 3x3 matrices by the triple product (torch.linalg.det's batched LU
-    is ~100x slower on small batches here)."""
+    """det of a batch of 3x3 matrices by the triple product (torch.linalg.det's batched LU is
+    far slower on small batches: docs/speed-accuracy.md)."""
     return (F[:, :, 0] * torch.linalg.cross(F[:, :, 1], F[:, :, 2], dim=-1)).sum(-1)
 
 

@@ -333,7 +333,7 @@ def _tet_block(q, tets, dm_inv, scale, mu, lam, weight, project, jhat, bmod, t, 
         cc = lt * (Js - 1.0) - mt + bmod[t] * b1
         fs2 = lt + bmod[t] * b2
         kk = cc + Js * fs2
-    else:  # stable Neo-Hookean alone, in the arithmetic it always had (results unchanged to the bit)
+    else:  # stable Neo-Hookean alone, in its own arithmetic (so runs without the barrier keep their bits)
         cc = lt * (Js - 1.0) - mt
         fs2 = lt
         kk = lt * (2.0 * Js - 1.0) - mt

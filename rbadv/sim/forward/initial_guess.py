@@ -1,4 +1,4 @@
-"""Where a step's Newton solve starts, and whether the step can start at all (``Simulator``'s part).
+"""Where a step's Newton solve starts, and whether the step can start at all.
 
 The start is each body's rigid fit to its BDF predictor (a stiff body then starts on its rigid
 manifold), moved along CCD-checked paths: prescribed motions (handles, kinematic obstacles) that
@@ -11,6 +11,7 @@ from __future__ import annotations
 import numpy as np
 
 from rbadv.runtime.errors import SimulationError
+from rbadv.sim.energies import nh_kernels
 from rbadv.sim.state import State
 
 
@@ -26,15 +27,22 @@ class StepTooLarge(SimulationError):
 
 
 class InitialGuess:
-    """Newton's start and the step's motion checks: mixed into ``rbadv.sim.simulator.Simulator``."""
+    """Newton's start and the step's motion checks for one model (``lumped``: its lumped vertex
+    masses (N,) [kg], the rigid fit's weights)."""
 
-    def _rigid_fit(self, q_n: np.ndarray, q_tilde: np.ndarray, handles) -> np.ndarray:
+    def __init__(self, model, lumped: np.ndarray, k_dmi: np.ndarray):
+        self.model = model
+        self.lumped = np.asarray(lumped, dtype=np.float64)
+        self.k_dmi = k_dmi
+        """the tets' inverse rest shapes (T, 3, 3), for the inversion check of ``uninverted``"""
+
+    def rigid_fit(self, q_n: np.ndarray, q_tilde: np.ndarray, handles) -> np.ndarray:
         """Each body moved by the rigid motion that best fits its BDF predictor q~ (mass-weighted
         shape matching), or for a handle-driven body the one that best maps its handle vertices
         onto their prescribed positions; each keeps its current deformation."""
         mdl = self.model
         q0 = q_n.copy()
-        m = self.lumped.numpy()
+        m = self.lumped
         for s, e in mdl.body_vertex_ranges:
             own = [(ids, tgt) for ids, tgt in handles if s <= ids[0] < e]
             if own:
@@ -49,7 +57,7 @@ class InitialGuess:
             q0[s:e] = (q_n[s:e] - cs) @ R.T + cd
         return q0
 
-    def _initial_guess(self, st: State, q_tilde: np.ndarray, t1: float, obstacle, approach: set | None) -> np.ndarray:
+    def guess(self, st: State, q_tilde: np.ndarray, t1: float, obstacle, approach: set | None) -> np.ndarray:
         """Newton's start: the rigid fit (``_rigid_fit``; a stiff body then starts on its rigid
         manifold, where a linear start makes Newton crawl). Contact scenes move the
         handle-driven bodies first, then the free ones, each along a CCD-checked path: a free
@@ -57,14 +65,14 @@ class InitialGuess:
         handle vertices, and if even that collides the step raises ``StepTooLarge``."""
         mdl = self.model
         handles = [(ids, motion(t1, mdl.rest[ids])) for ids, motion in mdl.handles]
-        q_fit = self._rigid_fit(st.q, q_tilde, handles)
+        q_fit = self.rigid_fit(st.q, q_tilde, handles)
         for ids, tgt in handles:
             q_fit[ids] = tgt
         c = mdl.contact
         if c is None:
             return q_fit
         if approach is not None:
-            self._check_approach(st, q_fit, obstacle, approach)
+            self.check_approach(st, q_fit, obstacle, approach)
         driven = np.zeros(mdl.num_vertices, bool)
         for s, e in mdl.body_vertex_ranges:
             if any(s <= ids[0] < e for ids, _ in handles):
@@ -92,7 +100,7 @@ class InitialGuess:
             start = target
         return start
 
-    def _check_approach(self, st: State, q_fit: np.ndarray, obstacle, touching: set) -> None:
+    def check_approach(self, st: State, q_fit: np.ndarray, obstacle, touching: set) -> None:
         """The approach limit: bodies that touch nothing follow their rigid fit, the others stay;
         if that path reaches contact inside the step (CCD fraction a < 1), raise ``StepTooLarge``
         with half of it, so that the step closes at most half the gap and a stiff impact
@@ -113,7 +121,18 @@ class InitialGuess:
         if a < 1.0:
             raise StepTooLarge(f"step {st.step}: contact begins inside the step", 0.5 * a, cause="approach")
 
-    def _move_obstacles(self, st: State, t1: float):
+    def uninverted(self, st: State, q: np.ndarray) -> np.ndarray:
+        """With the inversion barrier, a Newton start that inverts a tet (the rigid fit keeps
+        det F; a CCD-shortened blend or a handle's prescribed motion need not): without
+        handles, the guess moved back along st.q -> q to 0.8 of the first det F = 0 (a point
+        of the CCD-checked segment); with handles, ``StepTooLarge`` (the handles must arrive)."""
+        a = nh_kernels.inversion_free_step(st.q, q - st.q, self.model.tets, self.k_dmi, 1.0)
+        if self.model.handles:
+            raise StepTooLarge(f"step {st.step}: the handles' prescribed motion would invert a tet within the step",
+                               0.5 * a, cause="inversion")
+        return st.q + 0.8 * a * (q - st.q)
+
+    def move_obstacles(self, st: State, t1: float):
         mdl = self.model
         if not any(ob.motion is not None for ob in mdl.mesh_obstacles):
             return st.obstacle

@@ -61,9 +61,18 @@ def lagged_solve(A, b: np.ndarray, precond, max_iter: int, rtol: float = LAGGED_
 
 
 class NewtonSolve:
-    """The Newton loop of a step: mixed into ``rbadv.sim.simulator.Simulator``."""
+    """The Newton loop of a step on one incremental potential with one linear solver."""
 
-    def _newton(self, st: State, q: np.ndarray, ctx: dict, timer: dict, rec: dict | None):
+    def __init__(self, potential, solver):
+        self.potential = potential
+        self.model = potential.model
+        self.opts = potential.opts
+        self.collisions = potential.collisions
+        self.solver = solver
+        self.iterate_hook = None
+        """optional callable(q (N, 3), collision vertices or None) run on every accepted iterate"""
+
+    def solve(self, st: State, q: np.ndarray, ctx: dict, timer: dict, rec: dict | None):
         """Projected Newton from q; returns (q, info). rec (when recording) receives the final
         iterate's barrier, collisions and collision vertices. The solver then holds the last
         factorisation: of exactly that iterate's matrix when Newton factorised it, or with
@@ -84,13 +93,13 @@ class NewtonSolve:
             tc0 = time.perf_counter()
             if c is not None:
                 if carried is None:  # (the step's start may have asked already: the barrier stiffness)
-                    V, col = self._collisions_at(q, ctx["obstacle"])
+                    V, col = self.collisions.at(q, ctx["obstacle"])
                 else:  # the line search's accepted trial: its pairs came from the CCD sweep's
                     # candidates, a superset of those within dhat anywhere on the segment
                     V, col = carried
                 min_d = c.min_distance(col, V)
             timer["contact"] += time.perf_counter() - tc0
-            grad, Hdata = self._grad_hess(q, ctx, col, V, timer)
+            grad, Hdata = self.potential.grad_hess(q, ctx, col, V, timer)
             tc0 = time.perf_counter()
             A = mdl.pattern.matrix(Hdata)
             timer["assembly"] += time.perf_counter() - tc0
@@ -105,7 +114,7 @@ class NewtonSolve:
                 if x is not None:
                     dq_free = -x
             if dq_free is None:
-                self._factorize(A, st, it, timer)
+                self.factorize(A, st, it, timer)
                 factorizations += 1
                 factored = True
                 tc0 = time.perf_counter()
@@ -136,17 +145,17 @@ class NewtonSolve:
                     raise SimulationError(f"step {st.step}: CCD allows no motion (stuck at contact)",
                                           diagnostics=dict(iteration=it, min_distance_m=min_d, cause="ccd"))
             if o.inversion_barrier > 0:  # no iterate inverts a tet (the barrier's energy is inf there)
-                a_inv = nh_kernels.inversion_free_step(q, dq, mdl.tets, self._k_dmi, 1.0)
+                a_inv = nh_kernels.inversion_free_step(q, dq, mdl.tets, self.potential.k_dmi, 1.0)
                 if a_inv < 1.0:
                     alpha = min(alpha, 0.8 * a_inv)
                 if alpha <= 0:
                     raise SimulationError(f"step {st.step}: a tet is at det F = 0 (inversion barrier)",
                                           diagnostics=dict(iteration=it, cause="inversion"))
             tc0 = time.perf_counter()
-            e0 = self._energy(q, ctx, col, V)
+            e0 = self.potential.energy(q, ctx, col, V)
             slope = float((grad * dq).sum())
             # energy differences below this are round-off (the strain energy is a sum of O(mu V) terms)
-            e_round = 1e-13 * (abs(e0) + wgt * self._strain_scale)
+            e_round = 1e-13 * (abs(e0) + wgt * self.potential.strain_scale)
 
             def trial(a):
                 qa = q + a * dq
@@ -155,11 +164,11 @@ class NewtonSolve:
                     cola = c.collisions(sweep, Va)
                 else:
                     Va = cola = None
-                return self._energy(qa, ctx, cola, Va), (qa, Va, cola)
+                return self.potential.energy(qa, ctx, cola, Va), (qa, Va, cola)
 
             def slope_at(a, payload):
                 qa, Va, cola = payload
-                return float((self._gradient(qa, ctx, cola, Va) * dq).sum())
+                return float((self.potential.gradient(qa, ctx, cola, Va) * dq).sum())
 
             found = backtracking_line_search(trial, e0, slope, e_round, alpha, slope_at)
             timer["line_search"] += time.perf_counter() - tc0
@@ -167,7 +176,7 @@ class NewtonSolve:
                 raise SimulationError(f"step {st.step}: line search failed (no decrease along the Newton direction;"
                                       f" residual {res:.3g} m/s)",
                                       diagnostics=dict(iteration=it, residual=res, min_distance_m=min_d,
-                                                       cause="line_search", **self._stall_report(q, ctx, col, V, dq)))
+                                                       cause="line_search", **self.stall_report(q, ctx, col, V, dq)))
             alpha, (q, Vt, colt) = found
             carried = None if c is None else (Vt, colt)
             alphas.append(alpha)
@@ -188,20 +197,20 @@ class NewtonSolve:
         if not converged:
             raise SimulationError(f"step {st.step} (t = {st.t + h:.4g} s, h = {h:.3g} s): Newton did not converge in"
                                   f" {o.max_newton_iterations} iterations (residual {res:.3g} m/s, tol {o.newton_tol:g})",
-                                  diagnostics=dict(info, cause="newton", **self._stall_report(q, ctx, col, V, None)))
+                                  diagnostics=dict(info, cause="newton", **self.stall_report(q, ctx, col, V, None)))
         if not factored and o.step_end_factorization:
             # a step ends with its converged matrix factorised, recorded or not: the adjoint's exact
             # preconditioner, the next step's CG preconditioner, and one arithmetic for both runs
-            self._factorize(A, st, it, timer)
+            self.factorize(A, st, it, timer)
             factorizations += 1
             info["factorizations"] = factorizations
         if c is not None:  # the next step starts here
-            self._remember_collisions(q, ctx["obstacle"], V, col)
+            self.collisions.remember(q, ctx["obstacle"], V, col)
         if rec is not None:
             rec.update(pot=ctx["pot"], col=col, V=V)
         return q, info
 
-    def _factorize(self, A, st: State, it: int, timer: dict) -> None:
+    def factorize(self, A, st: State, it: int, timer: dict) -> None:
         tc0 = time.perf_counter()
         try:
             self.solver.factorize(A, self.model.pattern.version)
@@ -210,18 +219,18 @@ class NewtonSolve:
                                   diagnostics=dict(iteration=it, cause="factorisation")) from exc
         timer["factorization"] += time.perf_counter() - tc0
 
-    def _stall_report(self, q, ctx, col, V, dq) -> dict:
+    def stall_report(self, q, ctx, col, V, dq) -> dict:
         """Where a failed solve stalls: the vertex with the largest residual force, its body, and
         the size of each term's gradient there (inertia, strain+gravity, barrier, friction) [kg m]."""
         mdl, c = self.model, self.model.contact
         w = ctx["bdf"].weight
-        g_in = self.M @ (q - ctx["q_tilde"])
-        g_el = self._smooth_gradient(q, ctx["q_tilde"], ctx["q_n"], w, ctx.get("damp")) - g_in
+        g_in = self.potential.M @ (q - ctx["q_tilde"])
+        g_el = self.potential.smooth_gradient(q, ctx["q_tilde"], ctx["q_n"], w, ctx.get("damp")) - g_in
         g_b = np.zeros_like(q) if c is None or col is None or col.empty() else c.barrier_grad(ctx["pot"], col, V)
         g_f = np.zeros_like(q)
         if c is not None and ctx["fric"] is not None:
             fp, tcol = ctx["fric"][:2]
-            g_f = c.to_full_grad(fp.gradient(tcol, c.mesh, self._friction_U(q, ctx)))
+            g_f = c.to_full_grad(fp.gradient(tcol, c.mesh, self.potential.friction_U(q, ctx)))
         total = g_in + g_el + g_b + g_f
         total[mdl.free_index.reshape(-1, 3)[:, 0] < 0] = 0.0
         i = int(np.argmax(np.abs(total).max(1)))

@@ -151,7 +151,7 @@ class StepPlan:
             if r is not None:
                 r.state.wrenches = []  # free flight: the next FEM step's wrench is predicted as gravity
             else:
-                touching = sim._touching(cur.q, cur.obstacle) if check_approach else None
+                touching = sim.collisions.touching(cur.q, cur.obstacle) if check_approach else None
                 check_approach = adaptive
                 try:
                     r = sim.solve_step(cur, h, record=record, keep_factor=keep_factor, approach=touching)
