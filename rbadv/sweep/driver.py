@@ -93,6 +93,11 @@ def _on_trial_end(trial, status: str, error: str | None) -> None:
         return
     try:
         point = trial.config["point"]
+        if _collected(Path(out), point["name"]):
+            # collected before an interruption that came before Tune saved the trial as ended: a
+            # resume may report it again (or re-run it from an earlier checkpoint); the sweep's
+            # record and run folder stay as they are, and it is not news
+            return
         rec = collect_trial(Path(out), point, trial.checkpoint, status, error)
         rows = write_tables(Path(out))
         done = sum(r["status"] != PENDING for r in rows)
@@ -118,8 +123,7 @@ def collect_trial(out: Path, point: dict, checkpoint, status: str, error: str | 
     name = point["name"]
     dest = out / "runs" / name
     rec_path = out / "trials" / f"{name}.json"
-    old = _read_json(rec_path)
-    if not (old and old.get("status") == FINISHED and (dest / "summary.json").is_file()):
+    if not _collected(out, name):
         if checkpoint is not None:
             part = out / "runs" / f".{name}.partial"
             if part.exists():
@@ -140,6 +144,12 @@ def collect_trial(out: Path, point: dict, checkpoint, status: str, error: str | 
         _write_json(rec_path, dict(name=name, index=point["index"], status=status, error=error,
                                    checkpoint=getattr(checkpoint, "path", None), recorded=time.time()))
     return row(out, point)
+
+
+def _collected(out: Path, name: str) -> bool:
+    """Whether trial ``name`` is recorded as finished in ``out`` with its run folder's summary."""
+    rec = _read_json(out / "trials" / f"{name}.json")
+    return bool(rec and rec.get("status") == FINISHED and (out / "runs" / name / "summary.json").is_file())
 
 
 def _complete(run: Path) -> bool:
