@@ -34,12 +34,10 @@ from pathlib import Path
 import numpy as np
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from rbadv.mesh.tetmesh import TetMesh, orient_tets  # noqa: E402
-from rbadv.sim.adjoint.rollout import differentiable_rollout  # noqa: E402
-from rbadv.sim.model import BodySpec, Plane, SimOptions, build_model  # noqa: E402
-from rbadv.sim.simulator import Material, Simulator  # noqa: E402
+from rbadv.mesh.tetmesh import TetMesh, orient_tets
+from rbadv.sim.adjoint.rollout import differentiable_rollout
+from rbadv.sim.model import BodySpec, Plane, SimOptions, build_model
+from rbadv.sim.simulator import Material, Simulator
 
 RADIUS = 0.121
 

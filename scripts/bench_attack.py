@@ -17,7 +17,6 @@ factorizations, factorization_ms_median, peak_rss_mb, factor_reuse_cg, newton_cg
 from __future__ import annotations
 
 import argparse
-import json
 import multiprocessing as mp
 import resource
 import sys
@@ -89,12 +88,17 @@ def _measure(scene: str, size: str, seed: int, profile: str | None = None, reuse
 
 
 def _bench_sim(tets: int, reuse: int | None) -> dict:
-    sys.path.insert(0, str(REPO / "scripts"))
-    import bench_sim
+    """scripts/bench_sim.py's drop in this process (its JSON also kept in logs/bench_attack_sim.json)."""
+    from rbadv.bench.drop_timing import time_drop
+    from rbadv.recording.atomic import write_json
 
     out = REPO / "logs" / "bench_attack_sim.json"
-    bench_sim.main(["--tets", str(tets), "--json", str(out)] + ([] if reuse is None else ["--factor-reuse-cg", str(reuse)]))
-    return json.loads(out.read_text())
+    rec = time_drop(tets, factor_reuse_cg=reuse)
+    write_json(out, rec)
+    for k, v in rec.items():
+        print(f"{k:>34}: {v}")
+    print(f"wrote {out}", file=sys.stderr)
+    return rec
 
 
 def main(argv=None) -> int:

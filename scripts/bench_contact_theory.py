@@ -151,6 +151,7 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     from tqdm import tqdm
 
+    from rbadv.bench.harness import write_json_and_png
     from rbadv.recording.atomic import write_json
 
     args.json.parent.mkdir(parents=True, exist_ok=True)
@@ -214,9 +215,8 @@ def main(argv=None) -> int:
             result["steps"] = dict(viscosity=args.viscosity, tets=args.speed_tets, runs=rows)
             write_json(args.json, result)
         log(f"[steps] adaptive (output {args.damped_sample:g} s): e {rows[0]['restitution']:.4f}")
-    write_json(args.json, result)
-    plot(result, args.json.with_suffix(".png"))
-    log(f"wrote {args.json} and {args.json.with_suffix('.png')}")
+    _, png = write_json_and_png(args.json, result, plot)
+    log(f"wrote {args.json} and {png}")
     return 0
 
 

@@ -88,11 +88,9 @@ def main(argv=None) -> int:
         factorization_exponent=fit_exponent(tets, [r["factorization_ms_median"] for r in runs]),
     )
     result["iteration_grows_no_faster"] = result["iteration_exponent"] <= result["factorization_exponent"]
-    from rbadv.recording.atomic import write_json
+    from rbadv.bench.harness import write_json_and_png
 
-    args.json.parent.mkdir(parents=True, exist_ok=True)
-    write_json(args.json, result, indent=2)
-    plot(result, args.json.with_suffix(".png"))
+    write_json_and_png(args.json, result, plot, indent=2)
     for r in runs:
         print(f"{r['tets']:>7} tets: iteration {r['per_iteration_ms_median']:8.1f} ms, factorisation "
               f"{r['factorization_ms_median']:8.1f} ms, ratio {r['per_iteration_over_factorization']:.2f}, "

@@ -21,10 +21,8 @@ from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from rbadv.mesh.tetmesh import TetMesh, orient_tets  # noqa: E402
-from rbadv.recording.trajectory import RigidTrajectory, Trajectory  # noqa: E402
+from rbadv.mesh.tetmesh import TetMesh, orient_tets
+from rbadv.recording.trajectory import RigidTrajectory, Trajectory
 
 
 def ball_mesh(target_vertices: int = 1820, radius: float = 0.1) -> TetMesh:

@@ -21,12 +21,10 @@ from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from rbadv.field.material_field import MaterialBounds, MaterialField  # noqa: E402
-from rbadv.mesh.tetmesh import TetMesh, orient_tets  # noqa: E402
-from rbadv.moments.matrix import body_size, moment_matrix  # noqa: E402
-from rbadv.moments.projection import mass_bounds, project_material_field, project_moments  # noqa: E402
+from rbadv.field.material_field import MaterialBounds, MaterialField
+from rbadv.mesh.tetmesh import TetMesh, orient_tets
+from rbadv.moments.matrix import body_size, moment_matrix
+from rbadv.moments.projection import mass_bounds, project_material_field, project_moments
 
 
 def sphere_mesh(target_tets: int, radius: float = 0.121) -> TetMesh:

@@ -7,8 +7,8 @@
 The case is ``scripts/bench_tradeoff.py``'s drop: a sphere r = 0.121 m (rbadv's ~300-tet mesh from
 ``rbadv.sim.drop.sphere_mesh``), E = 6.5e10 Pa, nu = 0.3, rho = 2500 kg/m^3, lowest point 2 cm above
 the plane z = 0, every vertex moving down at 5 m/s, gravity -9.8 m/s^2, no friction, 0.25 s. The
-converged answer is bench_tradeoff's explicit peer (symplectic Euler, same mesh, stable Neo-Hookean,
-lumped mass, penalty plane 1e9 N/m) at its finest step. Every simulator gets the same vertices and
+converged answer is the explicit peer (``rbadv.bench.explicit_peer``: symplectic Euler, same mesh, stable
+Neo-Hookean, lumped mass, penalty plane 1e9 N/m) at its finest step. Every simulator gets the same vertices and
 tets (exported as .npz and .vtu beside the JSON), the same material (Lame pair passed so that the small-
 strain E and nu are the case's, whatever internal mapping the peer's energy uses), the same initial
 state. Each peer runs in a subprocess of ``--peer-python`` (a separate venv: the peers must not
@@ -44,7 +44,7 @@ SAMPLE_DT = 2e-5  # [s] CoM sampling for the restitution and the trajectory plot
 
 
 # ----------------------------------------------------------------------------------------------
-# helpers shared by both sides (numpy only: the worker side runs in the peer venv, without rbadv)
+# the workers' helpers, self-contained (numpy only): they run in the peer venv's interpreter, without rbadv
 # ----------------------------------------------------------------------------------------------
 def lame(E, nu):
     return E / (2 * (1 + nu)), E * nu / ((1 + nu) * (1 - 2 * nu))
@@ -577,14 +577,13 @@ def _times(tr, h):
 def reference(tets: int, dt: float) -> dict:
     import torch
 
-    sys.path.insert(0, str(Path(__file__).resolve().parent))
-    import bench_tradeoff
+    from rbadv.bench.explicit_peer import explicit_peer
 
     torch.set_num_threads(1)
-    print(f"[reference] bench_tradeoff.explicit_peer, dt = {dt:g} s ({int(round(CASE['duration'] / dt))} steps)",
+    print(f"[reference] rbadv.bench.explicit_peer, dt = {dt:g} s ({int(round(CASE['duration'] / dt))} steps)",
           file=sys.stderr, flush=True)
-    r = bench_tradeoff.explicit_peer(tets, dt, duration=CASE["duration"])
-    r["source"] = "scripts/bench_tradeoff.py explicit_peer (symplectic Euler, penalty plane 1e9 N/m)"
+    r = explicit_peer(tets, dt, duration=CASE["duration"])
+    r["source"] = "rbadv.bench.explicit_peer (symplectic Euler, penalty plane 1e9 N/m)"
     return r
 
 
@@ -749,7 +748,6 @@ def main(argv=None) -> int:
         finish(res, [], args.json, resummarise=True)
         return 0
     CASE["duration"] = args.duration
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
     from rbadv.sim.drop import sphere_mesh
 
     out_dir = args.json.parent

@@ -4,9 +4,9 @@ A sphere (stable Neo-Hookean, E = 65 GPa) dropped at 5 m/s onto a plane, 0.25 s,
 samples every h. Adaptive runs over ``--tols`` at each output step in ``--hs``; plain fixed
 steps at each h; the converged answer is the adaptive run at the smallest tolerance (its
 internal steps resolve the contact, so the output h does not enter); the explicit peer
-(``bench_tradeoff.explicit_peer``, symplectic Euler at 2 us) read off the same 10 ms samples
+(``rbadv.bench.explicit_peer``, symplectic Euler at 2 us) read off the same 10 ms samples
 as a check from another integrator. Per run: restitution of the first impact (parabolas
-meeting, ``bench_impacts.restitution``), the sampled rebound speed / 5 m/s (the peer's measure),
+meeting, ``rbadv.bench.impacts.restitution``), the sampled rebound speed / 5 m/s (the peer's measure),
 final centre of mass, wall time, internal steps, Newton iterations. Writes JSON and a PNG:
 
     python scripts/bench_step_tol.py --json logs/step_tol/drop.json
@@ -20,8 +20,10 @@ from pathlib import Path
 
 import numpy as np
 
+from rbadv.bench.explicit_peer import explicit_peer
+from rbadv.bench.impacts import restitution
+
 REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO / "scripts"))
 
 TOLS = (6.4e-2, 1.6e-2, 4e-3, 1e-3, 2.5e-4)
 HS = (1e-2, 2.5e-3)
@@ -29,8 +31,6 @@ CONVERGED_TOL = 1.5e-5
 
 
 def run(tets: int, h: float, duration: float, **opts) -> dict:
-    from bench_impacts import restitution
-
     from rbadv.scene.outcome import rigid_motion
     from rbadv.sim.drop import drop_simulator
     from rbadv.sim.model import SimOptions
@@ -59,8 +59,6 @@ def main(argv=None) -> int:
     ap.add_argument("--json", type=Path, default=REPO / "logs" / "step_tol" / "drop.json")
     args = ap.parse_args(argv)
     from tqdm import tqdm
-
-    from bench_tradeoff import explicit_peer
 
     from rbadv.recording.atomic import savefig, write_json
     from rbadv.runtime.threads import apply_thread_policy

@@ -8,7 +8,7 @@ iterations, and the error against a converged reference (smallest h, finest mesh
 tightest tolerance) in final centre of mass, orientation, post-impact velocity and the
 value of the undirected attack objective for a fixed random moment-projected field.
 A peer simulator runs the same drop test side by side: an explicit (symplectic Euler)
-FEM with penalty contact on the same mesh and material law, swept over its step.
+FEM with penalty contact on the same mesh and material law (``rbadv.bench.explicit_peer``), swept over its step.
 Writes logs/tradeoff/tradeoff.json and PNG plots (error vs wall time per knob, Pareto front).
 ``--ray`` runs every point of the grid (references included) as one Ray Tune trial through
 ``rbadv.sweep.run_calls`` (the path ``rbadv sweep`` takes; ``--address`` for a cluster) and writes
@@ -23,6 +23,8 @@ import time
 from pathlib import Path
 
 import numpy as np
+
+from rbadv.bench.explicit_peer import explicit_peer
 
 DEFAULTS = dict(h=0.01, bdf_order=2, newton_tol=1e-5, dhat=1e-3, kappa="adaptive", linear_solver="auto",
                 contact_window=False, size=1.0)
@@ -119,59 +121,6 @@ def _errors(p: dict, ref: dict) -> dict:
     if "objective" in p:
         e["objective_rel"] = abs(p["objective"] - ref["objective"]) / max(abs(ref["objective"]), 1e-300)
     return e
-
-
-def explicit_peer(base_tets: int, dt: float, *, k_penalty: float = 1e9, duration: float = 0.25,
-                  sample_dt: float | None = None) -> dict:
-    """Peer simulator: explicit symplectic-Euler FEM (same mesh, stable Neo-Hookean forces,
-    consistent-mass lumped) with a penalty plane, on the drop test. Returns timings and
-    the final centre-of-mass state; with ``sample_dt`` also the restitution read off samples
-    every sample_dt [s] (``restitution_sampled``: largest sampled com rebound speed / 5 m/s,
-    as the implicit runs' output samples give it)."""
-    import torch
-
-    from rbadv.sim.material import stable_neo_hookean_params
-    from rbadv.sim.drop import sphere_mesh
-    from rbadv.sim.energies import neo_hookean as nh
-
-    m = sphere_mesh(0.121, base_tets)
-    x = m.vertices - [0, 0, m.vertices[:, 2].min() - 0.02]
-    rest = torch.tensor(x)
-    tets = torch.tensor(m.tets)
-    dmi, vol = nh.rest_shape_inverse(rest, tets)
-    T = len(m.tets)
-    mu, lam = stable_neo_hookean_params(torch.full((T,), 6.5e10), torch.full((T,), 0.3))
-    one = torch.ones(T)
-    mass = np.zeros(len(x))
-    np.add.at(mass, m.tets.reshape(-1), np.repeat(2500 * vol.numpy() / 4, 4))
-    v = np.zeros_like(x)
-    v[:, 2] = -5.0
-    q = x.copy()
-    g = np.array([0, 0, -9.8])
-    steps = int(round(duration / dt))
-    vz_max = -np.inf
-    every = None if sample_dt is None else int(round(sample_dt / dt))
-    sampled = []
-    t0 = time.perf_counter()
-    for k in range(steps):
-        f = -nh.gradient(torch.from_numpy(q), tets, dmi, vol, mu, lam, one, len(q)).numpy()
-        pen = np.minimum(q[:, 2], 0.0)
-        f[:, 2] -= k_penalty * pen
-        v += dt * (f / mass[:, None] + g)
-        q += dt * v
-        vz_max = max(vz_max, float(mass @ v[:, 2]) / mass.sum())
-        if every and (k + 1) % every == 0:
-            sampled.append(float(mass @ v[:, 2]) / mass.sum())
-        if not np.isfinite(q).all():
-            return dict(dt=dt, steps=steps, failed="diverged (NaN)", wall_s=time.perf_counter() - t0)
-    wall = time.perf_counter() - t0
-    com = mass @ q / mass.sum()
-    vel = mass @ v / mass.sum()
-    out = dict(dt=dt, steps=steps, wall_s=wall, final_com=com.tolist(), final_vel=vel.tolist(),
-               min_z=float(q[:, 2].min()), restitution=vz_max / 5.0)
-    if every:
-        out["restitution_sampled"] = max(sampled) / 5.0
-    return out
 
 
 def drop_convergence(base_tets: int, hs, orders=(1, 2)) -> list[dict]:

@@ -1,7 +1,7 @@
 """The viscosity that gives a scene's first impact a target restitution (what a scene file states).
 
 For each scene, bisection in log(eta) on the construct stage's first-impact normal restitution of
-the reference material (``bench_impacts.restitution``, the same reading as the impact benchmark),
+the reference material (``rbadv.bench.impacts.restitution``, the same reading as the impact benchmark),
 at the scene's step control; then the stiff baseline's viscosity that gives the reference's
 measured restitution (its rule, ``schema.stiff_viscosity``, is run and recorded too). The two
 values are what a scene states as ``reference.viscosity`` and ``stiff_viscosity``. Writes JSON
@@ -17,8 +17,9 @@ import math
 import sys
 from pathlib import Path
 
+from rbadv.bench.impacts import MEASURED, run_stage
+
 REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO / "scripts"))
 
 
 def with_viscosity(scene, template: str, eta: float, stiff_eta: float | None = None):
@@ -47,8 +48,6 @@ def calibrate(name: str, target: float, size: str, lo: float, hi: float, iterati
     """The reference's viscosity for ``target``, then the stiff baseline's for the reference's
     measured restitution (starting from ``schema.stiff_viscosity``'s rule, which the barrier's
     compliance makes too lossy for E = 1e13)."""
-    from bench_impacts import MEASURED, run_stage
-
     from rbadv.scene import load_scene
     from rbadv.scene.schema import stiff_viscosity
 
@@ -118,6 +117,7 @@ def main(argv=None) -> int:
     ap.add_argument("--iterations", type=int, default=7)
     ap.add_argument("--json", type=Path, default=REPO / "logs" / "calibrate_damping.json")
     args = ap.parse_args(argv)
+    from rbadv.bench.harness import write_json_and_png
     from rbadv.recording.atomic import write_json
 
     scenes = [s for s in args.scenes.split(",") if s]
@@ -134,8 +134,8 @@ def main(argv=None) -> int:
                                           lambda m: print(m, file=sys.stderr, flush=True)))
         args.json.parent.mkdir(parents=True, exist_ok=True)
         write_json(args.json, result)
-    plot(result, args.json.with_suffix(".png"))
-    print(f"wrote {args.json} and {args.json.with_suffix('.png')}", file=sys.stderr)
+    _, png = write_json_and_png(args.json, result, plot)
+    print(f"wrote {args.json} and {png}", file=sys.stderr)
     return 0
 
 

@@ -23,7 +23,8 @@ def main(argv=None) -> int:
     ap.add_argument("--size", choices=("small", "full"), default="small")
     ap.add_argument("--out", type=Path, default=Path("logs/cubes_engine_scan.json"))
     args = ap.parse_args(argv)
-    from rbadv.evaluation import _run_rigid, knob_params
+    from rbadv.evaluation import knob_params
+    from rbadv.evaluation.runs import simulate_rigid
     from rbadv.rigid.from_scene import rigid_scene_from_stage
     from rbadv.scene import load_scene
     from rbadv.scene.build import build_stage
@@ -38,7 +39,7 @@ def main(argv=None) -> int:
         for x in (0.0, 0.2, 0.4, 0.6, 0.8, 0.9, 1.0):
             for extra in ([{}] if engine == "mujoco" else [{}, {"erp": 0.2}]):
                 p = dataclasses.replace(knob_params(engine, x), **extra)
-                out, wall = _run_rigid(engine, rs, p)
+                out, wall = simulate_rigid(engine, rs, p)
                 oc = evaluate_outcome(sc.outcome, out)
                 knob = "damping" if engine == "mujoco" else "restitution"
                 row = dict(engine=engine, knob=knob, value=float(getattr(p, knob)), x=x, extra=extra,

@@ -89,6 +89,32 @@ def test_foundations_import_nothing_above_them():
             assert not bad, f"{m} imports {bad}"
 
 
+def test_bench_sits_on_top():
+    """rbadv.bench (the benchmarks' shared harness and reference models) may import any of rbadv, and
+    nothing in rbadv imports it; it imports nothing from scripts/ and, at module level, only the
+    standard library, numpy and rbadv (the simulator inside the functions that run it)."""
+    graph = _module_graph()
+    for m, deps in graph.items():
+        if not m.startswith("rbadv.bench"):
+            bad = sorted(d for d in deps if d == "rbadv.bench" or d.startswith("rbadv.bench."))
+            assert not bad, f"{m} imports {bad}"
+    bench = sorted(PACKAGE.glob("bench/*.py"))
+    assert any(f.name == "explicit_peer.py" for f in bench)
+    scripts = {f.stem for f in (REPO / "scripts").glob("*.py")}
+    for f in bench:
+        tree = ast.parse(f.read_text())
+        for node in ast.walk(tree):
+            names = ([node.module or ""] if isinstance(node, ast.ImportFrom)
+                     else [a.name for a in node.names] if isinstance(node, ast.Import) else [])
+            assert not {n.split(".")[0] for n in names} & scripts, f"{f}: imports a script ({names})"
+        for node in tree.body:  # module level
+            names = ([node.module or ""] if isinstance(node, ast.ImportFrom)
+                     else [a.name for a in node.names] if isinstance(node, ast.Import) else [])
+            for n in names:
+                assert n.split(".")[0] in ("__future__", "time", "collections", "pathlib", "numpy", "rbadv"), \
+                    f"{f}: imports {n} at module level"
+
+
 def test_public_names_resolve():
     """Every name in ``rbadv.__all__`` is importable from the top (and lazily: the heavy ones are not
     imported by ``import rbadv`` itself)."""
