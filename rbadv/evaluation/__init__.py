@@ -34,8 +34,8 @@ from rbadv.evaluation.material_input import MaterialInput, reference_field, reso
 from rbadv.evaluation.measures import angle_rule, direction_after, first_impact_end, max_deviation, surface_points
 from rbadv.evaluation.outputs import COLOURS, plot, write_outputs
 from rbadv.evaluation.pipeline import evaluate
-from rbadv.evaluation.report import ANGLE_PAIRS, ROUND_OFF, _calibration_line, build_report, format_table
-from rbadv.evaluation.runs import RUN_NAMES, DemoEvaluation, _run_fem, _run_rigid
+from rbadv.evaluation.report import ANGLE_PAIRS, ROUND_OFF, build_report, calibration_line, format_table
+from rbadv.evaluation.runs import RUN_NAMES, DemoEvaluation, simulate_fem, simulate_rigid
 from rbadv.rigid.engines import ENGINE_NAMES as ENGINES
 from rbadv.rigid.restitution import KNOBS, knob_params
 from rbadv.scene import SIZES
@@ -43,8 +43,8 @@ from rbadv.scene import SIZES
 __all__ = [
     "ANGLE_PAIRS", "CACHE_DIR", "CALIBRATION_VERSION", "COLOURS", "ENGINES", "KEYED_SOURCES", "KNOBS",
     "RIGID_CALIBRATION_SPAN", "ROUND_OFF", "RUN_NAMES", "SIZES", "DemoEvaluation", "MaterialInput",
-    "angle_rule", "build_report", "calibrate_knob", "calibrate_scene", "calibration_body", "calibration_normal",
+    "angle_rule", "build_report", "calibrate_knob", "calibration_line", "calibrate_scene", "calibration_body", "calibration_normal",
     "calibration_scene", "default_calibration", "direction_after", "evaluate", "fem_first_rebound",
     "first_impact_end", "format_table", "knob_params", "max_deviation", "params_from_dict", "plot",
-    "reference_field", "resolve_material", "surface_points", "write_outputs",
+    "reference_field", "resolve_material", "simulate_fem", "simulate_rigid", "surface_points", "write_outputs",
 ]

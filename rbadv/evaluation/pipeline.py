@@ -8,7 +8,7 @@ from pathlib import Path
 from rbadv.evaluation.cache import CACHE_DIR
 from rbadv.evaluation.calibration import calibrate_scene, default_calibration
 from rbadv.evaluation.material_input import resolve_material
-from rbadv.evaluation.report import _calibration_line, build_report
+from rbadv.evaluation.report import calibration_line, build_report
 from rbadv.evaluation.runs import DemoEvaluation, Runs, demo_stage, record_outcomes, run_fem, run_rigid_engines
 from rbadv.scene import check_size
 
@@ -73,7 +73,7 @@ def evaluate(
     calib = (calibrate_scene(scene, size, cache_dir=calibration_cache, refresh=refresh_calibration, progress=progress)
              if calibrate else default_calibration(scene))
     say(f"[{scene.name}] calibration ({'cached' if calib['cached'] else f'{time.perf_counter() - t0:.1f} s'}): "
-        + _calibration_line(calib))
+        + calibration_line(calib))
     demo = demo_stage(scene, size, mat.field, duration)
     runs = Runs()
     run_rigid_engines(demo, calib, runs, say)

@@ -8,7 +8,7 @@ import numpy as np
 
 from rbadv.evaluation.calibration import params_from_dict
 from rbadv.evaluation.measures import angle_rule, direction_after, first_impact_end, max_deviation
-from rbadv.evaluation.runs import RUN_NAMES, DemoStage, Runs, _run_rigid, _unphysical_warning
+from rbadv.evaluation.runs import RUN_NAMES, DemoStage, Runs, simulate_rigid, _unphysical_warning
 from rbadv.rigid.energy import ENERGY_GAIN_TOL
 from rbadv.rigid.engines import ENGINE_NAMES
 from rbadv.rigid.from_scene import INPUT_DIGITS
@@ -42,9 +42,9 @@ def rigid_deviations(demo: DemoStage, runs: Runs, calib: dict, fld) -> dict:
         params = params_from_dict(engine, calib[engine]["params"])
         ref = runs.motions[f"{engine}_reference"]
         dev[engine], dev_com[engine] = max_deviation(ref, runs.motions[f"{engine}_adversarial"], bodies)
-        out, _ = _run_rigid(engine, bumped, params)
+        out, _ = simulate_rigid(engine, bumped, params)
         sens[engine] = max_deviation(ref, out, bodies)[0]
-        raw = [_run_rigid(engine, demo.rigid_scene(w, f, input_digits=None), params)[0]
+        raw = [simulate_rigid(engine, demo.rigid_scene(w, f, input_digits=None), params)[0]
                for w, f in (("reference", None), ("adversarial", fld))]
         dev_raw[engine] = max_deviation(raw[0], raw[1], bodies)[0]
     return dict(rigid_reference_vs_adversarial_max_m=dev, rigid_reference_vs_adversarial_com_max_m=dev_com,
@@ -126,7 +126,7 @@ def build_report(scene, size: str, mat, calib: dict, demo: DemoStage, runs: Runs
 
 
 # ------------------------------------------------------------------------------------------ the table
-def _calibration_line(cal: dict) -> str:
+def calibration_line(cal: dict) -> str:
     if cal.get("target") is None:
         why = cal.get("error", "not asked for")
         return f"none, {why} (engine defaults: " + ", ".join(f"{e} {cal[e]['knob']} = {cal[e]['value']:.6g}"
@@ -164,7 +164,7 @@ def format_table(report: dict) -> str:
     """A plain-text table of the runs, the rigid ref-vs-adv deviations and the angles."""
     lines = [f"{report['scene']} ({report['size']}, demo {report['duration_s']:g} s, h = {report['h_s']:g} s, "
              f"{report['engine']['substeps']} engine substeps) — {report['material']['description']}"]
-    lines.append("calibration: " + _calibration_line(report["calibration"]))
+    lines.append("calibration: " + calibration_line(report["calibration"]))
     body = report["angle_rule"]["body"]
     lines.append(f"{'run':22s}{'status':9s}{'outcome':20s}{'wall s':>9s}{'energy gain':>13s}{'physical':>10s}"
                  f"   final com of {body} [m]")

@@ -29,7 +29,8 @@ def _throw(scene, size: str, field, calib: dict, steps: int, progress: bool) -> 
     """One demo of ``scene`` in the FEM (reference, adversarial) and both engines: outcome and
     direction per run (None where a run failed)."""
     from rbadv.runtime.errors import SimulationError
-    from rbadv.evaluation import ENGINES, _run_fem, _run_rigid, angle_rule, direction_after, params_from_dict
+    from rbadv.evaluation import ENGINES, angle_rule, direction_after, params_from_dict
+    from rbadv.evaluation.runs import simulate_fem, simulate_rigid
     from rbadv.evaluation.runs import is_reference_material
     from rbadv.rigid.from_scene import rigid_scene_from_stage
     from rbadv.scene.build import build_stage
@@ -41,7 +42,7 @@ def _throw(scene, size: str, field, calib: dict, steps: int, progress: bool) -> 
     for engine in ENGINES:
         params = params_from_dict(engine, calib[engine]["params"])
         for which, f in (("reference", None), ("adversarial", field)):
-            mo, _ = _run_rigid(engine, rigid_scene_from_stage(sm, which, f), params)
+            mo, _ = simulate_rigid(engine, rigid_scene_from_stage(sm, which, f), params)
             out[f"{engine}_{which}"] = dict(outcome=evaluate_outcome(scene.outcome, mo),
                                             direction=direction_after(mo[body], after or 0.0).tolist())
     same = is_reference_material(sm, field)
@@ -50,7 +51,7 @@ def _throw(scene, size: str, field, calib: dict, steps: int, progress: bool) -> 
             out["fem_adversarial"] = dict(out["fem_reference"], wall_s=0.0, same_as="fem_reference")
             continue
         try:
-            _, mo, wall = _run_fem(scene, size, which, field, steps, progress)
+            _, mo, wall = simulate_fem(scene, size, which, field, steps, progress)
         except SimulationError as e:
             out[f"fem_{which}"] = dict(outcome=None, direction=None, error=str(e)[:300])
             continue

@@ -119,7 +119,7 @@ class Runs:
     partial: dict[str, dict[str, RigidTrajectory]] = field(default_factory=dict)
 
 
-def _run_rigid(engine: str, rs, params) -> tuple[dict, float]:
+def simulate_rigid(engine: str, rs, params) -> tuple[dict, float]:
     from rbadv.rigid.restitution import simulate
 
     t0 = time.perf_counter()
@@ -127,7 +127,7 @@ def _run_rigid(engine: str, rs, params) -> tuple[dict, float]:
     return out, time.perf_counter() - t0
 
 
-def _run_fem(scene, size: str, which: str, fld, steps: int, progress: bool):
+def simulate_fem(scene, size: str, which: str, fld, steps: int, progress: bool):
     from rbadv.scene.build import build_stage
     from rbadv.scene.outcome import rigid_motion
 
@@ -172,7 +172,7 @@ def run_rigid_engines(demo: DemoStage, calib: dict, runs: Runs, say) -> None:
         params = params_from_dict(engine, calib[engine]["params"])
         for which in ("reference", "adversarial"):
             name = f"{engine}_{which}"
-            out, wall = _run_rigid(engine, demo.rigid[which], params)
+            out, wall = simulate_rigid(engine, demo.rigid[which], params)
             for rt in out.values():
                 rt.source = name
             runs.motions[name] = out
@@ -205,7 +205,7 @@ def run_fem(demo: DemoStage, fld, runs: Runs, say, *, skip: bool = False, progre
         say(f"[{scene.name}] {name}: {steps} steps of h = {scene.demo.h} s ...")
         t1 = time.perf_counter()
         try:
-            traj, mo, wall = _run_fem(scene, demo.size, which, fld, steps, progress)
+            traj, mo, wall = simulate_fem(scene, demo.size, which, fld, steps, progress)
         except SimulationError as exc:
             part = getattr(exc, "trajectory", None)
             done = 0 if part is None else part.num_samples - 1

@@ -13,7 +13,7 @@ import pytest
 
 from rbadv.evaluation import (
     RUN_NAMES,
-    _calibration_line,
+    calibration_line,
     calibrate_scene,
     calibration_scene,
     knob_params,
@@ -238,7 +238,7 @@ def test_calibration_to_a_stated_restitution(tmp_path):
     assert t["source"] == "scene" and t["e_normal"] == 0.5 and t["reason"] == "a test" and "fem_steps" not in t
     for engine in ("mujoco", "pybullet"):
         assert cal[engine]["status"] == "ok" and abs(cal[engine]["e_normal"] - 0.5) < 1e-3
-    assert "stated by the scene e = 0.5000" in _calibration_line(cal)
+    assert "stated by the scene e = 0.5000" in calibration_line(cal)
     # e = 0: each engine's dissipative end, not the first setting whose slow rebound rounds to 0
     # (PyBullet's 0.1 m/s drop gives e = 0 from restitution 0.25 down; the struck stack then tips)
     cubes = calibrate_scene(dataclasses.replace(load_scene("cubes"), calibration_restitution=0.0,
