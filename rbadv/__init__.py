@@ -11,15 +11,18 @@ The names a library user needs (imported on first use, so ``import rbadv`` stays
     qs, vs = rbadv.differentiable_rollout(stage.model, material, steps)   # torch autograd
     problem = rbadv.AttackProblem(scene, size="small")    # action -> field -> rollout -> reward
 
-Packages by pipeline stage (docs/design.md, code map): ``scene``, ``mesh``, ``sim``, ``field``,
-``moments``, ``attack``, ``gym``, ``evaluation``, ``rigid``, ``sweep``, ``recording``, ``runtime``,
-``cli``.
+Packages by pipeline stage (docs/design.md, code map), in the layers of ``PIPELINE_LAYERS``:
+a package imports only packages of its own layer or below (``tests/test_package.py``).
 """
 from __future__ import annotations
 
 import importlib
 
 __version__ = "0.1.0"
+
+PIPELINE_LAYERS = (("cli", "gym"), ("attack", "sweep", "bench"), ("evaluation", "rigid"), ("scene",),
+                   ("sim", "field", "moments"), ("mesh",), ("recording", "runtime"))
+"""the packages from the top of the pipeline (entry points) down to its foundations"""
 
 PUBLIC = {
     "load_scene": "rbadv.scene",

@@ -34,7 +34,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from rbadv.mesh.tetmesh import TetMesh, orient_tets
+from rbadv.mesh.tetmesh import TetMesh
 from rbadv.sim.adjoint.rollout import differentiable_rollout
 from rbadv.sim.model import BodySpec, Plane, SimOptions, build_model
 from rbadv.sim.simulator import Material, Simulator
@@ -43,22 +43,10 @@ RADIUS = 0.121
 
 
 def sphere_mesh(target_tets: int) -> TetMesh:
-    """rbadv.mesh.generators.sphere when present, else a TetGen ball of about ``target_tets`` tets."""
-    try:
-        from rbadv.mesh.generators.sphere import sphere
+    """The sphere generator's ball (``rbadv.mesh.generators.sphere``) of about ``target_tets`` tets."""
+    from rbadv.mesh.generators.sphere import sphere
 
-        return sphere(RADIUS, target_tets)
-    except ImportError:
-        import tetgen
-        import trimesh
-
-        s = trimesh.creation.icosphere(4, radius=RADIUS)
-        tg = tetgen.TetGen(np.asarray(s.vertices, np.float64), np.asarray(s.faces, np.int32))
-        vol = 4.0 / 3.0 * np.pi * RADIUS**3
-        v, t = tg.tetrahedralize(order=1, quality=True, minratio=1.5, mindihedral=10.0, fixedvolume=True,
-                                 maxvolume=1.9 * vol / target_tets, verbose=0)[:2]
-        v = np.asarray(v, np.float64)
-        return TetMesh(v, orient_tets(v, np.asarray(t, np.int64)))
+    return sphere(RADIUS, target_tets)
 
 
 def polar_rotation(A: torch.Tensor, iterations: int = 30) -> torch.Tensor:

@@ -22,24 +22,20 @@ from pathlib import Path
 import numpy as np
 
 from rbadv.field.material_field import MaterialBounds, MaterialField
-from rbadv.mesh.tetmesh import TetMesh, orient_tets
+from rbadv.mesh.tetmesh import TetMesh
 from rbadv.moments.matrix import body_size, moment_matrix
 from rbadv.moments.projection import mass_bounds, project_material_field, project_moments
 
 
 def sphere_mesh(target_tets: int, radius: float = 0.121) -> TetMesh:
-    """A TetGen ball of about ``target_tets`` tets. (TetGen's Python wrapper applies ``maxvolume``
-    only with ``fixedvolume=True``, so TetGen is called here directly.)"""
-    import tetgen
+    """A TetGen ball of about ``target_tets`` tets (``rbadv.mesh.tetgen.tetrahedralize``)."""
     import trimesh
 
+    from rbadv.mesh.tetgen import tetrahedralize
+
     s = trimesh.creation.icosphere(4, radius=radius)
-    tg = tetgen.TetGen(np.asarray(s.vertices, np.float64), np.asarray(s.faces, np.int32))
     vol = 4.0 / 3.0 * np.pi * radius**3
-    v, t = tg.tetrahedralize(order=1, quality=True, minratio=1.5, mindihedral=10.0, fixedvolume=True,
-                             maxvolume=1.9 * vol / target_tets, verbose=0)[:2]
-    v = np.asarray(v, np.float64)
-    return TetMesh(v, orient_tets(v, np.asarray(t, np.int64)))
+    return tetrahedralize(s.vertices, s.faces, max_volume=1.9 * vol / target_tets)
 
 
 def _time(fn, repeats: int) -> tuple[list[float], object]:

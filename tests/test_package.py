@@ -79,14 +79,22 @@ def test_no_import_cycles():
     assert any("rbadv.sim.state" in c for c in _cycles(ring))
 
 
-def test_foundations_import_nothing_above_them():
-    """runtime and recording sit under every stage: they import no sim, scene, field, attack, ..."""
-    above = ("rbadv.sim", "rbadv.scene", "rbadv.field", "rbadv.moments", "rbadv.attack", "rbadv.gym",
-             "rbadv.evaluation", "rbadv.rigid", "rbadv.sweep", "rbadv.cli", "rbadv.mesh")
-    for m, deps in _module_graph().items():
-        if m.startswith(("rbadv.runtime", "rbadv.recording")):
-            bad = sorted(d for d in deps if d.startswith(above))
-            assert not bad, f"{m} imports {bad}"
+def test_packages_import_only_their_layer_or_below():
+    """Each package imports only packages of its own layer of ``rbadv.PIPELINE_LAYERS`` or below
+    (cli and gym at the top, recording and runtime at the bottom); an upward edge made on purpose
+    is found."""
+    layer = {p: i for i, row in enumerate(rbadv.PIPELINE_LAYERS) for p in row}
+    pkg = lambda m: m.split(".")[1] if m.count(".") else "(top)"  # noqa: E731
+    edges = _module_graph()
+    assert set(layer) == {pkg(m) for m in edges} - {"(top)"}, "a package is missing from PIPELINE_LAYERS"
+
+    def upward(graph):
+        return sorted({(pkg(m), pkg(d)) for m, deps in graph.items() for d in deps
+                       if pkg(m) in layer and pkg(d) in layer and layer[pkg(d)] < layer[pkg(m)]})
+
+    assert upward(edges) == []
+    bad = dict(edges, **{"rbadv.runtime.errors": edges["rbadv.runtime.errors"] | {"rbadv.sim.simulator"}})
+    assert upward(bad) == [("runtime", "sim")]
 
 
 def test_bench_sits_on_top():

@@ -63,23 +63,10 @@ def _record(k: int, ev, wall_s: float, kind: str) -> dict:
 def initial_field(problem, cfg: AttackConfig) -> np.ndarray:
     """``cfg.init_field`` normalised, or the reference's normalised field plus seeded uniform noise
     of amplitude ``init_noise``, clipped."""
-    from rbadv.attack.config import INIT_FIELD_KINDS
-    from rbadv.field.spec import parse_material_spec
-    from rbadv.field.structured import structured_field
+    if cfg.init_field is not None:
+        from rbadv.evaluation.material_input import spec_field
 
-    kind = None if cfg.init_field is None else parse_material_spec(cfg.init_field, kinds=INIT_FIELD_KINDS,
-                                                                    option="init_field").kind
-    if kind == "structured":
-        fld, _ = structured_field(problem.scene, cfg.size, cfg.init_field)
-        return fld.to_normalised(problem.bounds)
-    if kind == "file":
-        from rbadv.field.material_field import load_material
-
-        fld, _ = load_material(cfg.init_field)
-        if fld.num_tets != problem.num_tets:
-            raise ValueError(f"init_field: {cfg.init_field} has {fld.num_tets} tets, the attacked mesh"
-                             f" {problem.num_tets} (made for another size?)")
-        return fld.to_normalised(problem.bounds)
+        return spec_field(problem.scene, cfg.init_field, cfg.size, option="init_field").to_normalised(problem.bounds)
     rng = np.random.default_rng(cfg.seed)
     x = problem.reference_field.to_normalised(problem.bounds)
     noise = rng.uniform(-1.0, 1.0, size=x.shape)

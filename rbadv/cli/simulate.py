@@ -50,10 +50,9 @@ def run_stage(scene_name: str, stage: str, material: str = "reference", *, size:
     which = material
     kind = parse_material_spec(material, kinds=("reference", "stiff", "structured", "file")).kind
     if kind in ("structured", "file"):
-        from rbadv.field.material_field import load_material
-        from rbadv.field.structured import structured_field
+        from rbadv.evaluation.material_input import spec_field
 
-        field, _ = structured_field(scene, size, material) if kind == "structured" else load_material(material)
+        field = spec_field(scene, material, size)
         which = "adversarial"
     sim = sm.simulator(which, field)
     from rbadv.recording.atomic import savez, write_json

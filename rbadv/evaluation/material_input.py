@@ -56,10 +56,22 @@ def _random_field(scene, seed: int, mesh, m_ref, A, V):
     return fld, f"random field (seed {seed}) in the scene's bounds, projected onto the reference's ten moments"
 
 
-def _field_file(scene, spec: str, size: str, tname: str, mesh) -> MaterialField:
+def spec_field(scene, spec: str, size: str, *, option: str = "material") -> MaterialField:
+    """The field a structured spec or a ``.npz`` file names (``rbadv.field.spec``) on the scene's
+    attacked template at ``size``; ValueError for a file made for another mesh or outside the bounds."""
+    from rbadv.scene.build import template_mesh
+
+    kind = parse_material_spec(spec, kinds=("structured", "file"), option=option).kind
+    if kind == "structured":
+        return structured_field(scene, size, spec)[0]
+    tname = scene.attacked_template
+    return _field_file(scene, spec, size, tname, template_mesh(scene, tname, size), option)
+
+
+def _field_file(scene, spec: str, size: str, tname: str, mesh, option: str = "material") -> MaterialField:
     fld, _ = load_material(Path(spec))
     if fld.num_tets != mesh.num_tets:
-        raise ValueError(f"material: {spec} has {fld.num_tets} tets, the {tname} mesh at size {size!r} has"
+        raise ValueError(f"{option}: {spec} has {fld.num_tets} tets, the {tname} mesh at size {size!r} has"
                          f" {mesh.num_tets} (was it made for another size?)")
     fld.validate(scene.bounds, name=str(spec))
     return fld
@@ -71,7 +83,7 @@ def resolve_material(scene, spec: str, size: str = "small") -> MaterialInput:
     bound."""
     from rbadv.moments.matrix import body_size, moment_matrix, moment_scales, relative_moment_errors
     from rbadv.scene.build import template_mesh
-    from rbadv.field.structured import structured_field
+    pass
 
     check_size(size)
     kind = parse_material_spec(spec, kinds=EVALUATE_KINDS).kind
@@ -95,3 +107,22 @@ def resolve_material(scene, spec: str, size: str = "small") -> MaterialInput:
     m_f = A @ fld.per_tet_mass(V)
     err = float(relative_moment_errors(m_f, m_ref, moment_scales(m_ref[0], body_size(mesh.vertices))).max())
     return MaterialInput(fld, spec, desc, m_ref, m_f, err, path)
+
+
+def structured_field(scene, size: str, spec: str):
+    """The scene's attacked template at ``size`` with the structured field ``spec``: (field, record)."""
+    from rbadv.field.structured import parse_spec, porous_field, rattle_field
+    from rbadv.scene.build import template_mesh
+
+    kind, kw = parse_spec(spec)
+    tname = scene.attacked_template
+    mesh = template_mesh(scene, tname, size)
+    ref = scene.templates[tname].reference
+    if kind == "porous":
+        from rbadv.moments.matrix import moment_matrix
+        from rbadv.moments.projection import project_material_field
+
+        fld = porous_field(mesh.num_tets, scene.bounds, ref, **kw)
+        m_ref = moment_matrix(mesh.vertices, mesh.tets) @ (np.full(mesh.num_tets, float(ref.rho)) * mesh.volumes)
+        return project_material_field(fld, mesh.vertices, mesh.tets, scene.bounds, m_ref, volumes=mesh.volumes)
+    return rattle_field(mesh, scene.bounds, ref, **kw)

@@ -59,7 +59,10 @@ def parse_material_spec(text, *, kinds=KINDS, option: str = "material") -> Mater
             raise ValueError(f"{option}: random seed {seed} (allowed: integers >= 0)")
         spec = MaterialSpec(text, "random", seed=seed)
     elif text.split(":")[0] in STRUCTURED and not Path(text).exists():
-        parse_spec(text)  # ValueError for a malformed one
+        try:
+            parse_spec(text)
+        except ValueError as e:
+            raise ValueError(f"{option}: {e}") from None
         spec = MaterialSpec(text, "structured")
     elif Path(text).is_file():
         spec = MaterialSpec(text, "file", path=Path(text))

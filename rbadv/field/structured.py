@@ -145,19 +145,3 @@ def _viscosity(bounds: MaterialBounds, reference, num_tets: int):
     return np.full(num_tets, v)
 
 
-def structured_field(scene, size: str, spec: str):
-    """The scene's attacked template at ``size`` with the structured field ``spec``: (field, record)."""
-    from rbadv.scene.build import template_mesh
-
-    kind, kw = parse_spec(spec)
-    tname = scene.attacked_template
-    mesh = template_mesh(scene, tname, size)
-    ref = scene.templates[tname].reference
-    if kind == "porous":
-        from rbadv.moments.matrix import moment_matrix
-        from rbadv.moments.projection import project_material_field
-
-        fld = porous_field(mesh.num_tets, scene.bounds, ref, **kw)
-        m_ref = moment_matrix(mesh.vertices, mesh.tets) @ (np.full(mesh.num_tets, float(ref.rho)) * mesh.volumes)
-        return project_material_field(fld, mesh.vertices, mesh.tets, scene.bounds, m_ref, volumes=mesh.volumes)
-    return rattle_field(mesh, scene.bounds, ref, **kw)

@@ -121,15 +121,6 @@ def body_masses(stage_model, which: str = "reference", field=None) -> list[np.nd
     return out
 
 
-def body_frame_moments(stage_model, which: str = "reference", field=None) -> list[np.ndarray]:
-    """Per body, its ten moments (10,) about its mesh-frame origin (the volume centroid at the
-    stage start; world axes): m0 [kg], m1 [kg m], m2 [kg m²] (``rbadv.moments.matrix`` order)."""
-    out = []
-    for b, w in zip(stage_model.bodies, body_masses(stage_model, which, field)):
-        out.append(tet_moments(b.mesh.vertices - _centroid(b.mesh), b.mesh.tets, w))
-    return out
-
-
 def _box_quat(rotation_deg) -> np.ndarray:
     from scipy.spatial.transform import Rotation
 

@@ -58,11 +58,6 @@ def run_files(folder: str | os.PathLike) -> list[str]:
     return sorted(marks)
 
 
-def holds_run(folder: str | os.PathLike) -> bool:
-    """True when ``folder`` holds an rbadv run (:data:`MARKER` or one of :data:`RUN_FILES`)."""
-    return bool(run_files(folder))
-
-
 def read_marker(folder: str | os.PathLike) -> dict | None:
     """The folder's :data:`MARKER` contents, or None."""
     try:

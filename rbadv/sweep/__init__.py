@@ -4,7 +4,7 @@ A spec (TOML) has ``[base]`` (``rbadv attack``'s options, underscores for dashes
 (lists: the grid, their product), optionally ``[random]`` (``samples`` draws of distributions,
 seeded by ``rng_seed``, crossed with the grid) and ``[sweep]`` (``name``, ``cpus_per_trial``,
 ``max_concurrent``). Every point is validated here, on the driver, by ``rbadv attack``'s own
-parser and :class:`rbadv.attack.run.AttackConfig` before anything runs.
+parser and :class:`rbadv.attack.config.AttackConfig` before anything runs.
 
 A trial (:func:`attack_trial`, in a Ray worker) calls what ``rbadv attack`` calls
 (``config_from_args`` + ``run_attack``) with its own thread policy (1 thread per trial CPU),

@@ -1,5 +1,5 @@
 """A sweep's spec: ``[base]``, ``[axes]``, ``[random]`` and ``[sweep]`` of a TOML file, every
-point validated by ``rbadv attack``'s own parser and ``rbadv.attack.run.AttackConfig`` before
+point validated by ``rbadv attack``'s own parser and ``rbadv.attack.config.AttackConfig`` before
 anything runs (:func:`load_spec` -> :class:`Spec`), and the names of what a sweep folder holds."""
 from __future__ import annotations
 
@@ -51,7 +51,7 @@ class Option:
 
 
 def _attack_parser() -> argparse.ArgumentParser:
-    from rbadv.cli import attack
+    from rbadv.attack import options as attack
 
     p = argparse.ArgumentParser(prog="rbadv attack", add_help=False)
     attack.add_arguments(p)
@@ -281,7 +281,7 @@ _SCENES_OK: set = set()
 
 
 def _validate_point(file, params: dict, where: dict) -> None:
-    from rbadv.cli.attack import config_from_args
+    from rbadv.attack.options import config_from_args
     from rbadv.scene import SceneError, load_scene
 
     try:

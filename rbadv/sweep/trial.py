@@ -98,7 +98,7 @@ def _attack_trial(point: dict, run: Path, threads: int) -> None:
     from ray import tune
 
     from rbadv.attack.run import CHECKPOINT, SUMMARY, run_attack
-    from rbadv.cli.attack import config_from_args
+    from rbadv.attack.options import config_from_args
 
     params = point["params"]
     ck = tune.get_checkpoint()

@@ -9,7 +9,8 @@ from rbadv.moments.matrix import body_size, moment_matrix, moment_scales, relati
 from rbadv.scene import load_scene
 from rbadv.scene.build import build_stage, template_mesh
 from rbadv.scene.outcome import rigid_motion
-from rbadv.field.structured import parse_spec, rattle_parts, structured_field
+from rbadv.field.structured import parse_spec, rattle_parts
+from rbadv.evaluation.material_input import structured_field
 
 
 def test_rattle_is_moment_exact_in_bounds_and_its_core_hangs_in_the_layer():

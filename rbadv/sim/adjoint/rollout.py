@@ -7,7 +7,7 @@ rollout is an ordinary torch graph and the adjoint differentiates exactly the st
 forward took. Its backward takes dL/dq_{n+1} and dL/dv_{n+1}, forms g = dL/dq +
 (a0 / h) dL/dv (v_{n+1} is the BDF combination of q_{n+1} and the history), solves
 H lambda = g over the free DOFs with H the exact Hessian at the converged q_{n+1}
-(``adjoint_solve``), and gives every input y the gradient -lambda^T dr/dy.
+(``rbadv.sim.adjoint.backward``), and gives every input y the gradient -lambda^T dr/dy.
 
 Held constant (not differentiated), so the gradient is that of the discretisation taken:
 - the step sizes and orders the plan chose (``record["schedule"]`` replays them: a forward

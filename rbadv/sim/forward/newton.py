@@ -49,7 +49,7 @@ equals the direct solve's to this relative accuracy)"""
 
 
 def lagged_solve(A, b: np.ndarray, precond, max_iter: int, rtol: float = LAGGED_CG_RTOL):
-    """Solve A x = b (A SPD, sparse) by CG (``adjoint_solve.pcg``) preconditioned with an
+    """Solve A x = b (A SPD, sparse) by CG (``rbadv.sim.krylov.pcg``) preconditioned with an
     earlier factorisation's solve ``precond``; returns (x, iterations), x None when CG needs
     more than ``max_iter`` iterations (or meets non-positive curvature): the caller then
     factorises A."""
