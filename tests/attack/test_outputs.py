@@ -27,11 +27,6 @@ from tinyscene import write_tiny_scene
 REPO = Path(__file__).resolve().parents[2]
 
 
-@pytest.fixture(scope="module")
-def scene(tmp_path_factory):
-    return write_tiny_scene(tmp_path_factory.mktemp("scene"))
-
-
 def test_atomic_write_keeps_the_old_file_when_writing_fails(tmp_path):
     """An exception while writing leaves the old file as it was and no temporary file; a finished
     write replaces it whole; MaterialField.save writes under exactly its name, read back equal."""
@@ -136,12 +131,12 @@ def test_checkpoint_holds_history_and_retry_state_and_resume_checks_the_scene(tm
     release(out)
 
 
-def test_resume_after_a_kill_before_the_first_checkpoint_starts_over(scene, tmp_path, capfd):
+def test_resume_after_a_kill_before_the_first_checkpoint_starts_over(tiny_scene, tmp_path, capfd):
     """An attack killed (SIGKILL) after its start but before its first checkpoint: --resume says it
     starts over and ends exactly like an uninterrupted run."""
     out = tmp_path / "killed"
     env = dict(os.environ, PYTHONPATH=str(REPO))
-    p = subprocess.Popen([sys.executable, "-m", "rbadv.cli", "attack", scene, "--iterations", "1", "--lr", "0.2",
+    p = subprocess.Popen([sys.executable, "-m", "rbadv.cli", "attack", tiny_scene, "--iterations", "1", "--lr", "0.2",
                           "--checkpoint-every", "2", "--no-evaluate", "--out", str(out)], env=env,
                          stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     t0 = time.time()
@@ -154,7 +149,7 @@ def test_resume_after_a_kill_before_the_first_checkpoint_starts_over(scene, tmp_
     assert cli(["attack", "--resume", str(out), "--no-evaluate"]) == 0
     assert "starting over from iteration 0" in capfd.readouterr().out
     full = tmp_path / "full"
-    run_attack(AttackConfig(scene=scene, iterations=1, lr=0.2, checkpoint_every=2), full, progress=False,
+    run_attack(AttackConfig(scene=tiny_scene, iterations=1, lr=0.2, checkpoint_every=2), full, progress=False,
                evaluate=False)
     a = _gradients(json.loads((out / "history.json").read_text()))
     b = _gradients(json.loads((full / "history.json").read_text()))

@@ -13,11 +13,6 @@ from rbadv.scene import load_scene
 from tinyscene import write_tiny_scene
 
 
-@pytest.fixture(scope="module")
-def tiny(tmp_path_factory):
-    return write_tiny_scene(tmp_path_factory.mktemp("robust"))
-
-
 def test_perturbation_stays_within_its_bounds():
     """Thrown bodies move by <= 1 cm per axis, change speed by <= 2 % and direction by <= 1 deg;
     a swung bat and resting cubes are not touched; the same seed gives the same throw."""
@@ -41,12 +36,12 @@ def test_perturbation_stays_within_its_bounds():
         assert scene.demo.bodies[0].position is not a.demo.bodies[0].position  # a copy
 
 
-def test_robust_evaluation_is_deterministic_for_a_seed(tiny):
+def test_robust_evaluation_is_deterministic_for_a_seed(tiny_scene):
     """Two robust evaluations with the same seed give the same throws and outcomes; the JSON keys
     are there and the fractions are fractions."""
     kw = dict(size="small", k=2, seed=3, calibration=None)
-    r1 = robust_evaluation(tiny, "random:1", **kw)
-    r2 = robust_evaluation(tiny, "random:1", **kw)
+    r1 = robust_evaluation(tiny_scene, "random:1", **kw)
+    r2 = robust_evaluation(tiny_scene, "random:1", **kw)
     for key in ("k", "flipped_fraction", "reference_outcomes", "adversarial_outcomes", "rigid_identical_fraction",
                 "fine_tolerance_outcome"):
         assert key in r1
@@ -60,12 +55,12 @@ def test_robust_evaluation_is_deterministic_for_a_seed(tiny):
     assert r1["throws"][0]["release"] != r1["throws"][1]["release"]
 
 
-def test_robust_objective_gradient_is_the_mean_of_the_starts_and_matches_fd(tiny):
+def test_robust_objective_gradient_is_the_mean_of_the_starts_and_matches_fd(tiny_scene):
     """With robust = 2 the reward is the mean over two perturbed construct starts, its gradient the
     mean of their adjoint gradients, and it agrees with a central FD on the same internal steps."""
     from rbadv.gym.env import AttackEnv
 
-    env = AttackEnv(tiny, size="small", gradients=True, robust=2, robust_seed=5)
+    env = AttackEnv(tiny_scene, size="small", gradients=True, robust=2, robust_seed=5)
     rng = np.random.default_rng(1)
     x = rng.uniform(-0.9, 0.9, size=env.action_space.shape)
     x[:, 3] = rng.uniform(0.5, 1.0, size=len(x))

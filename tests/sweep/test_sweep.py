@@ -23,7 +23,6 @@ import pytest
 from rbadv.cli.main import main as cli
 from rbadv.sweep import SpecError, load_spec
 from tinyscene import FILES
-from tinyscene import write_tiny_scene
 
 ray = pytest.importorskip("ray")
 
@@ -38,11 +37,6 @@ def ray_local():
         ray.shutdown()
 
 
-@pytest.fixture(scope="module")
-def scene(tmp_path_factory):
-    return write_tiny_scene(tmp_path_factory.mktemp("scene"))
-
-
 def _spec(folder: Path, scene: str, axes: str, name: str = "spec.toml") -> Path:
     p = folder / name
     p.write_text(f'[base]\nscene = "{scene}"\niterations = 2\nlr = 0.2\ncheckpoint_every = 1\n'
@@ -55,14 +49,14 @@ def _csv(out: Path) -> list[dict]:
         return list(csv.DictReader(fh))
 
 
-def test_four_trial_sweep_writes_the_table_and_run_folders(ray_local, scene, tmp_path):
+def test_four_trial_sweep_writes_the_table_and_run_folders(ray_local, tiny_scene, tmp_path):
     """4 trials (seeds 0-3) through ``rbadv sweep``: exit 0, 4 finished rows, every attack file
     in each run folder, objectives that rose, PNGs; trial 0's history equals a direct
     ``run_attack`` of the same options; the folder is not overwritten without --resume."""
     from rbadv.attack.run import run_attack
     from rbadv.attack.config import AttackConfig
 
-    spec = _spec(tmp_path, scene, "seed = [0, 1, 2, 3]")
+    spec = _spec(tmp_path, tiny_scene, "seed = [0, 1, 2, 3]")
     out = tmp_path / "sweep"
     assert cli(["sweep", str(spec), "--out", str(out)]) == 0
     rows = _csv(out)
@@ -83,7 +77,7 @@ def test_four_trial_sweep_writes_the_table_and_run_folders(ray_local, scene, tmp
     for png in ("sweep_objective.png", "sweep_best_by_axis.png"):
         assert (out / png).stat().st_size > 1000
     direct = tmp_path / "direct"
-    run_attack(AttackConfig(scene=scene, iterations=2, lr=0.2, checkpoint_every=1, seed=0), direct,
+    run_attack(AttackConfig(scene=tiny_scene, iterations=2, lr=0.2, checkpoint_every=1, seed=0), direct,
                progress=False, evaluate=False)
     h_direct = json.loads((direct / "history.json").read_text())
     h_trial = json.loads((out / data["rows"][0]["run"] / "history.json").read_text())
@@ -95,7 +89,7 @@ def test_four_trial_sweep_writes_the_table_and_run_folders(ray_local, scene, tmp
     assert (out / "sweep.json").read_text() == before
 
 
-def test_interrupted_sweep_resumes_and_a_failing_trial_is_recorded(ray_local, scene, tmp_path, capsys):
+def test_interrupted_sweep_resumes_and_a_failing_trial_is_recorded(ray_local, tiny_scene, tmp_path, capsys):
     """Three trials: two start from saved random fields, the third from a file that is not a
     readable .npz (the driver only checks that it exists, so it fails in its worker). SIGINT once
     the first trial is recorded: the sweep stops with rows pending (exit code 130). ``--resume``
@@ -106,14 +100,14 @@ def test_interrupted_sweep_resumes_and_a_failing_trial_is_recorded(ray_local, sc
     from rbadv.attack.config import AttackConfig
     from rbadv.field.material_field import MaterialField
 
-    env = make_problem(AttackConfig(scene=scene))
+    env = make_problem(AttackConfig(scene=tiny_scene))
     fields = []
     for i in (1, 2):
         fields.append(tmp_path / f"random{i}.npz")
         MaterialField.random(env.num_tets, env.bounds, seed=i).save(fields[-1], env.bounds)
     bad = tmp_path / "bad.npz"
     bad.write_bytes(b"not an npz file")
-    spec = _spec(tmp_path, scene, f'init_field = ["{fields[0]}", "{fields[1]}", "{bad}"]')
+    spec = _spec(tmp_path, tiny_scene, f'init_field = ["{fields[0]}", "{fields[1]}", "{bad}"]')
     out = tmp_path / "sweep"
 
     def interrupt_after_first():
