@@ -1,10 +1,12 @@
 """The moment projection (``rbadv.moments.projection``) as a differentiable torch function of the field.
 
-The attack differentiates *through* the projection: where the set of tets on a mass bound does
-not change, the Jacobian of w0 -> w* is the orthogonal projector onto the null space of the free
-tets' moment rows, and zero for the tets the projection clipped to a bound (KKT of the
-box-constrained least squares); tets that lie on a bound untouched by the projection count as
-free (the one-sided derivative into the box). The split of w back into (rho, alpha) is
+The attack differentiates *through* the projection: w* = clip(z, lo, hi) with z = w0 + A^T lambda
+and A w* = m_ref. Where the active set does not change, the Jacobian of w0 -> w* is the
+orthogonal projector onto the null space of the free tets' moment rows, and zero for the tets
+whose bound is active (z beyond it; KKT of the box-constrained least squares), however w0 got
+there: a tet on its bound that the projection pushes further out is held, not free. A tet with z
+exactly on its bound counts as free (the one-sided derivative into the box, the only direction an
+action clipped to [-1, 1] can move it). The split of w back into (rho, alpha) is
 differentiated as written (``split_mass``'s branches). Values are those of the numpy path bit
 for bit (:func:`value_with_gradient`); only the gradients come from torch.
 """
@@ -73,11 +75,9 @@ def projected_parts(parts: dict, field0: MaterialField, fld: MaterialField, proj
     matrix, ``volumes`` (T,) [m^3]; ``w_bounds``: ``mass_bounds(volumes, bounds)`` when the caller
     has them."""
     V = torch.from_numpy(volumes)
-    w0_np = field0.per_tet_mass(volumes)
     w_np = proj.w
     lo, hi = mass_bounds(volumes, bounds) if w_bounds is None else w_bounds
-    untouched = w_np == w0_np
-    free = ((w_np > lo) & (w_np < hi)) | untouched
+    free = (proj.z >= lo) & (proj.z <= hi) & (lo < hi)  # the active set: z beyond a bound holds the tet
     Q = row_space_basis(A, free)
     w0 = parts["rho"] * parts["alpha"] * V
     w = _ProjectionJacobian.apply(w0, torch.from_numpy(w_np), free, Q)
@@ -92,6 +92,10 @@ def projected_parts(parts: dict, field0: MaterialField, fld: MaterialField, proj
         r = w / (a0 * V)
         rho = torch.where(over, torch.full_like(r, b.rho_max), torch.where(under, torch.full_like(r, b.rho_min), r))
         alpha = torch.where(over, w / (b.rho_max * V), torch.where(under, w / (b.rho_min * V), a0))
+        # a tet held on its mass bound has one split only, (rho_max, 1) or (rho_min, alpha_min): no
+        # derivative, whichever branch round-off picked at the tie r = rho_max / rho_min
+        held = torch.from_numpy(~free)
+        rho, alpha = torch.where(held, rho.detach(), rho), torch.where(held, alpha.detach(), alpha)
     for name, t in (("rho", rho), ("alpha", alpha)):
         ref = getattr(fld, name)
         dev = float(np.max(np.abs(t.detach().numpy() - ref) / np.abs(ref)))

@@ -42,6 +42,9 @@ class MomentProjection:
     """(10,) the scales used: m0, m0 L (3), m0 L^2 (6)"""
     num_free: int
     """tets strictly inside their bounds"""
+    z: np.ndarray | None = None
+    """the unclipped point w0 + A^T lambda [kg], (T,), whose clip to the bounds is ``w``: a bound is
+    active where z lies beyond it (the Jacobian's free set, ``rbadv.moments.jacobian``)"""
 
     @property
     def max_relative_error(self) -> float:
@@ -188,7 +191,7 @@ def project_moments(
     if certified or not errs.max() <= tol:
         raise ValueError(_infeasibility_reason(A, m_ref, lo, hi, errs, it, lam, certified))
     return MomentProjection(w=w, iterations=it, relative_errors=errs, scales=scales,
-                            num_free=int(((w > lo) & (w < hi)).sum()))
+                            num_free=int(((w > lo) & (w < hi)).sum()), z=z)
 
 
 def _infeasibility_reason(A, m_ref, lo, hi, errs, iterations, lam, certified: bool) -> str:

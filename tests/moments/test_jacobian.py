@@ -264,7 +264,7 @@ def on_bounds():
 
 
 def test_bound_case_setup_and_fd_are_sound(on_bounds):
-    """Precondition of the xfail below (so it fails for the right reason): 30-60 % of the rho,
+    """Precondition of the test below (so it checks what it says): 30-60 % of the rho,
     alpha entries are on a bound, some tets sit on a mass bound untouched by the projection
     (w == w0: the projection pushes them outward and clips them back), the one-sided FD is
     converged (steps h and 10 h agree to 1e-5) and it is reproduced to 1e-6 by the projector that
@@ -273,7 +273,7 @@ def test_bound_case_setup_and_fd_are_sound(on_bounds):
     frac = np.mean(np.abs(x[:, 2:4]) >= 1.0)
     assert 0.3 <= frac <= 0.6, frac
     assert stuck.sum() >= 3
-    assert (fd["mass"][stuck] == 0).all() and np.abs(J["mass"][stuck]).max() > 0
+    assert (fd["mass"][stuck] == 0).all()
     for k in ("rho", "alpha", "mass"):
         assert _rel(fd10[k], fd[k]) < 1e-5, k
     w = proj.w
@@ -286,16 +286,11 @@ def test_bound_case_setup_and_fd_are_sound(on_bounds):
     assert _rel(jd, fd["mass"]) < 1e-6
 
 
-@pytest.mark.xfail(strict=True, raises=AssertionError,
-                   reason="known issue (not fixed here): projected_parts counts tets on a mass bound that the "
-                          "projection leaves clipped (w == w0) as free; measured relative error of J d: "
-                          "mass 0.24, rho 0.19, alpha 0.11")
 def test_projected_parts_jacobian_with_tets_on_the_bounds(on_bounds):
     """With ~45 % of rho/alpha entries at +-1 the one-sided derivative into the box of the
-    projected rho, alpha and mass should equal J d (relative 2-norm < 1e-5). It does not: the
-    tets on a mass bound that the projection clips back (w == w0, counted as "untouched", i.e.
-    free) have zero derivative into the box, but J treats them as free, which also changes the
-    null-space projector seen by every other tet."""
+    projected rho, alpha and mass equals J d (relative 2-norm < 1e-5): the tets on a mass bound
+    that the projection pushes further out (w == w0) are held by their active bound, not free
+    (counted free, as before issue 33's fix, the error was 0.24 in the mass)."""
     case, x, d, J, fd, fd10, stuck, f0, proj = on_bounds
     errs = {k: _rel(J[k], fd[k]) for k in ("rho", "alpha", "mass")}
     assert max(errs.values()) < 1e-5, errs
