@@ -14,7 +14,10 @@ construct steps, and the reference run's q_ref, v_ref of the same shape:
 - :func:`target_cost` (directed) [m^2]: (x_c(S) - target)^2, x_c the final centre of mass's x.
 - :func:`direction_change` (undirected) [1]: 1 - cos theta, theta the angle between the final
   centre-of-mass velocities v_c(S) and v_c^ref(S): for outcomes that read the direction of
-  travel (the star's), where the divergence also rewards a change of speed alone.
+  travel (the star's), where the divergence also rewards a change of speed alone. It needs a
+  reference that moves (|v_c^ref(S)| >= ``DIRECTION_MIN_SPEED``, else :class:`Objective` refuses
+  it); below ``DIRECTION_SMOOTHING`` |v_c^ref| the run's speed in the denominator is smoothed, so
+  the gradient stays bounded (it would grow as 1/|v_c|) and a run that ends at rest scores 1.
 - :func:`velocity_cost` (directed) [m^2]: tau^2 |v_c(S) - v_target|^2, v_c the final centre of
   mass's velocity: once the body has left the ground, v_c is its ballistic exit velocity, which
   decides where a thrown body lands (the bunny's rebound: what reaches the bin is v_c's z).
@@ -39,6 +42,12 @@ DIRECTED_KINDS = ("target_x", "target_velocity")
 """the kinds scored by minus a target cost"""
 OBJECTIVE_OVERRIDES = ("divergence", "direction")
 """the kinds a run may choose over its scene's (``--objective``): they need no parameters"""
+DIRECTION_MIN_SPEED = 0.01
+"""[m/s] the reference's final centre-of-mass speed below which ``direction`` is refused: a body
+(nearly) at rest has no direction of travel to change"""
+DIRECTION_SMOOTHING = 1e-2
+"""below this fraction of the reference's final speed, the run's speed in 1 - cos theta is
+replaced by the C1 blend (|a|^2 + s^2) / (2 s), s = this x |v_c^ref| (exact above it)"""
 
 
 def divergence(q: torch.Tensor, v: torch.Tensor, q_ref: torch.Tensor, v_ref: torch.Tensor, weights: torch.Tensor,
@@ -67,7 +76,12 @@ def direction_change(v: torch.Tensor, weights: torch.Tensor, v_ref: torch.Tensor
     each run's centre of mass weighed by its own weights (n,)."""
     a = torch.einsum("n,nk->k", weights, v[-1])
     b = torch.einsum("n,nk->k", weights_ref, v_ref[-1])
-    return 1.0 - (a * b).sum() / (torch.linalg.vector_norm(a) * torch.linalg.vector_norm(b))
+    nb = torch.linalg.vector_norm(b)
+    s = DIRECTION_SMOOTHING * nb
+    na = torch.linalg.vector_norm(a)
+    if not bool(na.detach() >= s.detach()):  # near rest: the C1 blend keeps the gradient bounded
+        na = ((a * a).sum() + s * s) / (2 * s)
+    return 1.0 - (a * b).sum() / (na * nb)
 
 
 def velocity_cost(v: torch.Tensor, weights: torch.Tensor, target: torch.Tensor, horizon: float) -> torch.Tensor:
@@ -102,6 +116,11 @@ class Objective:
     def __post_init__(self):
         if self.kind not in OBJECTIVE_KINDS:
             raise ValueError(f"objective kind: {self.kind!r} (allowed: {OBJECTIVE_KINDS})")
+        if self.kind == "direction":
+            speed = float(torch.linalg.vector_norm(torch.einsum("n,nk->k", self.weights, self.v_ref[-1])))
+            if not speed >= DIRECTION_MIN_SPEED:
+                raise ValueError(f"objective: direction: the reference's final speed is {speed:.3g} m/s (allowed:"
+                                 f" >= {DIRECTION_MIN_SPEED:g} m/s, a body that moves; use divergence)")
 
     def terms(self, qs: torch.Tensor, vs: torch.Tensor,
               masses: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:

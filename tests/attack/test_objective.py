@@ -246,15 +246,19 @@ def test_a_gradient_at_a_perturbed_input_is_rejected():
         assert abs(wrong - fd) / abs(fd) > 100 * TOL, kind
 
 
-def test_direction_gradient_grows_like_one_over_speed():
-    """Documents current behaviour: the direction objective's gradient w.r.t. the final
-    velocities is -(b^ - (a^.b^) a^) / |a| (a, b the run's and the reference's com velocities), so
-    it grows like 1/|v| as the run's final velocity goes to zero; there is no guard (no floor on
-    |a|). Scaling the final velocities by s from 1 down to 1e-9 keeps s |grad| constant to 1e-9,
-    and at s = 1e-6 the (huge) gradient is still the FD derivative."""
+def test_direction_gradient_is_bounded_near_rest():
+    """The direction objective's gradient w.r.t. the final velocities is -(b^ - (a^.b^) a^) / |a|
+    (a, b the run's and the reference's com velocities) while |a| >= DIRECTION_SMOOTHING |b|: it
+    grows like 1/|a| there; below, the smoothed speed keeps it under 2 / (DIRECTION_SMOOTHING |b|)
+    times the weights' size, and it is still the FD derivative (inside the blend and at its edge)."""
+    from rbadv.attack.objective import DIRECTION_SMOOTHING
+
     D = _data(7)
     v, w, rng = D["vs"][:, START:STOP].clone(), D["weights"], D["rng"]
     f = lambda x: direction_change(x, w, D["v_ref"], w)  # noqa: E731
+    a0 = float(torch.linalg.vector_norm(torch.einsum("n,nk->k", w, v[-1])))
+    nb = float(torch.linalg.vector_norm(torch.einsum("n,nk->k", w, D["v_ref"][-1])))
+    edge = DIRECTION_SMOOTHING * nb / a0  # the scale at which |a| = DIRECTION_SMOOTHING |b|
 
     def grad_norm(s):
         x = v.clone()
@@ -264,18 +268,34 @@ def test_direction_gradient_grows_like_one_over_speed():
         return float(torch.linalg.vector_norm(g)), x.detach()
 
     g1, _ = grad_norm(1.0)
-    for s in (1e-3, 1e-6, 1e-9):
+    g_exact, _ = grad_norm(2 * edge)
+    assert g_exact * 2 * edge == pytest.approx(g1, rel=1e-9)  # 1/|a| above the blend
+    bound = 2.0 / (DIRECTION_SMOOTHING * nb) * float(torch.linalg.vector_norm(w))
+    for s in (0.5 * edge, 1e-3 * edge, 1e-9, 0.0):
         gs, _ = grad_norm(s)
-        assert gs * s == pytest.approx(g1, rel=1e-9), s
-    gs, x = grad_norm(1e-6)
-    assert gs > 1e5 * g1
-    last = torch.zeros(v.shape, dtype=torch.float64)
-    last[-1] = _dir(rng, v.shape[1:], 1e-6)  # a step relative to the (tiny) speed
-    _check(f, x, last, H_SMOOTH)
+        assert np.isfinite(gs) and gs <= bound, (s, gs, bound)
+    for s in (0.5 * edge, 0.99 * edge):
+        _, x = grad_norm(s)
+        last = torch.zeros(v.shape, dtype=torch.float64)
+        last[-1] = _dir(rng, v.shape[1:], s * a0)  # a step relative to the (small) speed
+        _check(f, x, last, 1e-3 * H_SMOOTH, tol=1e-5)  # h d stays inside the blend
 
 
-@pytest.mark.xfail(strict=True, raises=AssertionError,
-                   reason="direction_change has no guard at zero velocity: 1 - 0/0 = NaN (reported, not fixed here)")
+def test_direction_is_refused_for_a_reference_at_rest():
+    """A reference whose tracked body ends (nearly) at rest has no direction to change: the
+    objective refuses it with one line naming the threshold."""
+    from rbadv.attack.objective import DIRECTION_MIN_SPEED
+
+    D = _data(9)
+    obj = _objective("direction", D)
+    v_ref = obj.v_ref.clone()
+    v_ref[-1] *= 0.5 * DIRECTION_MIN_SPEED / float(torch.linalg.vector_norm(torch.einsum("n,nk->k", obj.weights,
+                                                                                           v_ref[-1])))
+    with pytest.raises(ValueError, match="direction: the reference's final speed") as e:
+        Objective("direction", obj.start, obj.stop, obj.q_ref, v_ref, obj.weights, obj.horizon)
+    assert "\n" not in str(e.value) and f"{DIRECTION_MIN_SPEED:g} m/s" in str(e.value)
+
+
 def test_direction_objective_is_finite_at_zero_final_velocity():
     """A run whose tracked body ends at rest (v_c(S) = 0) has no direction: the direction
     objective and its gradient should stay finite (e.g. a floor on |v_c|). Currently they are NaN
@@ -288,3 +308,4 @@ def test_direction_objective_is_finite_at_zero_final_velocity():
     val = obj.value(D["qs"], vs, D["masses"])
     (g,) = torch.autograd.grad(val, vs)
     assert torch.isfinite(val) and torch.isfinite(g).all()
+    assert float(val) == pytest.approx(1.0, abs=1e-15)
