@@ -44,7 +44,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--robust", type=int, metavar="K",
                         help="also re-run the demo for K perturbed throws (position 1 cm, speed 2 %%, direction 1 deg)"
                              " and once with every tolerance / 4 (rbadv.evaluation.robust); the JSON gets 'robust'")
-    parser.add_argument("--seed", type=int, default=0, help="seed of the perturbed throws (default 0)")
+    parser.add_argument("--seed", type=int, default=None,
+                        help="seed of the perturbed throws (default: held out from the attack's: its run's seed + 1"
+                             " for a field in an attack run folder, else 1)")
     parser.add_argument("--inversion-barrier", type=float, metavar="JHAT",
                         help="run the FEM with the inversion barrier below det F = JHAT in [0, 1) (overrides the"
                              " scene's integrator.inversion_barrier; 0: off, tets may invert)")
@@ -101,12 +103,14 @@ def run(args) -> int:
                       calibration_cache=args.calibration_cache or CACHE_DIR,
                       refresh_calibration=args.refresh_calibration, progress=args.progress)
         if args.robust is not None:
-            from rbadv.evaluation.robust import robust_evaluation
+            from rbadv.evaluation.robust import held_out_seed, robust_evaluation
 
+            seed, source = (args.seed, "--seed") if args.seed is not None else held_out_seed(args.material)
             ev.report["robust"] = robust_evaluation(scene, args.material, size=args.size, k=args.robust,
-                                                    seed=args.seed, calibration=ev.report["calibration"],
+                                                    seed=seed, calibration=ev.report["calibration"],
                                                     progress=args.progress,
                                                     log=lambda m: print(m, file=sys.stderr))
+            ev.report["robust"]["seed_source"] = source
         write_outputs(ev, out, logs=not args.no_logs)
         table = format_table(ev.report)
         print(table, file=sys.stderr if args.json else sys.stdout)

@@ -67,6 +67,29 @@ def _differ(scene, runs: dict, a: str, b: str) -> bool | None:
     return outcomes_differ(scene, ra["outcome"], rb["outcome"], ra["direction"], rb["direction"])
 
 
+HELD_OUT_SEED = 1
+"""the throws' seed when neither a seed nor an attack run says otherwise: the default attack seed
+(0, which its robust starts are drawn with) plus one"""
+
+
+def held_out_seed(material: str) -> tuple[int, str]:
+    """The seed of held-out throws for ``material`` and where it came from: a field in an attack's
+    run folder is evaluated on other throws than the starts it was trained on (its config's seed +
+    1, as the attack's own evaluation does); any other material on ``HELD_OUT_SEED``."""
+    import json
+    from pathlib import Path
+
+    cfg = Path(material).parent / "config.json"
+    if Path(material).is_file() and cfg.is_file():
+        try:
+            seed = json.loads(cfg.read_text()).get("seed")
+        except (ValueError, OSError):
+            seed = None
+        if isinstance(seed, int) and not isinstance(seed, bool):
+            return seed + 1, f"the attack run's seed {seed} + 1 ({cfg})"
+    return HELD_OUT_SEED, f"the default held-out seed {HELD_OUT_SEED} (the default attack seed 0 + 1)"
+
+
 def robust_evaluation(scene, material: str = "reference", *, size: str = "small", k: int = 8, seed: int = 0,
                       calibration: dict | None = None, progress: bool = False, log=None) -> dict:
     """The demo for ``k`` perturbed throws (seeded by ``seed``) and once with tolerances / 4.

@@ -107,3 +107,23 @@ def test_robust_step_ends_the_episode_when_a_start_fails(tmp_path):
     assert rew == pytest.approx(np.mean(refs), rel=1e-12) == env.reference_reward()
     with pytest.raises(SimulationError, match="perturbed start 1 of 2"):
         env.evaluate(a)
+
+
+def test_held_out_seed_differs_from_the_training_seed(tmp_path):
+    """``rbadv evaluate --robust`` without --seed: a field in an attack run folder is evaluated on
+    its run's seed + 1 (not the seed its robust starts were drawn with), any other material on
+    HELD_OUT_SEED; the source is said."""
+    import json
+
+    from rbadv.evaluation.robust import HELD_OUT_SEED, held_out_seed
+
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "best_field.npz").write_bytes(b"x")
+    (run / "config.json").write_text(json.dumps(dict(scene="ball", seed=7)))
+    seed, source = held_out_seed(str(run / "best_field.npz"))
+    assert seed == 8 and "seed 7 + 1" in source
+    assert held_out_seed("reference") == (HELD_OUT_SEED, held_out_seed("reference")[1])
+    assert HELD_OUT_SEED != 0  # the default attack seed
+    (run / "config.json").write_text("not json")
+    assert held_out_seed(str(run / "best_field.npz"))[0] == HELD_OUT_SEED
