@@ -9,11 +9,14 @@ lowest point 2 cm above the plane z = 0, moving down at 5 m/s, h = 0.01 s, BDF-2
 barrier stiffness. Loss: a fixed random linear function of the final centre of mass [m] and
 of the final orientation (rotation matrix of the polar decomposition, DESIGN §7).
 Timed: the differentiable forward (``differentiable_rollout``, which also copies each
-step's factor) and ``loss.backward()``. ``fd_check_rel_error``: central finite difference
-of the loss along one random direction of all four fields (relative steps 1e-4; one-sided,
-second order, as alpha = 1 is its upper bound) against the adjoint's directional derivative,
-both at ``--fd-newton-tol`` (1e-9 m/s: at the default tolerance the impact steps keep ~0.5 N
-residual forces and FD is noise). Memory: peak RSS, and the resident-set growth over the
+step's factor) and ``loss.backward()``. Gradient checks, along one random direction d of all four fields (relative steps 1e-4; one-sided,
+second order, as alpha = 1 is its upper bound), against the adjoint's directional derivative:
+``fd_replayed_rel_error`` replays the base run's internal step schedule (what the adjoint holds
+fixed: the adjoint's own correctness) at ``--fd-newton-tol`` (1e-9 m/s: at the default tolerance
+the impact steps keep residual forces and FD is noise), ``fd_replayed_rel_error_at_newton_tol``
+the same at the timed run's tolerance; ``fd_check_rel_error`` re-runs the adaptive forward, whose
+schedule moves with the material; ``fd_adaptive.<eps>`` are the adaptive objective's secant
+slopes at relative steps 1e-4 .. 1e-1 (the optimiser's scale) against the adjoint's. Memory: peak RSS, and the resident-set growth over the
 first forward (what the tape holds: states, per-step factors). ``--compare-checkpoint`` reruns
 forward + backward in checkpoint mode in a child process and adds its figures under
 "checkpoint_mode". The machines are shared and noisy: the load average is recorded.
@@ -175,28 +178,49 @@ def main(argv=None) -> int:
             fmodel = make_model(args.fd_newton_tol)
             fl = [getattr(base, k).clone().requires_grad_(True) for k in ("E", "nu", "rho", "alpha")]
             fm = Material(*fl)
-            qf, _ = differentiable_rollout(fmodel, fm, args.steps)
+            frec = {}
+            qf, _ = differentiable_rollout(fmodel, fm, args.steps, record=frec)
             loss_fd0 = final_pose_loss(qf[-1], rest, lumped(fmodel, fm.rho, fm.alpha), a, B)
             loss_fd0.backward()
             loss_fd0 = loss_fd0.detach()
             adj_fd = float(sum((x.grad * di).sum() for x, di in zip(fl, d)))
+            fd_schedule = frec["schedule"]
         else:
             loss_fd0 = loss.detach()
+            fd_schedule = rec["schedule"]
         eps = 1e-4
 
-        def loss_at(s):
+        def loss_at(s, mdl=fmodel, schedule=None):
             m = Material(*(getattr(base, k) + s * di for k, di in zip(("E", "nu", "rho", "alpha"), d)))
-            tr = Simulator(fmodel, m).rollout(args.steps)
+            tr = Simulator(mdl, m).rollout(args.steps, schedule=schedule)
             qf = torch.from_numpy(tr.positions[-1])
-            return float(final_pose_loss(qf, rest, lumped(fmodel, m.rho, m.alpha), a, B))
+            return float(final_pose_loss(qf, rest, lumped(mdl, m.rho, m.alpha), a, B))
 
-        # alpha = 1 is the upper bound: one-sided second-order difference along d (alpha part <= 0)
-        fd = (-3.0 * float(loss_fd0) + 4.0 * loss_at(eps) - loss_at(2.0 * eps)) / (2.0 * eps)
+        def one_sided(f0, f):  # alpha = 1 is the upper bound: second order along d (alpha part <= 0)
+            return (-3.0 * f0 + 4.0 * f(eps) - f(2.0 * eps)) / (2.0 * eps)
+
+        # (1) the adaptive forward re-run: its step schedule moves with the material
+        fd = one_sided(float(loss_fd0), loss_at)
+        # (2) the adjoint's own correctness: the base run's schedule replayed (what the adjoint holds fixed)
+        fd_rep = one_sided(float(loss_fd0), lambda s: loss_at(s, schedule=fd_schedule))
+        fd_rep_prod = one_sided(float(loss.detach()), lambda s: loss_at(s, mdl=model, schedule=rec["schedule"]))
+        # (3) the adaptive objective's secant slopes at the optimiser's step sizes (relative steps of d)
+        secants = {}
+        for e in (1e-4, 1e-3, 1e-2, 1e-1):
+            sec = (loss_at(e, mdl=model) - float(loss.detach())) / e
+            secants[f"{e:g}"] = dict(secant=sec, rel_error=abs(sec - adj) / abs(sec))
         out.update(fd_check_rel_error=abs(fd - adj_fd) / abs(fd), fd_directional=fd, adjoint_directional=adj_fd,
+                   fd_replayed_rel_error=abs(fd_rep - adj_fd) / abs(fd_rep), fd_replayed_directional=fd_rep,
+                   fd_replayed_rel_error_at_newton_tol=abs(fd_rep_prod - adj) / abs(fd_rep_prod),
+                   fd_adaptive=secants,
                    fd_eps=eps, fd_newton_tol=args.fd_newton_tol, adjoint_directional_at_newton_tol=adj,
                    adjoint_rel_change_from_tolerance=abs(adj - adj_fd) / abs(adj_fd))
-        print(f"FD check (newton_tol {args.fd_newton_tol:g}): adjoint {adj_fd:.10g}, FD {fd:.10g}, relative error "
-              f"{out['fd_check_rel_error']:.3g}; adjoint at newton_tol {args.newton_tol:g}: {adj:.10g}", flush=True)
+        print(f"FD check (newton_tol {args.fd_newton_tol:g}): adjoint {adj_fd:.10g}, FD {fd:.10g} (adaptive re-run:"
+              f" relative error {out['fd_check_rel_error']:.3g}), replayed {fd_rep:.10g} (relative error"
+              f" {out['fd_replayed_rel_error']:.3g}); at newton_tol {args.newton_tol:g}: adjoint {adj:.10g}, replayed"
+              f" FD relative error {out['fd_replayed_rel_error_at_newton_tol']:.3g}", flush=True)
+        print("adaptive secants vs the adjoint: " + ", ".join(f"{k}: {v['rel_error']:.3g}" for k, v in secants.items()),
+              flush=True)
 
     if args.compare_checkpoint and not args.checkpoint:
         with tempfile.TemporaryDirectory() as tmp:
