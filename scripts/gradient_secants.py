@@ -1,0 +1,116 @@
+"""Does the adjoint follow the adaptive objective? Its directional derivatives against secants.
+
+    RBADV_THREADS=1 python scripts/gradient_secants.py --scenes ball,star,bunny --size small \
+        --directions 10 --eps 1e-3,1e-2 --json logs/gradient_secants.json     # and .png
+
+For each scene, at the attack's starting point (the noisy reference, seed 0), one adjoint gradient
+g and, along ``--directions`` random directions d (max norm 1, kept inside the box), the secants
+(R(x + eps d) - R(x)) / eps of the reward R with the adaptive forward (its step schedule free to
+move with the material, as the optimiser sees it). Reported per scene and eps: the relative error
+|g.d - secant| / |secant| per direction, the cosine between the vectors (g.d)_k and (secant)_k
+over the directions, and the sign agreements (issue 33, item 4's table).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+os.environ.setdefault("RBADV_THREADS", "1")
+
+import numpy as np  # noqa: E402
+
+
+def study(scene: str, size: str, directions: int, eps_list, seed: int, log) -> dict:
+    from rbadv.attack.config import AttackConfig
+    from rbadv.attack.run import initial_field, make_problem
+
+    cfg = AttackConfig(scene=scene, size=size, seed=seed)
+    p = make_problem(cfg)
+    x = initial_field(p, cfg)
+    t0 = time.perf_counter()
+    ev = p.evaluate(x, gradients=True)
+    rng = np.random.default_rng(seed + 100)
+    adj, sec = [], {f"{e:g}": [] for e in eps_list}
+    for k in range(directions):
+        d = rng.standard_normal(x.shape)
+        d /= np.abs(d).max()
+        d[np.abs(x + max(eps_list) * d) > 1.0] = 0.0  # stay inside the box
+        adj.append(float((ev.gradient * d).sum()))
+        for e in eps_list:
+            sec[f"{e:g}"].append((p.evaluate(x + e * d).reward - ev.reward) / e)
+        log(f"{scene}: direction {k + 1}/{directions}: adjoint {adj[-1]:.6g}, secants "
+            + ", ".join(f"{key}: {v[-1]:.6g}" for key, v in sec.items()))
+    a = np.array(adj)
+    out = dict(reward=ev.reward, tets=p.num_tets, steps=p.steps, adjoint=adj, wall_s=time.perf_counter() - t0)
+    for key, s in sec.items():
+        s = np.array(s)
+        out[key] = dict(secant=s.tolist(), rel_error=(np.abs(a - s) / np.abs(s)).tolist(),
+                        median_rel_error=float(np.median(np.abs(a - s) / np.abs(s))),
+                        within_5_percent=int((np.abs(a - s) <= 0.05 * np.abs(s)).sum()),
+                        cosine=float(a @ s / (np.linalg.norm(a) * np.linalg.norm(s))),
+                        signs_agree=int((np.sign(a) == np.sign(s)).sum()))
+    return out
+
+
+def plot(res: dict, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from rbadv.recording.atomic import savefig
+
+    scenes = list(res["scenes"])
+    fig, axes = plt.subplots(1, len(scenes), figsize=(4 * len(scenes), 3.6), squeeze=False)
+    for ax, sc in zip(axes[0], scenes):
+        r = res["scenes"][sc]
+        a = np.array(r["adjoint"])
+        for key in res["eps"]:
+            ax.scatter(a, r[key]["secant"], s=14, label=f"eps {key}: cos {r[key]['cosine']:.3f}")
+        lim = np.abs(np.concatenate([a] + [r[k]["secant"] for k in res["eps"]])).max() * 1.1
+        ax.plot([-lim, lim], [-lim, lim], "k--", lw=0.8)
+        ax.set_xlabel("adjoint g . d")
+        ax.set_ylabel("secant of the adaptive reward")
+        ax.set_title(f"{sc} ({r['tets']} tets)")
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    savefig(fig, path)
+    plt.close(fig)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--scenes", default="ball,star,bunny")
+    ap.add_argument("--size", default="small")
+    ap.add_argument("--directions", type=int, default=10)
+    ap.add_argument("--eps", default="1e-3,1e-2")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--json", default="logs/gradient_secants.json")
+    a = ap.parse_args(argv)
+    from rbadv.runtime.threads import apply_thread_policy
+
+    apply_thread_policy()
+    eps = [float(e) for e in a.eps.split(",")]
+    res = dict(size=a.size, directions=a.directions, eps=[f"{e:g}" for e in eps], seed=a.seed, scenes={})
+    for sc in a.scenes.split(","):
+        res["scenes"][sc] = study(sc, a.size, a.directions, eps, a.seed, lambda m: print(m, flush=True))
+        r = res["scenes"][sc]
+        print(f"{sc}: " + "; ".join(f"eps {k}: cosine {r[k]['cosine']:.4f}, median rel. error "
+                                    f"{r[k]['median_rel_error']:.3g}, within 5 %: {r[k]['within_5_percent']}/"
+                                    f"{a.directions}, signs {r[k]['signs_agree']}/{a.directions}" for k in res["eps"]),
+              flush=True)
+    from rbadv.recording.atomic import write_json
+
+    out = Path(a.json)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    write_json(out, res)
+    plot(res, out.with_suffix(".png"))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
