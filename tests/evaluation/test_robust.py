@@ -1,5 +1,5 @@
 """Perturbed throws (rbadv.evaluation.robust): the perturbation's bounds, a deterministic robust evaluation,
-and the robust attack objective's gradient (the mean of the per-start gradients, FD-checked)."""
+and the robust attack objective's gradient (FD-checked against the mean reward over the starts)."""
 from __future__ import annotations
 
 import numpy as np
@@ -56,8 +56,14 @@ def test_robust_evaluation_is_deterministic_for_a_seed(tiny_scene):
 
 
 def test_robust_objective_gradient_is_the_mean_of_the_starts_and_matches_fd(tiny_scene):
-    """With robust = 2 the reward is the mean over two perturbed construct starts, its gradient the
-    mean of their adjoint gradients, and it agrees with a central FD on the same internal steps."""
+    """With robust = 2 the reward is the mean over two perturbed construct starts and its adjoint
+    gradient agrees with a central FD of that mean on the same internal steps (the FD resolved:
+    steps eps and 2 eps agree to 1e-5). The check can tell the mean's gradient from a wrong
+    combination: each start's own gradient (and so their sum, or a weighting other than 1/2 by more
+    than 0.5 %) is off the FD by far more than its tolerance. Measured: FD -9.67026e-6, adjoint
+    -9.67025e-6 (1.8e-6 relative), the starts -9.396e-6 and -9.945e-6 (2.8 % off); the FD with eps
+    and 2 eps agree to 5e-7. A gradient of the sum, or of start 0 alone, or 0.6 / 0.4 weights fail the
+    FD check."""
     from rbadv.gym.env import AttackEnv
 
     env = AttackEnv(tiny_scene, size="small", gradients=True, robust=2, robust_seed=5)
@@ -66,16 +72,23 @@ def test_robust_objective_gradient_is_the_mean_of_the_starts_and_matches_fd(tiny
     x[:, 3] = rng.uniform(0.5, 1.0, size=len(x))
     ev = env.evaluate(x, gradients=True)
     per = [s.evaluate(x, gradients=True) for s in env.starts]
-    assert ev.reward == pytest.approx(np.mean([e.reward for e in per]), rel=1e-12)
-    np.testing.assert_allclose(ev.gradient, np.mean([e.gradient for e in per], 0), rtol=1e-10, atol=1e-14)
+    assert ev.reward == pytest.approx(np.mean([e.reward for e in per]), rel=1e-12)  # the objective
     assert per[0].objective != per[1].objective  # the starts differ
     d = rng.standard_normal(x.shape)
     d /= np.abs(d).max()
-    eps = 1e-4
-    fd = (env.evaluate(x + eps * d, schedule=ev.schedule).reward
-          - env.evaluate(x - eps * d, schedule=ev.schedule).reward) / (2 * eps)
+
+    def fd(eps):
+        return (env.evaluate(x + eps * d, schedule=ev.schedule).reward
+                - env.evaluate(x - eps * d, schedule=ev.schedule).reward) / (2 * eps)
+
+    fd1, fd2 = fd(1e-4), fd(2e-4)
+    tol = 1e-4 * abs(fd1)
+    assert abs(fd1 - fd2) <= 0.1 * tol, (fd1, fd2)  # truncation and noise far below the tolerance
     adj = float((ev.gradient * d).sum())
-    assert abs(adj - fd) <= 1e-4 * abs(fd), (adj, fd)
+    assert abs(adj - fd1) <= tol, (adj, fd1)
+    starts = [float((e.gradient * d).sum()) for e in per]  # each start's own directional derivative
+    assert all(abs(g - fd1) > 30 * tol for g in starts), (starts, fd1)
+    assert abs(starts[0] - starts[1]) > 0.02 * abs(fd1), starts  # (w - 1/2)(g0 - g1) > tol for |w - 1/2| > 0.5 %
 
 
 def test_robust_step_ends_the_episode_when_a_start_fails(tmp_path):

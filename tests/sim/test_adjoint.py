@@ -418,40 +418,84 @@ def _contact_state(friction=0.5):
     return sim, mat, st
 
 
+GRADCHECK_MATERIAL_STEP = dict(E=1e-3, nu=5e-4, rho=1e-4, alpha=1e-4)
+"""test_gradcheck_one_step: the relative perturbation of each material field per gradcheck step"""
+
+
 def test_gradcheck_one_step():
     """torch.autograd.gradcheck (fast mode: random projections, three seeds) of one BDF-2
-    step in frictional contact, every input: q_n, v_n, q_{n-1}, v_{n-1} and the four
-    material fields (relative perturbations)."""
+    step in frictional contact, every input: q_n, v_n, q_{n-1}, v_{n-1} (eps 1e-7 m) and, in a
+    second call, the four material fields (relative perturbations).
+
+    The material columns are small (projected on q_{n+1} / v_{n+1}: E 2e-8 / 3e-6, nu 1e-10 / 3e-7,
+    rho 3e-6 / 7e-4, alpha 1e-6 / 2e-4 per unit relative change), so their call uses atol 1e-14, far
+    below them, and rtol 5e-3, ten times what it needs: each field moves by GRADCHECK_MATERIAL_STEP
+    (relative) per gradcheck step eps = 1e-4, where the FD has converged (measured: the three seeds
+    pass at rtol 5e-4, not at 2e-4; the worst column is nu's tiny q one, round-off against
+    truncation). Measured too: the adjoint's E, nu, rho or alpha gradient scaled by 1.01 fails it
+    (so does 1.1), where one call over all inputs at eps 1e-7, atol 1e-4 passes with 1.1."""
     sim, mat, st = _contact_state()
     c = sim.model.contact
     V = c.collision_vertices(st.q)
     assert not c.collisions(c.candidates(V), V).empty()
     T = sim.model.num_tets
-    base = [getattr(mat, k) for k in ("E", "nu", "rho", "alpha")]
+    names = ("E", "nu", "rho", "alpha")
+    base = [getattr(mat, k) for k in names]
+    scale = [GRADCHECK_MATERIAL_STEP[k] / 1e-4 for k in names]  # relative change per unit of z
 
-    def f(sE, snu, srho, sal, q_n, v_n, q_p, v_p):
-        m = Material(*(b * (1.0 + s) for b, s in zip(base, (sE, snu, srho, sal))))
+    def f(zE, znu, zrho, zal, q_n, v_n, q_p, v_p):
+        m = Material(*(b * (1.0 + k * z) for b, k, z in zip(base, scale, (zE, znu, zrho, zal))))
         s = AdjointSimulator(sim.model, Material(*(x.detach() for x in (m.E, m.nu, m.rho, m.alpha))))
         return differentiable_step(s, st, q_n, v_n, q_p, v_p, m)
 
     z = [torch.zeros(T, dtype=torch.float64, requires_grad=True) for _ in range(4)]
     hist = [torch.tensor(x, requires_grad=True) for x in (st.q, st.v, st.q_prev, st.v_prev)]
+    z0 = [x.detach() for x in z]
+    hist0 = [x.detach() for x in hist]
     # eps = 1e-7 m: the barrier's curvature scale is the gap (~2e-4 m here), and a larger eps
     # costs truncation error in the q_n column (docs/measurements/tests.md)
     for seed in range(3):
         torch.manual_seed(seed)
-        assert torch.autograd.gradcheck(f, (*z, *hist), eps=1e-7, atol=1e-4, rtol=1e-4, fast_mode=True)
+        assert torch.autograd.gradcheck(f, (*z0, *hist), eps=1e-7, atol=1e-4, rtol=1e-4, fast_mode=True)
+        torch.manual_seed(seed)
+        assert torch.autograd.gradcheck(f, (*z, *hist0), eps=1e-4, atol=1e-14, rtol=5e-3, fast_mode=True)
+
+
+def _pressed_step():
+    """The 6-tet block of ``_contact_state`` after two fixed steps of h (not the plan's adaptive
+    ones, after which it has lifted off): the taped third step (BDF-2) ends with four barrier pairs
+    inside dhat (4.7e-4 m) and friction lagged at its start. Returns (sim, material, start state,
+    end state, tape)."""
+    m = grid_box(size=(0.04, 0.04, 0.02), cells=(1, 1, 1), origin=(0, 0, 0.0012))
+    model = build_model([BodySpec("blk", m, velocity=np.array([0.3, 0.1, -0.12]))], planes=[Plane(Z, np.zeros(3))],
+                        options=SimOptions(h=0.01, newton_tol=1e-12, kappa=KAPPA, friction=0.5))
+    mat = Material.uniform(m.num_tets, 1e7, 0.3, 1000.0, 0.9)
+    sim = AdjointSimulator(model, mat)
+    st = sim.initial_state()
+    for _ in range(2):
+        st, _, _ = sim.taped_step(st)
+    new, _, tape = sim.taped_step(st)
+    return sim, mat, st, new, tape
 
 
 def test_residual_and_exact_hessian_are_consistent():
-    """The torch residual equals the simulator's smooth gradient, and the CG's Hessian
-    products (torch VJP + unprojected ipctk contact Hessians) equal the independently
-    assembled exact Hessian (unprojected per-tet blocks) to 1e-10."""
-    sim, mat, st = _contact_state()
-    mdl = sim.model
-    new, _, tape = sim.taped_step(st)
+    """At a step ending in contact (barrier pairs active, friction lagged): the torch residual
+    equals the simulator's smooth gradient; the assembled exact Hessian minus its contact part
+    equals the torch smooth Hessian (VJP) to 1e-10; and, independently of the adjoint's assembly,
+    its contact part (ipctk's unprojected barrier and friction Hessians) equals a central FD
+    (eps 1e-8 m) of the forward's barrier + friction gradient, and the whole matrix a central FD
+    of the forward's full gradient (``IncrementalPotential.gradient``).
+
+    Measured (max norms, a random direction x): |H x| 13.8, its contact part 0.0175 (FD of the
+    barrier gradient 0.0175, of the friction gradient 0.0073), FD errors 7e-12 (contact) and 3e-9
+    (whole), so the tolerances (1e-7 of the contact FD, 1e-8 of the whole) catch a contact Hessian
+    scaled by 1.01 or a friction Hessian without its velocity gain a0 = 1.5, which the comparison
+    with the contact part added to both sides cannot."""
+    sim, mat, st, new, tape = _pressed_step()
+    mdl, c = sim.model, sim.model.contact
     bdf = tape.bdf
     assert bdf.order == 2 and bdf.h == mdl.options.h
+    assert not tape.col.empty() and tape.fric is not None  # barrier pairs at the solution, friction
     t = lambda x: torch.from_numpy(x)  # noqa: E731
     r = smooth_residual(mdl, bdf, sim.g, t(new.q), t(st.q), t(st.v), t(st.q_prev), t(st.v_prev), mat.E, mat.nu,
                         mat.rho, mat.alpha)
@@ -460,7 +504,7 @@ def test_residual_and_exact_hessian_are_consistent():
     scale = np.abs(sim.potential.M @ (new.q - q_tilde)).max()  # the terms' size (their sum is ~0 at the solution)
     assert np.abs(r.numpy() - ref).max() <= 1e-10 * scale
     pieces = _StepBackward(sim, tape, "differentiate")
-    assert pieces.Hc is not None
+    assert pieces.Hc is not None and bool(pieces.free.all())
     A = pieces.exact_matrix()
     rng = np.random.default_rng(0)
     x = rng.standard_normal(A.shape[0])
@@ -468,8 +512,27 @@ def test_residual_and_exact_hessian_are_consistent():
     r = smooth_residual(mdl, bdf, sim.g, q1, t(st.q), t(st.v), t(st.q_prev), t(st.v_prev), mat.E, mat.nu, mat.rho,
                         mat.alpha)
     (Hx,) = torch.autograd.grad(r, q1, grad_outputs=t(x.reshape(-1, 3)))
-    Hx = Hx.numpy().reshape(-1) + pieces.Hc @ x
-    assert np.abs(Hx - A @ x).max() <= 1e-10 * np.abs(A @ x).max()
+    Ax, Hcx = A @ x, pieces.Hc @ x
+    assert np.abs(Hx.numpy().reshape(-1) - (Ax - Hcx)).max() <= 1e-10 * np.abs(Ax).max()
+
+    # independent of the adjoint's assembly: central FD of the forward's gradients (same pairs)
+    ctx = dict(q_tilde=q_tilde, q_n=st.q, q_prev=st.q_prev, bdf=bdf, damp=None, pot=tape.pot, fric=tape.fric,
+               obstacle=tape.obstacle)
+    fp, tcol = tape.fric
+
+    def full(q):  # the step's whole gradient, as Newton sees it
+        return sim.potential.gradient(q, ctx, tape.col, c.collision_vertices(q, tape.obstacle))
+
+    def contact(q):  # barrier + friction
+        return (c.barrier_grad(tape.pot, tape.col, c.collision_vertices(q, tape.obstacle))
+                + c.to_full_grad(fp.gradient(tcol, c.mesh, sim.potential.friction_U(q, ctx))))
+
+    eps, X = 1e-8, x.reshape(-1, 3)
+    fd = lambda g: ((g(new.q + eps * X) - g(new.q - eps * X)) / (2 * eps)).reshape(-1)  # noqa: E731
+    fd_c, fd_all = fd(contact), fd(full)
+    assert np.abs(fd_c).max() > 1e-3 * np.abs(fd_all).max()  # a contact part to check
+    assert np.abs(Hcx - fd_c).max() <= 1e-7 * np.abs(fd_c).max(), (np.abs(Hcx - fd_c).max(), np.abs(fd_c).max())
+    assert np.abs(Ax - fd_all).max() <= 1e-8 * np.abs(fd_all).max(), (np.abs(Ax - fd_all).max(), np.abs(fd_all).max())
 
 
 class TestBadInput:

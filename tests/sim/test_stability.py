@@ -29,13 +29,15 @@ Every case must satisfy (``run_checked``, ``check_momentum``, ``check_energy``):
   momentum a Newton tolerance's velocity error can carry, m_total newton_tol);
 - energy: the mechanical energy (kinetic + strain + gravity about z = 0) never exceeds its
   initial value by more than ``ENERGY_RTOL`` |E_0| + ``ENERGY_ATOL_PER_TOL`` m_total
-  newton_tol v_max (free flight: BDF-1/2 dissipate); in contact scenes (restitution <= 1)
-  by ``ENERGY_CONTACT_RTOL`` |E_0| more, plus the strain a converged step's last Newton
-  move can hold in the stiffest tet (``newton_energy_slack``).
+  newton_tol max(v_max, 1 m/s) (free flight: BDF-1/2 dissipate); in contact scenes
+  (restitution <= 1) by ``ENERGY_CONTACT_RTOL`` |E_0| more, plus the strain a converged step's
+  last Newton move can hold in the stiffest tet, at most ``ENERGY_STIFF_RTOL`` |E_0|
+  (``newton_energy_slack``).
 
 Gradients (``rbadv.sim.adjoint.rollout.differentiable_rollout``, skipped if absent): in free flight
 the adjoint gradient w.r.t. log E, nu, rho, alpha and v0 matches central differences
-within ``GRAD_FD_RTOL`` + the FD noise; over the full ranges the rollout converges, its
+within ``GRAD_FD_RTOL`` + the FD noise wherever the FD is resolved (noise <= ``GRAD_FD_RESOLVED``
+|FD|; each column in at least one example); over the full ranges the rollout converges, its
 backward succeeds and the gradients are finite.
 
 Failures found by this suite and reduced to a minimal case are kept at the end of the
@@ -95,13 +97,25 @@ MOMENTUM_RTOL = 1e-9
 ENERGY_RTOL = 1e-6
 """mechanical energy may exceed E_0 by this fraction of |E_0| (round-off) ..."""
 ENERGY_ATOL_PER_TOL = 4.0
-"""... plus this times m_total * newton_tol * v_max [J] (Newton's velocity error) (+ the
-strain Newton's last step could hold: ``newton_energy_slack``)"""
+"""... plus this times m_total * newton_tol * max(v_max, 1 m/s) [J] (Newton's velocity error; the
+floor covers stiff bodies near rest, whose strain energy is resolved no better: in the thorough
+profile's free flight, 4.5e-8 J gained from E_0 = 2e-6 J, E alpha^3 ~ 3e11 Pa) (+ the strain
+Newton's last step could hold: ``newton_energy_slack``)"""
 ENERGY_CONTACT_RTOL = 1e-3
 """... plus this fraction of |E_0| in contact scenes, where BDF-1 need not dissipate: it
 does for convex potentials only, and the barrier of a point-edge or edge-edge distance is
 not convex. It lies above the gains seen with adaptive kappa and below the gain of a kappa jump
 with pairs inside dhat, which it must catch (figures: docs/reliability.md#6-stability-suite)."""
+ENERGY_STIFF_RTOL = 1e-3
+"""... plus, in contact scenes, the strain Newton's last step could hold in the stiffest tet
+(``newton_energy_slack``), but at most this fraction of |E_0|. Uncapped, that estimate
+(3N x 1/2 k_max (newton_tol h)^2) is absolute and, for light stiff boxes at large h, far above
+E_0: 271 |E_0| (1.35 J against E_0 = 5e-3 J) in the thorough profile, 0.53 |E_0| in the default,
+so an energy gain passed there. No contact example gained energy at all (issue 33, measured: the
+largest change -2.4e-13 |E_0| over the thorough profile's 73 contact rollouts, all 10 of the
+default's below 0). A simulator whose BDF velocities are 0.1 % too large gains 1.8e-2 |E_0| in
+that default example (E_0 = 6.1e-3 J, E alpha^3 up to 1e12 Pa): bound 1.27e-2 |E_0| (the Newton
+velocity term), uncapped 0.53 |E_0|."""
 
 Z = np.array([0.0, 0.0, 1.0])
 BOXES = ((1, 1, 1), (2, 1, 1), (2, 2, 1))
@@ -487,29 +501,31 @@ def run_checked(sim: Simulator, steps: int, sides=(), *, may_fail: MayFail | Non
     return tr, err
 
 
-def newton_energy_slack(sim: Simulator, v_max: float, stiff: bool) -> float:
+def newton_energy_slack(sim: Simulator, v_max: float, stiff: bool, e0: float = 0.0) -> float:
     """Energy [J] Newton's stopping rule leaves unresolved: its last step (every DOF below
-    newton_tol h [m]) times the momentum (ENERGY_ATOL_PER_TOL m_total v_max newton_tol),
-    and, if ``stiff``, stored as strain in the stiffest tet: 3N x 1/2 k_max (newton_tol h)^2
-    with k_max = max_t E alpha^3 V^(1/3) [N/m] (contact scenes: see
-    test_converged_step_energy_with_a_stiff_tet)."""
+    newton_tol h [m]) times the momentum (ENERGY_ATOL_PER_TOL m_total max(v_max, 1 m/s)
+    newton_tol), and, if ``stiff``, stored as strain in the stiffest tet: 3N x 1/2 k_max
+    (newton_tol h)^2 with k_max = max_t E alpha^3 V^(1/3) [N/m], capped at ENERGY_STIFF_RTOL
+    |e0| (contact scenes: see test_converged_step_energy_with_a_stiff_tet)."""
     o = sim.opts
     m_tot = float(sim.lumped.sum())
     slack = ENERGY_ATOL_PER_TOL * m_tot * o.newton_tol * max(v_max, 1.0)
     if stiff:
         k_max = float((sim.material.E.detach() * sim.potential.a3 * sim.model.volumes ** (1.0 / 3.0)).max())
-        slack += 1.5 * sim.model.num_vertices * k_max * (o.newton_tol * o.h) ** 2
+        strain = 1.5 * sim.model.num_vertices * k_max * (o.newton_tol * o.h) ** 2
+        slack += min(strain, ENERGY_STIFF_RTOL * abs(e0))
     return slack
 
 
 def check_energy(sim: Simulator, tr, e0: float, v_max: float, contact_rtol: float | None = None) -> None:
     """Mechanical energy never above E_0 + ENERGY_RTOL |E_0| + the Newton slack; in contact
-    scenes (contact_rtol given) + contact_rtol |E_0| and the stiff-strain slack too."""
+    scenes (contact_rtol given) + contact_rtol |E_0| and the stiff-strain slack (at most
+    ENERGY_STIFF_RTOL |E_0|) too."""
     e = tr.diagnostics["energy_J"]
     if e.size == 0:
         return
     contact = contact_rtol is not None
-    slack = newton_energy_slack(sim, v_max, stiff=contact)
+    slack = newton_energy_slack(sim, v_max, stiff=contact, e0=e0)
     bound = e0 + (ENERGY_RTOL + (contact_rtol or 0.0)) * abs(e0) + slack
     note(f"energy E0 = {e0:.6g} J, max = {e.max():.6g} J, bound {bound:.6g} J")
     path = os.environ.get(LOG_VARIABLE)
@@ -687,18 +703,28 @@ GRAD_FD_RTOL = 1e-4
 noise is (GRAD_FD_ROUNDOFF eps_machine sum |terms of L| + newton_tol h (|W_q|_1 + 2 |W_v|_1 / h)) / eps
 (round-off of the loss and Newton's stopping error, divided by the FD step eps)"""
 GRAD_FD_ROUNDOFF = 100.0
+GRAD_FD_RESOLVED = 5e-3
+"""a column is compared only where its FD is resolved: noise <= GRAD_FD_RESOLVED |FD|, so the
+tolerance stays below 0.51 % of |FD| and a gradient 1 % off fails. An unresolved column (a stiff
+body: log E moves the positions by far less than Newton's tolerance) is counted instead, and
+the property fails unless every column was compared in at least one example"""
+GRAD_FD_NAMES = ("log E", "nu", "rho", "alpha", "v0")
+
+_FD_TALLY: list = []
+"""the running gradient property's {column: [compared, unresolved]}"""
+
 
 @stability_settings(max_examples=3)
 @given(data=st.data())
-def test_gradients_match_finite_differences_in_free_flight(data):
-    """Free flight (smooth: no contact): the adjoint gradient of a random linear function of
-    the final positions and velocities w.r.t. log E, nu, rho, alpha (per tet) and the
-    initial velocities agrees with central finite differences along a random direction."""
+def _gradient_examples(data):
     rollout = _adjoint()
     mesh = data.draw(box_meshes(), label="mesh")
     T = mesh.num_tets
     mat = data.draw(materials(T, E_range=(1e6, 1e9), alpha_range=(0.3, 1.0)), label="material")
-    mat["nu"] = np.minimum(mat["nu"], 0.45)  # lambda ~ 1/(1 - 2 nu): keep FD truncation small
+    # lambda ~ 1/(1 - 2 nu): keep FD truncation small; inside (0, 0.5) and alpha < 1 by more than the
+    # FD steps, so that every tet's field can be perturbed both ways (none masked: no empty column)
+    mat["nu"] = np.clip(mat["nu"], 0.01, 0.45)
+    mat["alpha"] = np.minimum(mat["alpha"], 0.99)
     h = data.draw(log_uniform(1e-3, 1e-2), label="h")
     order = data.draw(st.sampled_from((1, 2)), label="bdf_order")
     steps = data.draw(st.integers(1, 3), label="steps")
@@ -725,19 +751,15 @@ def test_gradients_match_finite_differences_in_free_flight(data):
         L_abs = loss(*xs, terms=True)
     noise = (GRAD_FD_ROUNDOFF * np.finfo(float).eps * L_abs
              + model.options.newton_tol * h * float(Wq.abs().sum() + 2.0 * Wv.abs().sum() / h))
-    names = ("log E", "nu", "rho", "alpha", "v0")
     # FD steps (rho: relative per tet): truncation ~ eps^2 against noise / eps
     steps_fd = (1e-3, 1e-4, 1e-3, 1e-4, 1e-3)
-    for i, (name, eps) in enumerate(zip(names, steps_fd)):
+    tally = _FD_TALLY[-1] if _FD_TALLY else None
+    for i, (name, eps) in enumerate(zip(GRAD_FD_NAMES, steps_fd)):
         g = xs[i].grad
         assert g is not None and bool(torch.isfinite(g).all()), f"gradient w.r.t. {name} missing or not finite"
         d = torch.tensor(rng.normal(size=tuple(xs[i].shape)))
         if name == "rho":  # relative perturbation per tet (rho spans 200x)
             d = d * xs[i].detach()
-        if name == "nu":  # stay inside [0, 0.5)
-            d = d * torch.tensor((mat["nu"] > 1e-4) & (mat["nu"] < 0.49 - 1e-4), dtype=torch.float64)
-        if name == "alpha":
-            d = d * torch.tensor(mat["alpha"] < 1.0 - 1e-4, dtype=torch.float64)
 
         def at(s):
             ys = [x.detach().clone() for x in xs]
@@ -748,8 +770,37 @@ def test_gradients_match_finite_differences_in_free_flight(data):
         fd = (at(1.0) - at(-1.0)) / (2 * eps)
         an = float((g * d).sum())
         tol = GRAD_FD_RTOL * abs(fd) + noise / eps
-        note(f"{name}: adjoint {an:.10g}, FD {fd:.10g}, tol {tol:.3g}")
+        note(f"{name}: adjoint {an:.10g}, FD {fd:.10g}, tol {tol:.3g}, noise / |FD| {noise / eps / abs(fd):.2g}")
+        if noise / eps > GRAD_FD_RESOLVED * abs(fd):  # not checkable here: counted, not passed
+            event(f"{name}: FD below {1 / GRAD_FD_RESOLVED:g} x its noise (not compared)")
+            if tally is not None:
+                tally[name][1] += 1
+            continue
         assert abs(an - fd) <= tol, f"d/d {name}: adjoint {an:.10g} vs central FD {fd:.10g} (tol {tol:.3g})"
+        if tally is not None:
+            tally[name][0] += 1
+
+
+def test_gradients_match_finite_differences_in_free_flight():
+    """Free flight (smooth: no contact): the adjoint gradient of a random linear function of
+    the final positions and velocities w.r.t. log E, nu, rho, alpha (per tet) and the
+    initial velocities agrees with central finite differences along a random direction, in
+    every column whose FD is resolved (its noise below GRAD_FD_RESOLVED |FD|, so that a gradient
+    1 % off fails); every column must be compared in at least one example. Default profile,
+    measured: noise / |FD| 1e-7 to 9e-4 where compared; log E (0.021) and nu (1.6) unresolved in one
+    example of three (E ~ 1e9 Pa). The adjoint's gradient of any one field, or of v_n, scaled by 1.01
+    fails it. (Before: nu and alpha at the ends of their ranges were masked out of the direction,
+    and two of three examples compared adjoint 0 with FD 0 in those columns.)"""
+    _adjoint()
+    tally = {name: [0, 0] for name in GRAD_FD_NAMES}
+    _FD_TALLY.append(tally)
+    try:
+        _gradient_examples()
+    finally:
+        _FD_TALLY.pop()
+    print("gradient columns compared / unresolved:", {k: tuple(v) for k, v in tally.items()})
+    for name, (compared, unresolved) in tally.items():
+        assert compared >= 1, f"d/d {name}: no example resolved its FD above the noise ({unresolved} unresolved)"
 
 
 @converging_property(max_examples=4)

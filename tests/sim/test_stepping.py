@@ -163,3 +163,32 @@ def test_handle_motion_is_checked_by_ccd():
         sim.rollout(1)
     assert "handle" in str(info.value) and info.value.diagnostics.get("cause") == "handle_motion"
     assert info.value.trajectory is not None
+
+
+def test_variable_internal_steps_are_second_order():
+    """The simulator's variable-step BDF-2 (``Simulator.bdf_for``: omega = h / h_prev) converges at
+    second order on a smooth problem: a soft 6-tet cube vibrating in free flight (no gravity, no
+    contact), each output step replayed as three internal steps of relative sizes 1, 2, 0.7 (omega
+    2, 0.35, 1.43). Halving the output step (same ratios) divides the change of the final positions
+    by ~4 (3.80, 3.95 measured); with BDF-1 by ~2 (1.77). Measured on broken variants: omega = h_prev / h
+    in ``bdf_for`` 2.58, 2.31; the fixed-step weight 4 h^2 / 9 on every step 2.92, 2.66."""
+    T = 0.012
+    m = grid_box(size=(0.1, 0.1, 0.1), cells=(1, 1, 1), origin=(-0.05, -0.05, -0.05))
+    v0 = 5.0 * (m.vertices - m.vertices.mean(0)) + 0.2 * np.random.default_rng(0).standard_normal(m.vertices.shape)
+    pattern = np.array([1.0, 2.0, 0.7]) / 3.7
+
+    def final_q(n: int, order: int = 2) -> np.ndarray:
+        sim = _sim([BodySpec("b", m)], mat_kw=dict(E=1e5), h=T / n, gravity=None, newton_tol=1e-11,
+                   bdf_order=order)
+        sim.model.initial_velocity[:] = v0
+        tr = sim.rollout(n, schedule=[list(pattern * (T / n))] * n)
+        assert tr.times[-1] == pytest.approx(T, rel=1e-12)
+        return tr.positions[-1]
+
+    qs = [final_q(n) for n in (16, 32, 64, 128)]
+    d = [float(np.abs(a - b).max()) for a, b in zip(qs, qs[1:])]
+    ratios = [a / b for a, b in zip(d, d[1:])]
+    assert all(3.5 < r < 4.5 for r in ratios), (d, ratios)
+    q1 = [final_q(n, order=1) for n in (16, 32, 64)]
+    d1 = [float(np.abs(a - b).max()) for a, b in zip(q1, q1[1:])]
+    assert d1[0] / d1[1] < 2.5, d1  # the comparison: a first-order method fails the bound above
