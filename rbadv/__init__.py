@@ -16,7 +16,7 @@ a package imports only packages of its own layer or below (``tests/test_package.
 """
 from __future__ import annotations
 
-import importlib
+from rbadv.runtime.lazy import lazy_getattr
 
 __version__ = "0.1.0"
 
@@ -25,37 +25,32 @@ PIPELINE_LAYERS = (("cli", "gym"), ("attack", "sweep", "bench"), ("evaluation", 
 """the packages from the top of the pipeline (entry points) down to its foundations"""
 
 PUBLIC = {
-    "load_scene": "rbadv.scene",
-    "build_stage": "rbadv.scene.build",
-    "Simulator": "rbadv.sim.simulator",
-    "Material": "rbadv.sim.material",
-    "differentiable_rollout": "rbadv.sim.adjoint.rollout",
-    "MaterialField": "rbadv.field.material_field",
-    "MaterialBounds": "rbadv.field.material_field",
-    "project_material_field": "rbadv.moments.projection",
-    "moment_matrix": "rbadv.moments.matrix",
-    "AttackConfig": "rbadv.attack.config",
-    "AttackProblem": "rbadv.attack.problem",
-    "run_attack": "rbadv.attack.run",
-    "evaluate": "rbadv.evaluation.pipeline",
-    "Trajectory": "rbadv.recording.trajectory",
-    "SimulationError": "rbadv.runtime.errors",
+    "load_scene": "scene",
+    "build_stage": "scene.build",
+    "Simulator": "sim.simulator",
+    "Material": "sim.material",
+    "differentiable_rollout": "sim.adjoint.rollout",
+    "MaterialField": "field.material_field",
+    "MaterialBounds": "field.material_field",
+    "project_material_field": "moments.projection",
+    "moment_matrix": "moments.matrix",
+    "AttackConfig": "attack.config",
+    "AttackProblem": "attack.problem",
+    "run_attack": "attack.run",
+    "evaluate": "evaluation.pipeline",
+    "Trajectory": "recording.trajectory",
+    "SimulationError": "runtime.errors",
 }
-"""public name -> the module that defines it"""
+"""public name -> the module that defines it (relative to rbadv)"""
 
 __all__ = sorted(PUBLIC)
 
 
-def __getattr__(name: str):
-    if name in PUBLIC:
-        value = getattr(importlib.import_module(PUBLIC[name]), name)
-        globals()[name] = value
-        return value
-    raise AttributeError(f"module 'rbadv' has no attribute {name!r}")
+__getattr__ = lazy_getattr(__name__, PUBLIC)
 
 
 def __dir__():
-    return sorted(list(globals()) + list(PUBLIC))
+    return sorted(set(globals()) | set(PUBLIC))
 
 
 from rbadv import gym as _gym  # noqa: E402,F401  registers the rbadv/* environments

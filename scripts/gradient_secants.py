@@ -13,7 +13,6 @@ over the directions, and the sign agreements (issue 33, item 4's table).
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 import time
@@ -103,12 +102,9 @@ def main(argv=None) -> int:
                                     f"{r[k]['median_rel_error']:.3g}, within 5 %: {r[k]['within_5_percent']}/"
                                     f"{a.directions}, signs {r[k]['signs_agree']}/{a.directions}" for k in res["eps"]),
               flush=True)
-    from rbadv.recording.atomic import write_json
+    from rbadv.bench.harness import write_json_and_png
 
-    out = Path(a.json)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    write_json(out, res)
-    plot(res, out.with_suffix(".png"))
+    write_json_and_png(a.json, res, plot)
     return 0
 
 

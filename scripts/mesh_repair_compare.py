@@ -142,14 +142,14 @@ def main(argv=None) -> int:
     ap.add_argument("--out", type=Path, default=Path("logs/mesh_repair_compare.json"))
     args = ap.parse_args(argv)
     from rbadv.recording.atomic import write_json
-    from rbadv.mesh.repair import _boundary_counts, self_intersections
+    from rbadv.mesh.repair import boundary_counts, self_intersections
 
     rows = []
     for name, (m, ref) in cases().items():
         if args.only and name not in args.only:
             continue
         V, F = np.asarray(m.vertices, float), np.asarray(m.faces, np.int64)
-        open_e, nonman = _boundary_counts(F)
+        open_e, nonman = boundary_counts(F)
         t0 = time.perf_counter()
         crossing = self_intersections(V, F)
         row = dict(case=name, faces=int(len(F)), open_edges=open_e, nonmanifold_edges=nonman,

@@ -9,40 +9,24 @@ packages in the pipeline's layers, top to bottom, with the edges between them.
 from __future__ import annotations
 
 import argparse
-import ast
-import json
 import sys
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
 from rbadv import PIPELINE_LAYERS as LAYERS  # noqa: E402  the pipeline's layers, top to bottom
-
-
-def package_of(module: str) -> str:
-    parts = module.split(".")
-    return parts[1] if len(parts) > 1 else "(rbadv)"
+from rbadv.bench.package_graph import module_graph, modules, package_of  # noqa: E402
 
 
 def survey(root: Path) -> dict:
-    mods, lines = {}, {}
-    for f in sorted(root.rglob("*.py")):
-        rel = f.relative_to(root.parent).with_suffix("")
-        name = ".".join(rel.parts[:-1] if rel.name == "__init__" else rel.parts)
-        mods[name] = f
-        pkg = package_of(name)
-        lines[pkg] = lines.get(pkg, 0) + len(f.read_text().splitlines())
+    mods = modules(root)
+    lines: dict[str, int] = {}
+    for name, f in mods.items():
+        lines[package_of(name)] = lines.get(package_of(name), 0) + len(f.read_text().splitlines())
     edges: dict[str, set] = {}
-    for m, f in mods.items():
-        for node in ast.walk(ast.parse(f.read_text())):
-            if isinstance(node, ast.ImportFrom) and node.module:
-                targets = [node.module] + [f"{node.module}.{a.name}" for a in node.names]
-            elif isinstance(node, ast.Import):
-                targets = [a.name for a in node.names]
-            else:
-                continue
-            for t in targets:
-                if t in mods and package_of(t) != package_of(m):
-                    edges.setdefault(package_of(m), set()).add(package_of(t))
+    for m, deps in module_graph(root).items():
+        for d in deps:
+            if package_of(d) != package_of(m):
+                edges.setdefault(package_of(m), set()).add(package_of(d))
     return dict(lines=lines, modules=len(mods), edges={k: sorted(v) for k, v in sorted(edges.items())})
 
 
@@ -95,12 +79,9 @@ def main(argv=None) -> int:
     for p, n in sorted(data["lines"].items(), key=lambda kv: -kv[1]):
         print(f"{p:12s} {n:6d}  -> {', '.join(data['edges'].get(p, []))}")
     print(f"{data['modules']} modules; edges up the layers: {data['upward_edges'] or 'none'}")
-    from rbadv.recording.atomic import write_json
+    from rbadv.bench.harness import write_json_and_png
 
-    out = Path(a.json)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    write_json(out, data)
-    plot(data, out.with_suffix(".png"))
+    write_json_and_png(a.json, data, plot)
     return 0
 
 

@@ -51,12 +51,9 @@ def main(argv=None) -> int:
     a = ap.parse_args(argv)
     res = hashes(a.scenes.split(","), a.steps, a.seed)
     if a.json:
-        from pathlib import Path
-        p = Path(a.json)
-        p.parent.mkdir(parents=True, exist_ok=True)
-        tmp = p.with_suffix(".tmp")
-        tmp.write_text(json.dumps(res, indent=2) + "\n")
-        os.replace(tmp, p)
+        from rbadv.recording.atomic import write_json
+
+        write_json(a.json, res, indent=2)
     if a.check:
         old = json.loads(open(a.check).read())
         bad = [(s, k) for s in res for k in ("objective_sha256", "gradient_sha256") if old.get(s, {}).get(k) != res[s][k]]

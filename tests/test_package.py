@@ -9,30 +9,10 @@ import sys
 from pathlib import Path
 
 import rbadv
+from rbadv.bench.package_graph import module_graph as _module_graph
 
 REPO = Path(__file__).resolve().parents[1]
 PACKAGE = REPO / "rbadv"
-
-
-def _module_graph() -> dict[str, set[str]]:
-    """module -> the rbadv modules it imports (read from the source, lazy imports included)."""
-    mods = {}
-    for f in PACKAGE.rglob("*.py"):
-        rel = f.relative_to(REPO).with_suffix("")
-        mods[".".join(rel.parts[:-1] if rel.name == "__init__" else rel.parts)] = f
-    edges = {m: set() for m in mods}
-    for m, f in mods.items():
-        for node in ast.walk(ast.parse(f.read_text())):
-            if isinstance(node, ast.ImportFrom):
-                assert node.level == 0, f"{f}: relative import (the package imports absolutely)"
-                base = node.module or ""
-                names = [base] + [f"{base}.{a.name}" for a in node.names]
-            elif isinstance(node, ast.Import):
-                names = [a.name for a in node.names]
-            else:
-                continue
-            edges[m].update(n for n in names if n in mods and n != m)
-    return edges
 
 
 def _cycles(edges: dict[str, set[str]]) -> list[list[str]]:

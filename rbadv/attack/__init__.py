@@ -5,14 +5,10 @@ command-line options (``options``). Names are imported on first use (the problem
 simulator)."""
 from __future__ import annotations
 
-import importlib
+from rbadv.runtime.lazy import lazy_getattr
 
 PUBLIC = {"AttackConfig": "config", "ProblemConfig": "config", "AttackProblem": "problem", "Attempt": "attempt",
           "Objective": "objective", "Adam": "optimiser", "run_attack": "run"}
 __all__ = sorted(PUBLIC)
 
-
-def __getattr__(name: str):
-    if name in PUBLIC:
-        return getattr(importlib.import_module(f"rbadv.attack.{PUBLIC[name]}"), name)
-    raise AttributeError(f"module 'rbadv.attack' has no attribute {name!r}")
+__getattr__ = lazy_getattr(__name__, PUBLIC)

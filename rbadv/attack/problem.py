@@ -125,41 +125,38 @@ class AttackProblem:
             raise ValueError(f"AttackProblem: a ProblemConfig and options {sorted(options)}: give one or the other")
         self.config = cfg
         """the problem's options (``rbadv.attack.config.ProblemConfig``), checked once"""
-        scene, size, moment_mode = cfg.scene, cfg.size, cfg.moment_mode
-        orientation_weight, horizon, linear_solver = cfg.orientation_weight, cfg.horizon, cfg.linear_solver
-        inversion_barrier, inversion_barrier_stiffness = cfg.inversion_barrier, cfg.inversion_barrier_stiffness
-        newton_tol, factor_reuse_cg, objective, max_steps = cfg.newton_tol, cfg.factor_reuse_cg, cfg.objective, cfg.max_steps
-        self.scene = load_scene(scene)
-        self.barrier_override = inversion_barrier is not None or inversion_barrier_stiffness is not None
+        self.scene = load_scene(cfg.scene)
+        self.barrier_override = cfg.inversion_barrier is not None or cfg.inversion_barrier_stiffness is not None
         """whether the scene's inversion barrier was overridden (the evaluation then runs this scene object)"""
         if self.barrier_override:
             from rbadv.scene.schema import with_inversion_barrier
 
-            self.scene = with_inversion_barrier(self.scene, inversion_barrier, inversion_barrier_stiffness)
-        if orientation_weight is None:  # the scene's [objective] orientation_weight, else 1
-            orientation_weight = self.scene.objective.get("orientation_weight", 1.0)
-        self.orientation_weight = float(orientation_weight)
-        self.scene_arg, self.size = scene, size
-        self.moment_mode, self.penalty_coefficient = moment_mode, float(cfg.penalty_coefficient)
+            self.scene = with_inversion_barrier(self.scene, cfg.inversion_barrier, cfg.inversion_barrier_stiffness)
+        w = cfg.orientation_weight  # None: the scene's [objective] orientation_weight, else 1
+        self.orientation_weight = float(self.scene.objective.get("orientation_weight", 1.0) if w is None else w)
+        self.scene_arg, self.size = cfg.scene, cfg.size
+        self.moment_mode, self.penalty_coefficient = cfg.moment_mode, float(cfg.penalty_coefficient)
         self.checkpoint = bool(cfg.checkpoint)
+        linear_solver = cfg.linear_solver
         if linear_solver == "auto" and _FORKED:  # CHOLMOD's OpenMP hangs in a forked child
             from rbadv.sim.linear import available_backends
 
             linear_solver = next(b for b in available_backends() if b != "cholmod")
         self.linear_solver = linear_solver
         opts = dict(linear_solver=linear_solver)
-        if newton_tol is not None:
-            opts["newton_tol"] = float(newton_tol)
-        if factor_reuse_cg is not None:
-            opts["factor_reuse_cg"] = int(factor_reuse_cg)
+        if cfg.newton_tol is not None:
+            opts["newton_tol"] = float(cfg.newton_tol)
+        if cfg.factor_reuse_cg is not None:
+            opts["factor_reuse_cg"] = int(cfg.factor_reuse_cg)
         self._options = opts
-        self.stage = build_stage(self.scene, "construct", size=size, linear_solver=linear_solver, options=opts)
-        self.steps = self.stage.steps if max_steps is None else min(self.stage.steps, max_steps)
+        self.stage = build_stage(self.scene, "construct", size=cfg.size, linear_solver=linear_solver, options=opts)
+        self.steps = self.stage.steps if cfg.max_steps is None else min(self.stage.steps, cfg.max_steps)
         sc = self.scene
-        self.horizon = float(max(sc.demo.duration - sc.construct.duration, 0.0) if horizon is None else horizon)
+        tau = cfg.horizon
+        self.horizon = float(max(sc.demo.duration - sc.construct.duration, 0.0) if tau is None else tau)
         self.bounds = sc.bounds
         self.template = sc.attacked_template
-        self.mesh = template_mesh(sc, self.template, size)
+        self.mesh = template_mesh(sc, self.template, cfg.size)
         self.num_tets = self.mesh.num_tets
         self.volumes = self.mesh.volumes
         self.A = moment_matrix(self.mesh.vertices, self.mesh.tets)
@@ -173,7 +170,7 @@ class AttackProblem:
         self.attacked_bodies = [i for i, b in enumerate(bodies) if b.instance.template == self.template]
         names = [b.instance.name for b in bodies]
         obj = sc.objective
-        self.objective_kind = obj["kind"] if objective is None else objective
+        self.objective_kind = obj["kind"] if cfg.objective is None else cfg.objective
         tracked = obj.get("body")
         if tracked is not None:
             match = [i for i, b in enumerate(bodies) if b.instance.name == tracked or b.instance.template == tracked]

@@ -83,10 +83,10 @@ def resolve_material(scene, spec: str, size: str = "small") -> MaterialInput:
     bound."""
     from rbadv.moments.matrix import body_size, moment_matrix, moment_scales, relative_moment_errors
     from rbadv.scene.build import template_mesh
-    pass
 
     check_size(size)
-    kind = parse_material_spec(spec, kinds=EVALUATE_KINDS).kind
+    ms = parse_material_spec(spec, kinds=EVALUATE_KINDS)
+    kind = ms.kind
     tname = scene.attacked_template
     mesh = template_mesh(scene, tname, size)
     A = moment_matrix(mesh.vertices, mesh.tets)
@@ -97,7 +97,7 @@ def resolve_material(scene, spec: str, size: str = "small") -> MaterialInput:
     if kind == "reference":
         fld, desc = ref, f"reference (uniform {tname})"
     elif kind == "random":
-        fld, desc = _random_field(scene, parse_material_spec(spec).seed, mesh, m_ref, A, V)
+        fld, desc = _random_field(scene, ms.seed, mesh, m_ref, A, V)
     elif kind == "structured":
         fld, _ = structured_field(scene, size, spec)
         desc = f"structured field {spec} (rbadv.field.structured), projected onto the reference's ten moments"

@@ -5,7 +5,7 @@ from pathlib import Path
 
 import numpy as np
 
-from rbadv.mesh.repair import REPAIR_HINT, _boundary_counts, repair_surface, self_intersections
+from rbadv.mesh.repair import REPAIR_HINT, boundary_counts, repair_surface, self_intersections
 from rbadv.mesh.tetmesh import TetMesh, orient_tets
 
 
@@ -72,7 +72,7 @@ def load_surface(path: str | Path, *, repair: bool = False) -> tuple[np.ndarray,
                faces_dropped=n_f - int(len(f)), repaired=False)
     if len(f) < 4:
         raise ValueError(f"{path}: {len(f)} usable triangles (allowed: a closed triangle surface)")
-    open_e, nonmanifold = _boundary_counts(f)
+    open_e, nonmanifold = boundary_counts(f)
     problems = []
     if open_e or nonmanifold:
         problems.append(f"{open_e} open edges (holes) and {nonmanifold} edges in more than two faces")

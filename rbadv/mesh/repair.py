@@ -8,7 +8,7 @@ import numpy as np
 REPAIR_HINT = "a scan with holes or self-intersections can be repaired: repair = true in the mesh table"
 
 
-def _boundary_counts(faces: np.ndarray) -> tuple[int, int]:
+def boundary_counts(faces: np.ndarray) -> tuple[int, int]:
     """(edges used by one face, edges used by more than two) of a triangle list."""
     e = np.sort(np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]), axis=1)
     _, counts = np.unique(e, axis=0, return_counts=True)
@@ -35,6 +35,7 @@ def _flush_c_stdio() -> None:
         ctypes.CDLL(None).fflush(None)
     except (OSError, AttributeError):  # pragma: no cover - no C library handle
         pass
+
 
 MAX_DROPPED_PART = 0.01
 """largest share of the faces a part other than the largest may hold for :func:`repair_surface`"""
@@ -64,7 +65,7 @@ def repair_surface(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray,
 
     v = np.ascontiguousarray(vertices, np.float64)
     f = np.ascontiguousarray(faces, np.int32)
-    open0, nonmanifold0 = _boundary_counts(f)
+    open0, nonmanifold0 = boundary_counts(f)
     sizes = _component_sizes(v, f)
     if len(sizes) > 1 and sizes[1] > MAX_DROPPED_PART * len(f):
         # MeshFix keeps only the largest part, so overlapping closed parts would lose the others'
@@ -96,7 +97,7 @@ def repair_surface(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray,
                vertices_out=int(len(v2)), faces_out=int(len(f2)))
     if len(f2) < 4:
         raise ValueError(f"surface: MeshFix left {len(f2)} faces of {len(f)} (allowed: a repairable surface)")
-    open1, nonmanifold1 = _boundary_counts(f2)
+    open1, nonmanifold1 = boundary_counts(f2)
     crossing = self_intersections(v2, f2)
     if open1 or nonmanifold1 or crossing:
         raise ValueError(f"surface: MeshFix could not close it ({open1} open and {nonmanifold1} non-manifold edges,"
