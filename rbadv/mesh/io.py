@@ -72,6 +72,13 @@ def load_surface(path: str | Path, *, repair: bool = False) -> tuple[np.ndarray,
                faces_dropped=n_f - int(len(f)), repaired=False)
     if len(f) < 4:
         raise ValueError(f"{path}: {len(f)} usable triangles (allowed: a closed triangle surface)")
+    if not repair:
+        from rbadv.mesh.repair import component_sizes
+
+        sizes = component_sizes(v, f)
+        if len(sizes) > 1:
+            raise ValueError(f"{path}: {len(sizes)} separate parts ({', '.join(str(n) for n in sizes[:4])} faces)"
+                             " (allowed: one connected closed surface; join the parts into one first)")
     open_e, nonmanifold = boundary_counts(f)
     problems = []
     if open_e or nonmanifold:

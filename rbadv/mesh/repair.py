@@ -41,7 +41,7 @@ MAX_DROPPED_PART = 0.01
 """largest share of the faces a part other than the largest may hold for :func:`repair_surface`"""
 
 
-def _component_sizes(vertices: np.ndarray, faces: np.ndarray) -> list[int]:
+def component_sizes(vertices: np.ndarray, faces: np.ndarray) -> list[int]:
     """Face counts of the surface's edge-connected parts, largest first."""
     import trimesh
 
@@ -66,7 +66,7 @@ def repair_surface(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray,
     v = np.ascontiguousarray(vertices, np.float64)
     f = np.ascontiguousarray(faces, np.int32)
     open0, nonmanifold0 = boundary_counts(f)
-    sizes = _component_sizes(v, f)
+    sizes = component_sizes(v, f)
     if len(sizes) > 1 and sizes[1] > MAX_DROPPED_PART * len(f):
         # MeshFix keeps only the largest part, so overlapping closed parts would lose the others'
         # volume (docs/reliability.md §4). Specks of a scan (<= 1 %) may go.

@@ -87,18 +87,25 @@ def test_scan_with_holes_is_refused_with_the_way_to_repair_it_and_repaired_on_re
 
 
 def test_self_intersecting_surface_is_refused_not_a_crash(tmp_path):
-    """Two overlapping closed spheres in one file: closed, but intersecting itself (TetGen 0.8.4
-    aborts the process on it). Refused with the count of crossing triangles and the repair hint;
-    with repair, refused again: MeshFix would keep only one of the two parts."""
+    """A closed sphere with one vertex pushed through its far side: one part, closed, but
+    intersecting itself (TetGen 0.8.4 aborts the process on it). Refused with the count of crossing
+    triangles and the repair hint. Two overlapping spheres in one file are refused as separate
+    parts, with repair too (MeshFix would keep only one of them)."""
+    ico = trimesh.creation.icosphere(subdivisions=2, radius=0.05)
+    v = np.array(ico.vertices)
+    v[0] *= -1.6
+    path = tmp_path / "poked.stl"
+    trimesh.Trimesh(v, ico.faces, process=False).export(path)
+    with pytest.raises(ValueError, match=r"triangles intersect another.*repair = true"):
+        from_surface_file(path, target_tets=500)
     a = trimesh.creation.icosphere(subdivisions=2, radius=0.05)
     b = a.copy()
     b.apply_translation([0.05, 0, 0])
     path = tmp_path / "two.stl"
     trimesh.util.concatenate([a, b]).export(path)
-    with pytest.raises(ValueError, match=r"triangles intersect another.*repair = true"):
-        from_surface_file(path, target_tets=500)
-    with pytest.raises(ValueError, match="separate parts"):
-        from_surface_file(path, target_tets=500, repair=True)
+    for repair in (False, True):
+        with pytest.raises(ValueError, match="separate parts"):
+            from_surface_file(path, target_tets=500, repair=repair)
 
 
 def test_repair_in_a_scene_mesh_table(tmp_path):

@@ -1,11 +1,14 @@
-"""Tet meshes of a user's surface file (OBJ/PLY/STL/OFF...), repaired on request.
+"""Tet meshes of a user's surface file (OBJ/PLY/STL/OFF...): in its units, repaired and coarsened
+on request.
 
-The file is read by ``rbadv.mesh.tetmesh.load_surface``: coincident vertices welded (a textured OBJ splits
-them along UV seams), then checked closed and free of self-intersections. A scan with holes or
-self-intersections is refused unless the scene asks for ``repair = true`` in the mesh table; then
-MeshFix (pymeshfix) closes it and TetGen meshes the result as usual. Why MeshFix + TetGen and not
-fTetWild (pytetwild), with the measurements: docs/reliability.md. What was done is in the mesh's
-``metadata["surface"]`` and, when anything was changed, one line on stderr.
+The file is read by ``rbadv.mesh.io.load_surface``: coincident vertices welded (a textured OBJ
+splits them along UV seams), then checked closed and free of self-intersections. A scan with holes
+or self-intersections is refused unless the scene asks for ``repair = true``; then MeshFix
+(pymeshfix) closes it. Coordinates are scaled by ``units`` and ``scale`` to metres and, with
+``center = true``, moved so that a uniform fill's centre of mass is the origin. A surface too fine
+for ``target_tets`` is coarsened (``rbadv.mesh.coarsen``) within ``max_hausdorff``; TetGen meshes the
+result. Why MeshFix + TetGen and not fTetWild: docs/reliability.md; the coarsening's measurements:
+docs/measurements/meshing/README.md. What was done is in ``metadata["surface"]`` and on stderr.
 """
 from __future__ import annotations
 
@@ -14,50 +17,97 @@ from pathlib import Path
 
 import numpy as np
 
-from rbadv.mesh.tetmesh import TetMesh
-
-from rbadv.mesh.io import load_surface
-from rbadv.mesh.checks import check_target_tets
+from rbadv.mesh.checks import check_positive, check_target_tets
+from rbadv.mesh.coarsen import (DEFAULT_FEATURE_ANGLE, DEFAULT_MAX_HAUSDORFF, check_hausdorff, coarsen_surface,
+                                surface_change, surface_moments)
 from rbadv.mesh.fit import finish
+from rbadv.mesh.io import load_surface
 from rbadv.mesh.quality import DEFAULT_BOUND, QualityBound
-from rbadv.mesh.tetgen import surface_volume, tetrahedralize_to_target
+from rbadv.mesh.tetgen import TOLERANCE, surface_volume, tetrahedralize_to_target
+from rbadv.mesh.tetmesh import TetMesh, surface_faces
+
+UNITS = {"m": 1.0, "cm": 1e-2, "mm": 1e-3, "in": 0.0254, "ft": 0.3048}
+"""length unit of a surface file's coordinates -> metres"""
 
 
-def from_surface_file(path: str | Path, target_tets: int = 5000, repair: bool = False, *,
-                      bound: QualityBound = DEFAULT_BOUND) -> TetMesh:
-    """Tet mesh of the closed surface in ``path`` (``rbadv.mesh.tetmesh.load_surface``; coordinates [m]
-    kept as in the file: no re-centring), about ``target_tets`` tets (±15 %).
+def _check_bool(name: str, value) -> bool:
+    if not isinstance(value, (bool, np.bool_)):
+        raise ValueError(f"{name}: {value!r} is not true/false (allowed: true, false)")
+    return bool(value)
+
+
+def _tet_surface(mesh: TetMesh) -> tuple[np.ndarray, np.ndarray]:
+    faces = surface_faces(mesh.tets)
+    used, inverse = np.unique(faces, return_inverse=True)
+    return mesh.vertices[used], inverse.reshape(faces.shape)
+
+
+def from_surface_file(path: str | Path, target_tets: int = 5000, repair: bool = False, units: str = "m",
+                      scale: float = 1.0, center: bool = False, coarsen: bool = True,
+                      max_hausdorff: float = DEFAULT_MAX_HAUSDORFF, feature_angle: float = DEFAULT_FEATURE_ANGLE,
+                      *, bound: QualityBound = DEFAULT_BOUND) -> TetMesh:
+    """Tet mesh of the closed surface in ``path``, about ``target_tets`` tets (±15 %).
 
     ``repair``: a surface with holes or self-intersections is repaired (MeshFix) instead of
-    refused. The surface is used as given otherwise (TetGen may split its triangles for
-    quality), so a target below what TetGen needs for that surface raises ValueError;
-    inward-facing triangles are flipped. Quality bound: ``bound`` (default
-    ``quality.DEFAULT_BOUND``). ``metadata["surface"]``: the weld/repair record, with the tet
-    mesh's volume and its change from the surface's.
+    refused. ``units`` (one of UNITS) and ``scale`` take the file's coordinates to metres;
+    ``center``: translate so the uniform fill's centre of mass is the origin (else the file's
+    origin is kept). ``coarsen``: a surface too fine for the target is remeshed coarser, refused
+    (ValueError naming ``max_hausdorff``) if that moves it by more than ``max_hausdorff`` of its
+    bounding-box diagonal; edges sharper than ``feature_angle`` [deg] are kept. Without coarsening,
+    a target below what TetGen needs for the surface raises ValueError. Quality bound: ``bound``.
+    ``metadata["surface"]``: the weld/repair/coarsening record, the size in metres and what
+    meshing changed (``rbadv.mesh.coarsen.surface_change``).
     """
     p = Path(path)
     if not p.is_file():
         raise ValueError(f"path: {str(path)!r} is not a file (allowed: an existing OBJ/PLY/STL/OFF surface)")
-    if not isinstance(repair, (bool, np.bool_)):
-        raise ValueError(f"repair: {repair!r} is not true/false (allowed: true, false)")
+    repair, center, coarsen = (_check_bool(k, x) for k, x in (("repair", repair), ("center", center),
+                                                               ("coarsen", coarsen)))
+    if units not in UNITS:
+        raise ValueError(f"units: {units!r} is not a length unit (allowed: {', '.join(UNITS)})")
+    scale = check_positive("scale", scale, high=1e6)
+    max_hausdorff = check_positive("max_hausdorff", max_hausdorff, high=1.0)
+    feature_angle = check_positive("feature_angle", feature_angle, high=180.0)
     check_target_tets(target_tets)
-    v, f, rec = load_surface(p, repair=bool(repair))
+    v, f, rec = load_surface(p, repair=repair)
+    v = v * (UNITS[units] * scale)
     vol = surface_volume(v, f)
     if vol < 0:
         f = f[:, [0, 2, 1]]
-    mesh = tetrahedralize_to_target(v, np.asarray(f, np.int64), target_tets)
-    mesh = finish(mesh, target_tets, name=f"surface {p.name}", bound=bound)
-    tet_vol = float(mesh.volumes.sum())
-    rec.update(surface_volume_m3=abs(vol), tet_volume_m3=tet_vol,
-               tet_volume_change=(tet_vol - abs(vol)) / abs(vol) if vol else None)
+    if center:
+        m, first, _ = surface_moments(v, f)
+        rec["shift_m"] = (-first / m).tolist()
+        v = v - first / m
+    name = f"surface {p.name}"
+    mesh = None
+    if not (coarsen and len(f) / 2 > target_tets * (1 + TOLERANCE)):  # else certainly too fine
+        mesh = tetrahedralize_to_target(v, np.asarray(f, np.int64), target_tets)
+        if coarsen and mesh.num_tets > target_tets * (1 + TOLERANCE):
+            mesh = None
+    if mesh is None:
+        mesh, _, _, rec["coarsening"] = coarsen_surface(v, f, target_tets, name=str(p), bound=bound,
+                                                        feature_angle=feature_angle)
+    mesh = finish(mesh, target_tets, name=name, bound=bound)
+    change = surface_change(v, f, *_tet_surface(mesh), mesh)
+    size = (mesh.vertices.max(0) - mesh.vertices.min(0)).tolist()
+    rec.update(units=units, scale=scale, size_m=size, surface_volume_m3=abs(vol), tet_volume_m3=float(mesh.volumes.sum()),
+               tet_volume_change=change["volume_change"], change=change, max_hausdorff=max_hausdorff)
     mesh.metadata["surface"] = rec
     notes = []
     if rec["vertices_welded"]:
         notes.append(f"welded {rec['vertices_welded']} coincident vertices (duplicates, texture or normal seams)")
     if rec["repaired"]:
         r = rec["repair"]
-        change = "" if r["volume_change"] is None else f", volume {100 * r['volume_change']:+.2f}%"
-        notes.append(f"repaired with MeshFix ({r['problems']}; {r['faces_in']} -> {r['faces_out']} faces{change})")
-    if notes:
-        print(f"rbadv: {p}: " + "; ".join(notes), file=sys.stderr)
+        what = "" if r["volume_change"] is None else f", volume {100 * r['volume_change']:+.2f}%"
+        notes.append(f"repaired with MeshFix ({r['problems']}; {r['faces_in']} -> {r['faces_out']} faces{what})")
+    if "coarsening" in rec:
+        c, mo = rec["coarsening"], change["moments"]
+        notes.append(f"coarsened {c['faces_in']} -> {c['faces_out']} faces in {c['seconds']:.1f} s: Hausdorff"
+                     f" {100 * change['hausdorff_rel']:.2f}% of the diagonal, volume {100 * change['volume_change']:+.2f}%,"
+                     f" uniform-fill moments: mass {100 * mo['mass_change']:+.2f}%, com shift"
+                     f" {100 * mo['com_shift']:.2f}% of the diagonal, second moments {100 * mo['second_moment_change']:.2f}%")
+    notes.append(f"{mesh.num_tets} tets, {size[0]:.4g} x {size[1]:.4g} x {size[2]:.4g} m")
+    print(f"rbadv: {p}: " + "; ".join(notes), file=sys.stderr)
+    if "coarsening" in rec:
+        check_hausdorff(change, max_hausdorff, name=str(p), target_tets=target_tets)
     return mesh
