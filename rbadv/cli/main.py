@@ -28,6 +28,7 @@ COMMANDS = {
     "replay": "read a .rrd or .mcap log back",
     "drop": "simulate a sphere dropped on a plane (smoke test of the simulator)",
     "sweep": "run a grid of attacks as Ray Tune trials (here or on a Ray cluster)",
+    "scene": "write a new scene file for your own object (rbadv scene new drop --mesh FILE --out my.toml)",
 }
 
 _PACKAGE = Path(__file__).resolve().parents[1]

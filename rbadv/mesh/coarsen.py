@@ -161,14 +161,20 @@ def coarsen_surface(v: np.ndarray, f: np.ndarray, target_tets: int, *, name: str
     tries, found = [], None
     for _ in range(MAX_TRIES):
         n = None
-        for angle in (feature_angle, 180.0):
-            v2, f2 = remesh(vin, fin, edge, feature_angle=angle)
-            entry = dict(edge_m=edge, feature_angle=angle, faces=int(len(f2)), clean=_closed_and_clean(v2, f2))
+        # a kept sharp edge folds the surface at some lengths and not at others 1-2 % away; where
+        # it does not fold but its mesh misses the quality bound, the edge is smoothed instead
+        plan = [(1.0, feature_angle), (0.985, feature_angle), (1.015, feature_angle), (1.0, 180.0)]
+        i = 0
+        while i < len(plan):
+            stretch, angle = plan[i]
+            i += 1
+            v2, f2 = remesh(vin, fin, edge * stretch, feature_angle=angle)
+            entry = dict(edge_m=edge * stretch, feature_angle=angle, faces=int(len(f2)), clean=_closed_and_clean(v2, f2))
             tries.append(entry)
             if not entry["clean"]:
                 continue
             n = entry["tets_unbounded"] = tetrahedralize_bounded(v2, f2, None).num_tets
-            _say(f"edge {edge:.3g} m: {len(f2)} faces, {n} tets", t0, progress)
+            _say(f"edge {edge * stretch:.3g} m: {len(f2)} faces, {n} tets", t0, progress)
             if not target_tets * 0.75 <= n <= target_tets * (1 + FIT_AIM):
                 break  # the size is wrong whatever the features
             mesh = tetrahedralize_to_target(v2, f2, target_tets)
@@ -176,6 +182,7 @@ def coarsen_surface(v: np.ndarray, f: np.ndarray, target_tets: int, *, name: str
                 check_quality(mesh, bound)
             except RuntimeError:
                 entry["quality"] = False
+                i = len(plan) - 1 if angle != 180.0 else len(plan)
                 continue
             if abs(relative_miss(mesh.num_tets, target_tets)) <= TOLERANCE:
                 found = (mesh, v2, f2)
@@ -185,7 +192,7 @@ def coarsen_surface(v: np.ndarray, f: np.ndarray, target_tets: int, *, name: str
         if n is None:
             edge *= 0.93  # folded or poor at this size: a slightly finer surface
         else:  # tets ~ faces ~ edge^-2
-            edge *= float(np.clip((n / target_tets) ** 0.5 * (1.02 if n > target_tets else 0.98), 0.5, 2.0))
+            edge *= float(np.clip((n / target_tets) ** 0.5 * (1.02 if n > target_tets else 0.98), 0.7, 1.4))
     if found is None:
         raise ValueError(f"target_tets: {target_tets} is out of reach for {name}: no coarsened surface meshes to it"
                          f" within the quality bound (unbounded tets tried: {[t.get('tets_unbounded') for t in tries]};"

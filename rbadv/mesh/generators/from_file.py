@@ -36,6 +36,36 @@ def _check_bool(name: str, value) -> bool:
     return bool(value)
 
 
+AXES = ("x", "y", "z")
+
+
+def _check_scale(scale) -> np.ndarray:
+    values = scale if isinstance(scale, (list, tuple, np.ndarray)) else [scale]
+    if len(values) not in (1, 3):
+        raise ValueError(f"scale: {scale!r} (allowed: one factor, or three: x, y, z)")
+    return np.array([check_positive("scale", x, high=1e6) for x in values], np.float64)
+
+
+def _axes_matrix(axes) -> np.ndarray:
+    """Rotation taking file coordinates to body coordinates: row i picks the file axis ``axes[i]``."""
+    if axes is None:
+        return np.eye(3)
+    allowed = "three of x, y, z (each once, a sign allowed: -y), a rotation"
+    if not isinstance(axes, (list, tuple)) or len(axes) != 3 or not all(isinstance(a, str) for a in axes):
+        raise ValueError(f"axes: {axes!r} (allowed: {allowed})")
+    r = np.zeros((3, 3))
+    for i, a in enumerate(axes):
+        sign, name = (-1.0, a[1:]) if a.startswith("-") else (1.0, a.lstrip("+"))
+        if name not in AXES:
+            raise ValueError(f"axes: {axes!r} (allowed: {allowed})")
+        r[i, AXES.index(name)] = sign
+    if not np.isclose(abs(np.linalg.det(r)), 1.0):
+        raise ValueError(f"axes: {axes!r} uses an axis twice (allowed: {allowed})")
+    if np.linalg.det(r) < 0:
+        raise ValueError(f"axes: {axes!r} mirrors the body (allowed: {allowed}; flip one sign)")
+    return r
+
+
 def _tet_surface(mesh: TetMesh) -> tuple[np.ndarray, np.ndarray]:
     faces = surface_faces(mesh.tets)
     used, inverse = np.unique(faces, return_inverse=True)
@@ -43,13 +73,16 @@ def _tet_surface(mesh: TetMesh) -> tuple[np.ndarray, np.ndarray]:
 
 
 def from_surface_file(path: str | Path, target_tets: int = 5000, repair: bool = False, units: str = "m",
-                      scale: float = 1.0, center: bool = False, coarsen: bool = True,
+                      scale: float | list = 1.0, axes: list | None = None, center: bool = False, coarsen: bool = True,
                       max_hausdorff: float = DEFAULT_MAX_HAUSDORFF, feature_angle: float = DEFAULT_FEATURE_ANGLE,
                       *, bound: QualityBound = DEFAULT_BOUND) -> TetMesh:
     """Tet mesh of the closed surface in ``path``, about ``target_tets`` tets (±15 %).
 
     ``repair``: a surface with holes or self-intersections is repaired (MeshFix) instead of
     refused. ``units`` (one of UNITS) and ``scale`` take the file's coordinates to metres;
+    ``scale`` is one factor or one per body axis (x, y, z). ``axes``: which file axis becomes each
+    body axis, e.g. ``["z", "x", "y"]`` (signs allowed, "-y"; a rotation, not a mirror), applied
+    before ``scale``;
     ``center``: translate so the uniform fill's centre of mass is the origin (else the file's
     origin is kept). ``coarsen``: a surface too fine for the target is remeshed coarser, refused
     (ValueError naming ``max_hausdorff``) if that moves it by more than ``max_hausdorff`` of its
@@ -65,12 +98,13 @@ def from_surface_file(path: str | Path, target_tets: int = 5000, repair: bool = 
                                                                ("coarsen", coarsen)))
     if units not in UNITS:
         raise ValueError(f"units: {units!r} is not a length unit (allowed: {', '.join(UNITS)})")
-    scale = check_positive("scale", scale, high=1e6)
+    scales = _check_scale(scale)
+    rotation = _axes_matrix(axes)
     max_hausdorff = check_positive("max_hausdorff", max_hausdorff, high=1.0)
     feature_angle = check_positive("feature_angle", feature_angle, high=180.0)
     check_target_tets(target_tets)
     v, f, rec = load_surface(p, repair=repair)
-    v = v * (UNITS[units] * scale)
+    v = (v @ rotation.T) * (UNITS[units] * scales)
     vol = surface_volume(v, f)
     if vol < 0:
         f = f[:, [0, 2, 1]]
@@ -90,7 +124,7 @@ def from_surface_file(path: str | Path, target_tets: int = 5000, repair: bool = 
     mesh = finish(mesh, target_tets, name=name, bound=bound)
     change = surface_change(v, f, *_tet_surface(mesh), mesh)
     size = (mesh.vertices.max(0) - mesh.vertices.min(0)).tolist()
-    rec.update(units=units, scale=scale, size_m=size, surface_volume_m3=abs(vol), tet_volume_m3=float(mesh.volumes.sum()),
+    rec.update(units=units, scale=scales.tolist(), axes=list(axes or AXES), size_m=size, surface_volume_m3=abs(vol), tet_volume_m3=float(mesh.volumes.sum()),
                tet_volume_change=change["volume_change"], change=change, max_hausdorff=max_hausdorff)
     mesh.metadata["surface"] = rec
     notes = []
