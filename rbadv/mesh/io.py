@@ -10,6 +10,10 @@ from rbadv.mesh.tetmesh import TetMesh, orient_tets
 
 
 
+LARGE_SURFACE = 200_000
+"""faces above which reading a surface says what it is doing first"""
+
+
 def read_tet_mesh(path: str | Path) -> TetMesh:
     """Read a volume mesh with tetra cells through meshio (e.g. .msh, .vtu, .mesh)."""
     import meshio
@@ -57,6 +61,11 @@ def load_surface(path: str | Path, *, repair: bool = False) -> tuple[np.ndarray,
     if not isinstance(tm, trimesh.Trimesh) or len(tm.faces) == 0:
         raise ValueError(f"{path}: holds no triangles (allowed: an OBJ/PLY/STL/OFF triangle surface)")
     n_v, n_f = int(len(tm.vertices)), int(len(tm.faces))
+    if n_f > LARGE_SURFACE:
+        import sys
+
+        print(f"rbadv: {path}: {n_f} faces: welding and checking them (about 15 s a million faces)",
+              file=sys.stderr, flush=True)
     if not np.isfinite(np.asarray(tm.vertices)).all():
         raise ValueError(f"{path}: vertices contain NaN or Inf (allowed: finite coordinates)")
     tm.remove_unreferenced_vertices()

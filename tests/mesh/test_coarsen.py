@@ -162,3 +162,21 @@ def test_units_in_a_scene_mesh_table(tmp_path):
     (tmp_path / "bad.toml").write_text(text.replace("UNITS", '"yd"'))
     with pytest.raises(ValueError, match=r"bad.toml: bodies.ball.mesh: units: 'yd'"):
         template_mesh(load_scene(tmp_path / "bad.toml"), "ball")
+
+
+def test_axes_and_per_axis_scale(tmp_path):
+    """``axes`` turns the file's axes into the body's (a rotation; a mirror is refused) before the
+    per-axis ``scale``."""
+    v, f = _ellipsoid(subdivisions=2)  # semi-axes 0.06, 0.045, 0.035 along x, y, z
+    path = tmp_path / "e.stl"
+    trimesh.Trimesh(v, f).export(path)
+    mesh = from_surface_file(path, target_tets=1500, axes=["z", "x", "y"], scale=[1.0, 1.25, 1.5])
+    np.testing.assert_allclose(mesh.metadata["surface"]["size_m"], [0.07, 0.15, 0.135], rtol=1e-6)
+    turned = from_surface_file(path, target_tets=1500, axes=["-y", "x", "z"])
+    np.testing.assert_allclose(turned.metadata["surface"]["size_m"], [0.09, 0.12, 0.07], rtol=1e-6)
+    for axes, match in ((["y", "x", "z"], "mirrors the body"), (["x", "x", "z"], "uses an axis twice"),
+                        (["x", "y"], r"allowed: three of x, y, z"), (["x", "y", "w"], r"allowed: three of x, y, z")):
+        with pytest.raises(ValueError, match=rf"^axes: .*{match}"):
+            from_surface_file(path, target_tets=1500, axes=axes)
+    with pytest.raises(ValueError, match=r"^scale: \[1.0, 2.0\] \(allowed: one factor, or three"):
+        from_surface_file(path, target_tets=1500, scale=[1.0, 2.0])

@@ -297,3 +297,17 @@ def test_tetgen_volume_bound_is_applied():
     fine = tetrahedralize_bounded(v, f, 4 / 3 * np.pi * 0.1**3 / 2000)
     assert fine.num_tets > 3 * coarse.num_tets
     assert np.median(fine.volumes) <= 4 / 3 * np.pi * 0.1**3 / 2000  # TetGen applies it loosely
+
+
+def test_bat_profile_parameters_are_checked_and_change_the_moments():
+    """The bat's radii and taper (fitted to Table 1 in scenes/bat.toml) are parameters: named when
+    out of range, and a wider barrel makes a heavier bat."""
+    from rbadv.mesh.coarsen import tet_moments
+    from rbadv.mesh.generators.bat import bat
+
+    with pytest.raises(ValueError, match=r"^handle_radius: 0.03 out of range"):
+        bat(handle_radius=0.03, target_tets=600)
+    with pytest.raises(ValueError, match=r"^taper_start: 0.9 out of range"):
+        bat(taper_start=0.9, target_tets=600)
+    thin, wide = bat(target_tets=600), bat(barrel_radius=0.036, target_tets=600)
+    assert tet_moments(wide)[0] > 1.1 * tet_moments(thin)[0]

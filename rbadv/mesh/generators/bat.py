@@ -27,16 +27,19 @@ def _smoothstep(t):
     return t * t * (3.0 - 2.0 * t)
 
 
-def bat_radius(x: np.ndarray, length: float) -> np.ndarray:
+def bat_radius(x: np.ndarray, length: float, barrel_radius: float = BARREL_RADIUS,
+               handle_radius: float = HANDLE_RADIUS, taper_start: float = _TAPER_START) -> np.ndarray:
     """Radius [m] of the bat's side at axial positions ``x`` [m], shape like ``x``
-    (valid on [knob edge, length - end edge])."""
+    (valid on [knob edge, length - end edge]); ``taper_start``: where the grip starts to widen,
+    as a fraction of the length (the barrel is full from 0.60/0.84 on)."""
     s = np.asarray(x, np.float64) / length
     knob = 1.0 - _smoothstep((s - _KNOB_FLAT) / (_KNOB_END - _KNOB_FLAT))
-    taper = _smoothstep((s - _TAPER_START) / (_TAPER_END - _TAPER_START))
-    return HANDLE_RADIUS + (KNOB_RADIUS - HANDLE_RADIUS) * knob + (BARREL_RADIUS - HANDLE_RADIUS) * taper
+    taper = _smoothstep((s - taper_start) / (_TAPER_END - taper_start))
+    return handle_radius + (KNOB_RADIUS - handle_radius) * knob + (barrel_radius - handle_radius) * taper
 
 
-def bat_profile(length: float, spacing: float) -> np.ndarray:
+def bat_profile(length: float, spacing: float, barrel_radius: float = BARREL_RADIUS,
+                handle_radius: float = HANDLE_RADIUS, taper_start: float = _TAPER_START) -> np.ndarray:
     """(x, r) points [m] from the knob's centre (0, 0) to the barrel's tip (length, 0),
     about ``spacing`` [m] apart along the outline: a flat knob face with a rounded edge,
     the side ``bat_radius`` and a flat barrel end with a rounded edge (flat ends keep
@@ -48,10 +51,10 @@ def bat_profile(length: float, spacing: float) -> np.ndarray:
     th = np.linspace(0.0, np.pi / 2, 40, endpoint=False)
     fine.append(np.column_stack([c - c * np.cos(th), KNOB_RADIUS - c + c * np.sin(th)]))
     xs = np.linspace(c, length - e, 4000, endpoint=False)
-    fine.append(np.column_stack([xs, bat_radius(xs, length)]))
+    fine.append(np.column_stack([xs, bat_radius(xs, length, barrel_radius, handle_radius, taper_start)]))
     th = np.linspace(0.0, np.pi / 2, 60, endpoint=False)
-    fine.append(np.column_stack([length - e + e * np.sin(th), BARREL_RADIUS - e + e * np.cos(th)]))
-    fine.append(np.column_stack([np.full(50, length), np.linspace(BARREL_RADIUS - e, 0.0, 50)]))
+    fine.append(np.column_stack([length - e + e * np.sin(th), barrel_radius - e + e * np.cos(th)]))
+    fine.append(np.column_stack([np.full(50, length), np.linspace(barrel_radius - e, 0.0, 50)]))
     fine = np.concatenate(fine)
     fine[-1, 1] = 0.0
     seg = np.linalg.norm(np.diff(fine, axis=0), axis=1)
@@ -64,21 +67,27 @@ def bat_profile(length: float, spacing: float) -> np.ndarray:
     return prof
 
 
-def bat(length: float = 0.84, target_tets: int = 9098) -> TetMesh:
+def bat(length: float = 0.84, target_tets: int = 9098, barrel_radius: float = BARREL_RADIUS,
+        handle_radius: float = HANDLE_RADIUS, taper_start: float = _TAPER_START) -> TetMesh:
     """Tet mesh of a baseball bat of ``length`` [m] along +x, about ``target_tets`` tets
     (±15 %); the paper's bat has ~2,214 verts / 9,098 tets.
 
     Origin: the centre of the knob's end face (handle end at x = 0, barrel tip at
-    x = length), the axis is the x axis. Radii [m]: knob 0.021, grip 0.012, barrel 0.033
-    (fixed; ``length`` stretches the profile). Surface spacing is searched so TetGen
-    meets the target; quality bound: ``quality.DEFAULT_BOUND``.
+    x = length), the axis is the x axis. Radii [m]: knob 0.021, grip ``handle_radius``
+    (default 0.012), barrel ``barrel_radius`` (default 0.033); ``length`` stretches the profile,
+    ``taper_start`` (a fraction of it) is where the grip starts to widen. Surface spacing is
+    searched so TetGen meets the target; quality bound: ``quality.DEFAULT_BOUND``.
     """
     check_positive("length", length, low=0.2, high=5.0)
+    check_positive("barrel_radius", barrel_radius, low=0.005, high=0.2)
+    check_positive("handle_radius", handle_radius, low=0.002, high=min(barrel_radius, KNOB_RADIUS))
+    check_positive("taper_start", taper_start, low=_KNOB_END, high=_TAPER_END - 0.05)
     check_target_tets(target_tets)
 
     def build(res: int):
-        spacing = 2 * np.pi * BARREL_RADIUS / res
-        return revolve_profile(bat_profile(length, spacing), spacing, stagger=False)
+        spacing = 2 * np.pi * barrel_radius / res
+        return revolve_profile(bat_profile(length, spacing, barrel_radius, handle_radius, taper_start), spacing,
+                               stagger=False)
 
     res0 = int(np.clip(round(22 * (target_tets / 9098) ** 0.4), 6, 400))
     return fit_resolution(build, res0, target_tets, name="bat", res_min=6, res_max=400)

@@ -19,7 +19,7 @@ import numpy as np
 
 from rbadv.mesh.checks import check_positive, check_target_tets
 from rbadv.mesh.coarsen import (DEFAULT_FEATURE_ANGLE, DEFAULT_MAX_HAUSDORFF, check_hausdorff, coarsen_surface,
-                                surface_change, surface_moments)
+                                surface_change, surface_moments, tet_moments)
 from rbadv.mesh.fit import finish
 from rbadv.mesh.io import load_surface
 from rbadv.mesh.quality import DEFAULT_BOUND, QualityBound
@@ -83,8 +83,8 @@ def from_surface_file(path: str | Path, target_tets: int = 5000, repair: bool = 
     ``scale`` is one factor or one per body axis (x, y, z). ``axes``: which file axis becomes each
     body axis, e.g. ``["z", "x", "y"]`` (signs allowed, "-y"; a rotation, not a mirror), applied
     before ``scale``;
-    ``center``: translate so the uniform fill's centre of mass is the origin (else the file's
-    origin is kept). ``coarsen``: a surface too fine for the target is remeshed coarser, refused
+    ``center``: translate so the uniform fill's centre of mass is the origin, the tet mesh's own
+    (else the file's origin is kept). ``coarsen``: a surface too fine for the target is remeshed coarser, refused
     (ValueError naming ``max_hausdorff``) if that moves it by more than ``max_hausdorff`` of its
     bounding-box diagonal; edges sharper than ``feature_angle`` [deg] are kept. Without coarsening,
     a target below what TetGen needs for the surface raises ValueError. Quality bound: ``bound``.
@@ -122,6 +122,11 @@ def from_surface_file(path: str | Path, target_tets: int = 5000, repair: bool = 
         mesh, _, _, rec["coarsening"] = coarsen_surface(v, f, target_tets, name=str(p), bound=bound,
                                                         feature_angle=feature_angle)
     mesh = finish(mesh, target_tets, name=name, bound=bound)
+    if center:  # the meshed body's own centre of mass (a coarsened surface's differs from the file's)
+        m, first, _ = tet_moments(mesh)
+        mesh = TetMesh(mesh.vertices - first / m, mesh.tets, metadata=dict(mesh.metadata))
+        v = v - first / m
+        rec["shift_m"] = (np.asarray(rec["shift_m"]) - first / m).tolist()
     change = surface_change(v, f, *_tet_surface(mesh), mesh)
     size = (mesh.vertices.max(0) - mesh.vertices.min(0)).tolist()
     rec.update(units=units, scale=scales.tolist(), axes=list(axes or AXES), size_m=size, surface_volume_m3=abs(vol), tet_volume_m3=float(mesh.volumes.sum()),
