@@ -78,6 +78,7 @@ def run_stage(scene_name: str, stage: str, material: str = "reference", *, size:
         wall_s=wall, min_distance_m=float(np.nanmin(d["min_distance_m"])) if len(d["min_distance_m"]) else None,
         min_det_F=float(d["min_det_F"].min()) if len(d["min_det_F"]) else None, outcome=outcome, error=error,
         dissipated_J=float(np.nansum(d["dissipated_J"])) if len(d["dissipated_J"]) else 0.0,
+        body_size_m=_body_sizes(scene, stage, size),
         com_path={b: motions[b].com.tolist() for b in tr.body_names}, times=tr.times.tolist(), out=str(out))
     savez(out / "trajectory.npz", compressed=True, times=tr.times, positions=tr.positions, velocities=tr.velocities,
           tets=tr.tets, faces=tr.surface_faces, **{f"diag_{k}": v for k, v in d.items()})
@@ -95,6 +96,18 @@ def run_stage(scene_name: str, stage: str, material: str = "reference", *, size:
     _plot(report, out / "com_path.png")
     write_json(out / "report.json", jsonable(report))  # last: its presence means the folder is complete
     return report
+
+
+def _body_sizes(scene, stage: str, size: str) -> dict:
+    """Each body template's rest bounding box [m] (x, y, z extents in its own frame) in this stage."""
+    from rbadv.scene.build import template_mesh
+
+    used = {b.template for b in scene.stage(stage).bodies}
+    out = {}
+    for name in sorted(used):
+        v = template_mesh(scene, name, size).vertices
+        out[name] = (v.max(0) - v.min(0)).tolist()
+    return out
 
 
 def _plot(report: dict, path: Path):

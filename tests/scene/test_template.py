@@ -49,6 +49,7 @@ def test_new_drop_scene_is_valid_relative_and_runs(egg_mm, tmp_path, capsys):
     assert rc == 0 and report["error"] is None
     assert report["tets"] == pytest.approx(400, rel=0.15)
     assert report["min_det_F"] > 0.9 and report["min_distance_m"] > 0
+    np.testing.assert_allclose(report["body_size_m"]["object"], [0.08, 0.056, 0.04], rtol=0.05)  # in metres
 
 
 def test_new_scene_never_replaces_a_file_and_names_bad_input(egg_mm, tmp_path, capsys):
