@@ -52,6 +52,8 @@ class ProblemConfig:
     """override of ``SimOptions.factor_reuse_cg`` (0: factorise every Newton iteration)"""
     objective: str | None = None
     """one of ``OBJECTIVE_OVERRIDES`` instead of the scene's ``[objective] kind``"""
+    accuracy: str = "default"
+    """the step and Newton tolerances' preset (``rbadv.scene.accuracy``: draft, default, fine)"""
 
     def __post_init__(self):
         from rbadv.attack.objective import OBJECTIVE_OVERRIDES
@@ -88,6 +90,10 @@ class ProblemConfig:
             _bad("factor_reuse_cg", f, "an integer >= 0 (0: factorise every Newton iteration)")
         if self.objective is not None and self.objective not in OBJECTIVE_OVERRIDES:
             _bad("objective", self.objective, ", ".join(OBJECTIVE_OVERRIDES) + " (or unset: the scene's)")
+        from rbadv.scene.accuracy import PRESETS
+
+        if self.accuracy not in PRESETS:
+            _bad("accuracy", self.accuracy, ", ".join(PRESETS))
 
 
 INIT_FIELD_KINDS = ("structured", "file")
@@ -142,6 +148,8 @@ class AttackConfig:
     """the fields the attack varies, a subset of the scene's (its bounds' columns: E, nu, rho,
     alpha where optimised, viscosity where the bounds give it a range); the others stay at the
     reference's value (e.g. ["viscosity"]: damping alone). None: all of them"""
+    accuracy: str = "default"
+    """the step and Newton tolerances' preset (``rbadv.scene.accuracy``) of the construct and the evaluation"""
     scene_sha256: str | None = None
     """digest of the scene file and the mesh files it names (:func:`scene_digest`), recorded when
     the run starts; a resumed run refuses a changed scene (None: a run made before it was recorded)"""
@@ -153,7 +161,8 @@ class AttackConfig:
         return ProblemConfig(self.scene, size=self.size, moment_mode=self.moment_mode, max_steps=self.max_steps,
                              orientation_weight=self.orientation_weight, robust=self.robust, robust_seed=self.seed,
                              inversion_barrier=self.inversion_barrier,
-                             inversion_barrier_stiffness=self.inversion_barrier_stiffness, objective=self.objective)
+                             inversion_barrier_stiffness=self.inversion_barrier_stiffness, objective=self.objective,
+                             accuracy=self.accuracy)
 
     def validate(self) -> None:
         bad = _bad

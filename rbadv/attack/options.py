@@ -7,6 +7,7 @@ import json
 from pathlib import Path
 
 from rbadv.scene import SIZES
+from rbadv.scene.accuracy import PRESETS
 
 
 def add_arguments(p):
@@ -49,6 +50,9 @@ def add_arguments(p):
     p.add_argument("--fields", default=None, metavar="NAMES",
                    help="comma-separated fields the attack varies (default: all the scene's: E, nu, rho, alpha where"
                         " optimised, viscosity where [bounds] viscosity is given); the others keep the reference's")
+    p.add_argument("--accuracy", default=None, choices=tuple(PRESETS),
+                   help="step and Newton tolerances of the construct and the evaluation: draft (x4), default (the"
+                        " scene's), fine (/4)")
     p.add_argument("--no-evaluate", action="store_true", help="skip the evaluation at the end")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
 
@@ -57,7 +61,7 @@ _OPTIONS = {"size": "size", "iterations": "iterations", "lr": "lr", "lr_final": 
             "init_noise": "init_noise",
             "checkpoint_every": "checkpoint_every", "max_steps": "max_steps",
             "orientation_weight": "orientation_weight", "objective": "objective", "init_field": "init_field",
-            "robust": "robust", "fields": "fields",
+            "robust": "robust", "fields": "fields", "accuracy": "accuracy",
             "inversion_barrier": "inversion_barrier", "inversion_barrier_stiffness": "inversion_barrier_stiffness"}
 
 

@@ -51,7 +51,7 @@ def _evaluation(env, field_path: Path, out: Path, log):
     from rbadv.evaluation import evaluate, format_table, write_outputs
 
     try:
-        ev = evaluate(env.scene if getattr(env, "barrier_override", False) else env.scene_arg, str(field_path),
+        ev = evaluate(env.scene if getattr(env, "scene_override", False) else env.scene_arg, str(field_path),
                       size=env.size)
     except (SimulationError, ValueError) as e:  # the attack's result stays; the failure is reported
         log(f"evaluation failed: {e}")

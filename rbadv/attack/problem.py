@@ -125,9 +125,13 @@ class AttackProblem:
             raise ValueError(f"AttackProblem: a ProblemConfig and options {sorted(options)}: give one or the other")
         self.config = cfg
         """the problem's options (``rbadv.attack.config.ProblemConfig``), checked once"""
-        self.scene = load_scene(cfg.scene)
+        from rbadv.scene.accuracy import with_accuracy
+
+        self.scene = with_accuracy(load_scene(cfg.scene), cfg.accuracy)
         self.barrier_override = cfg.inversion_barrier is not None or cfg.inversion_barrier_stiffness is not None
-        """whether the scene's inversion barrier was overridden (the evaluation then runs this scene object)"""
+        """whether the scene's inversion barrier was overridden"""
+        self.scene_override = self.barrier_override or cfg.accuracy != "default"
+        """whether this scene object differs from the file's (barrier, accuracy): the evaluation then runs it"""
         if self.barrier_override:
             from rbadv.scene.schema import with_inversion_barrier
 

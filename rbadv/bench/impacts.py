@@ -73,6 +73,7 @@ def run_stage(scene, size: str, material: str, options: dict) -> dict:
     d = tr.diagnostics
     ke = max(sim.kinetic_energy(v) for v in tr.velocities)
     return dict(wall_s=wall, restitution=restitution(rm, scene.gravity), final_com=rm.com[-1].tolist(),
+                final_velocity=rm.lin_vel[-1].tolist(),
                 final_quat=rm.quat[-1].tolist(), energy_gain=float((E.max() - E0) / abs(E0)),
                 energy_gain_ke=float((E.max() - E0) / ke),
                 internal_steps=int(d["substeps"].sum()), rejected=int(d["rejected"].sum()),

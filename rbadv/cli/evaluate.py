@@ -18,6 +18,7 @@ import sys
 from pathlib import Path
 
 from rbadv.scene import SIZES
+from rbadv.scene.accuracy import PRESETS, with_accuracy
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -27,6 +28,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              " 'reference', 'random:SEED' (a random field projected onto the reference's moments)"
                              " or a structured field (rbadv.field.structured)")
     parser.add_argument("--size", choices=SIZES, default="full", help="mesh size (default full)")
+    parser.add_argument("--accuracy", choices=tuple(PRESETS), default="default",
+                        help="step and Newton tolerances: draft (x4), default (the scene's), fine (/4)")
     parser.add_argument("--json", action="store_true", help="print only the report's JSON on stdout")
     parser.add_argument("--out", metavar="DIR", help="output folder, new or empty (default"
                         " logs/evaluate-SCENE-SIZE-TIMESTAMP, made unique)")
@@ -86,7 +89,7 @@ def run(args) -> int:
     if args.inversion_barrier_stiffness is not None and not (0 <= args.inversion_barrier_stiffness < float("inf")):
         raise ValueError(f"--inversion-barrier-stiffness: {args.inversion_barrier_stiffness} (allowed: a modulus in"
                          " [0, inf) Pa; 0: each tet's own)")
-    scene = load_scene(args.scene)
+    scene = with_accuracy(load_scene(args.scene), args.accuracy)
     if args.inversion_barrier is not None or args.inversion_barrier_stiffness is not None:
         from rbadv.scene.schema import with_inversion_barrier
 
@@ -102,6 +105,7 @@ def run(args) -> int:
                       duration=args.duration, calibrate=not args.no_calibration,
                       calibration_cache=args.calibration_cache or CACHE_DIR,
                       refresh_calibration=args.refresh_calibration, progress=args.progress)
+        ev.report["accuracy"] = args.accuracy
         if args.robust is not None:
             from rbadv.evaluation.robust import held_out_seed, robust_evaluation
 

@@ -19,6 +19,7 @@ from rbadv.field.spec import parse_material_spec
 from rbadv.runtime.jsonable import jsonable
 
 from rbadv.scene import SIZES
+from rbadv.scene.accuracy import PRESETS, with_accuracy
 
 
 def add_arguments(p):
@@ -27,6 +28,8 @@ def add_arguments(p):
     p.add_argument("--material", default="reference", help="reference | stiff | PATH to a material .npz | rattle[:ALPHA[:SKIN]] | porous[:E]"
                    " (a structured field, rbadv.field.structured)")
     p.add_argument("--size", choices=SIZES, default="full", help="small: the reduced-size meshes")
+    p.add_argument("--accuracy", choices=tuple(PRESETS), default="default",
+                   help="step and Newton tolerances: draft (x4), default (the scene's), fine (/4)")
     p.add_argument("--out", type=Path, default=None,
                    help="output folder, new or empty (default logs/<scene>-<stage>-<material>-<time>, made unique)")
     p.add_argument("--force", action="store_true", help="--out holds an earlier run: move it aside (DIR.old-<time>)")
@@ -35,7 +38,7 @@ def add_arguments(p):
 
 
 def run_stage(scene_name: str, stage: str, material: str = "reference", *, size: str = "full", out: Path | None = None,
-              logs: bool = True, progress: bool = True, force: bool = False) -> dict:
+              logs: bool = True, progress: bool = True, force: bool = False, accuracy: str = "default") -> dict:
     """Simulate ``stage`` and write its outputs, each atomically, into a folder claimed by
     ``rbadv.runtime.run_folder.claim`` (``out`` must be new or empty; ``force`` moves an earlier run
     aside; None: a new folder under ``logs/``) before the simulation starts."""
@@ -44,7 +47,7 @@ def run_stage(scene_name: str, stage: str, material: str = "reference", *, size:
     from rbadv.scene.build import build_stage
     from rbadv.scene.outcome import evaluate_outcome, rigid_motion
 
-    scene = load_scene(scene_name)
+    scene = with_accuracy(load_scene(scene_name), accuracy)
     sm = build_stage(scene, stage, size=size)
     field = None
     which = material
@@ -72,7 +75,7 @@ def run_stage(scene_name: str, stage: str, material: str = "reference", *, size:
     outcome = evaluate_outcome(scene.outcome, motions) if (stage == "demo" and error is None) else None
     d = tr.diagnostics
     report = dict(
-        scene=scene.name, stage=stage, material=material, size=size, tets=sm.model.num_tets,
+        scene=scene.name, stage=stage, material=material, size=size, accuracy=accuracy, tets=sm.model.num_tets,
         active_terms=sm.model.active_terms, preroll_s=sm.preroll_time, steps=int(tr.num_samples - 1),
         steps_planned=sm.steps, newton_iterations=int(d["newton_iterations"].sum()) if len(d["newton_iterations"]) else 0,
         wall_s=wall, min_distance_m=float(np.nanmin(d["min_distance_m"])) if len(d["min_distance_m"]) else None,
@@ -135,11 +138,11 @@ def _plot(report: dict, path: Path):
 
 def run(args) -> int:
     rep = run_stage(args.scene, args.stage, args.material, size=args.size, out=args.out, logs=not args.no_logs,
-                    progress=True, force=args.force)
+                    progress=True, force=args.force, accuracy=args.accuracy)
     if args.json:
         print(json.dumps(jsonable(rep)))
     else:
-        short = {k: rep[k] for k in ("scene", "stage", "material", "size", "tets", "steps", "newton_iterations", "wall_s",
+        short = {k: rep[k] for k in ("scene", "stage", "material", "size", "accuracy", "tets", "steps", "newton_iterations", "wall_s",
                                      "min_distance_m", "min_det_F", "dissipated_J", "outcome", "error", "out")}
         for k, v in short.items():
             print(f"{k:>18}: {v}", file=sys.stderr if args.json else sys.stdout)

@@ -24,11 +24,15 @@ KEYED_SOURCES = ("sim", "scene", "rigid", "mesh", "moments", "runtime/checks.py"
 
 
 def cache_key(scene, size: str) -> str:
-    """Hex SHA-256 of the scene file, the size, the version, the inversion barrier (when on) and the
-    keyed sources."""
+    """Hex SHA-256 of the scene file, the size, the version, the stages' tolerances (an accuracy
+    preset changes them), the inversion barrier (when on) and the keyed sources."""
     h = hashlib.sha256()
     h.update(Path(scene.path).read_bytes())
     h.update(f"|{size}|v{CALIBRATION_VERSION}".encode())
+    for name in ("construct", "demo"):  # the accuracy (``rbadv.scene.accuracy``) the stiff runs are made at
+        st = scene.stage(name)
+        h.update(f"|{name}:{st.step_tol!r},{st.newton_tol!r}".encode())
+    h.update(f"|{scene.step_tol!r},{scene.newton_tol!r}".encode())
     if getattr(scene, "inversion_barrier", 0.0):  # an override of the file's value (``rbadv evaluate --inversion-barrier``)
         h.update(f"|inversion_barrier={scene.inversion_barrier!r},{scene.inversion_barrier_stiffness!r}".encode())
     for name in KEYED_SOURCES:

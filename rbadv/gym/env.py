@@ -76,7 +76,7 @@ class AttackEnv(gym.Env):
     step whose simulation fails (None: the reference's reward minus the action's moment penalty;
     module docstring, "Failures"). ``scene`` and every other keyword make the problem: a
     ``ProblemConfig`` or its fields (``rbadv.attack.config``: size, moment_mode, max_steps,
-    objective, robust, ...). The problem's attributes and methods (``evaluate``, ``reference``,
+    objective, robust, accuracy, ...). The problem's attributes and methods (``evaluate``, ``reference``,
     ``bounds``, ``scene``, ``stage``, ``num_tets``, ``steps``, ``starts``, ...) are the env's too.
     """
 

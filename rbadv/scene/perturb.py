@@ -49,9 +49,6 @@ def perturbed_scene(scene, rng: np.random.Generator, stage: str = "demo"):
 
 def fine_scene(scene, stage: str = "demo"):
     """A copy of ``scene`` with the stage's step tolerance and Newton tolerance / FINE_FACTOR."""
-    sc = copy.deepcopy(scene)
-    st = sc.stage(stage)
-    tol = st.step_tol if st.step_tol is not None else sc.step_tol
-    ntol = st.newton_tol if st.newton_tol is not None else sc.newton_tol
-    setattr(sc, stage, dataclasses.replace(st, step_tol=tol / FINE_FACTOR, newton_tol=ntol / FINE_FACTOR))
-    return sc
+    from rbadv.scene.accuracy import with_tolerances
+
+    return with_tolerances(scene, 1.0 / FINE_FACTOR, stages=(stage,))
