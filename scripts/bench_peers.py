@@ -713,6 +713,14 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     if args.worker:
         return worker_main(args)
+    names = [p for p in args.peers.split(",") if p]
+    allowed = sorted(PEER_PACKAGES) + (["rbadv"] if args.merge else [])
+    bad = [p for p in names if p not in allowed]
+    if bad:
+        hint = " ('rbadv' only with --merge: without it rbadv's rows always run)" if "rbadv" in bad else ""
+        print(f"bench_peers.py: --peers: {', '.join(bad)} not a peer (allowed: {', '.join(allowed)}){hint}",
+              file=sys.stderr)
+        return 2
 
     if args.resummarise:
         res = json.loads(args.json.read_text())

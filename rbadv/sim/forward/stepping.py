@@ -8,7 +8,8 @@ variable-step BDF-2 (no restarts), and lands every output sample on the h grid:
   contact changes: each body's mean external wrench over the step (force dP/dt and torque
   dL/dt about its centre of mass: internal forces cancel, so free flight, spin and the body's
   own vibrations do not count) against its linear extrapolation from the two steps before
-  (gravity before any). The error, h |dF| / m and h |dtau| R / I in velocity units, must stay
+  (gravity before any; a body on Dirichlet handles only while it touches something). The
+  error, h |dF| / m and h |dtau| R / I in velocity units, must stay
   below ``step_tol`` times the scene's speed scale; the step is otherwise redone shorter. The
   next step is h (tol / err)^(1/3) (the error is O(h^3)), at most twice the last (BDF-2's
   zero-stability), at most h.
@@ -55,6 +56,9 @@ class StepPlan:
         mdl = sim.model
         self.ranges = list(mdl.body_vertex_ranges)
         self.speed_scale = self._speed_scale()
+        ids = mdl.pinned
+        self.handled = {k for k, (s, e) in enumerate(self.ranges) if ((ids >= s) & (ids < e)).any()}
+        """bodies with Dirichlet handles: their error counts only while they touch something"""
 
     def _speed_scale(self) -> float:
         """[m/s] the scene's speed: the fastest vertex at t = 0, at least the speed of a fall from
@@ -101,7 +105,10 @@ class StepPlan:
         dW = W - self._predicted(st, st.t + 0.5 * h)
         m = self.sim.lumped.numpy()
         e = 0.0
+        free = self._untouched_handled(st, new)
         for k, (s, t) in enumerate(self.ranges):
+            if k in free:
+                continue
             w = m[s:t]
             x = st.q[s:t]
             c = w @ x / w.sum()
@@ -111,6 +118,18 @@ class StepPlan:
             e = max(e, h * float(np.linalg.norm(dW[k, :3])) / w.sum(),
                     h * float(np.linalg.norm(dW[k, 3:])) * R / max(inertia, 1e-300))
         return e / (self.sim.opts.step_tol * self.speed_scale), W
+
+    def _untouched_handled(self, st: State, new: State) -> set:
+        """Handled bodies that touch nothing at the step's start and end. A handle's reaction to
+        the body's own vibration is an external wrench, but no more a contact to resolve than a
+        free body's vibration is (which the wrench does not see): without this, a swung bat
+        ringing after the ball has left kept its steps at 1e-5 s (docs/speed-accuracy.md#rejected-steps)."""
+        if not self.handled:
+            return set()
+        col = self.sim.collisions
+        busy = {b for q, obs in ((st.q, st.obstacle), (new.q, new.obstacle))
+                for pair in col.touching(q, obs) for b in pair if b >= 0}
+        return self.handled - busy
 
     # ---------------------------------------------------------------- the plan
     def _next_h(self, h_try: float, remaining: float, h_prev: float | None) -> float:
