@@ -7,7 +7,8 @@ Each scene's seeded starting field (``rbadv.attack.run.initial_field``) is evalu
 - ``2 threads`` (run ``--repeats`` times): ``apply_thread_policy(2)`` (BLAS on 1 thread, the policy's default);
 - ``2 threads, BLAS 2``: ``RBADV_BLAS_THREADS=2``, the BLAS libraries (CHOLMOD's factorisations, numpy's
   dot products) on 2 threads as well;
-- ``2 threads, ipctk 1``: the policy, then ipctk's TBB pool on 1 thread.
+- ``2 threads, ipctk 2``: ``RBADV_IPCTK_THREADS=2``, ipctk's TBB pool on 2 threads as well (the
+  policy's default before 2026-12-25).
 
 Writes JSON: ``scenes.<scene>.<configuration>[]`` with the objective, a SHA-1 of the gradient, the
 largest gradient difference from the 1-thread run (relative to its largest entry) and the wall time
@@ -27,21 +28,18 @@ from pathlib import Path
 import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
-CONFIGS = ("1 thread", "2 threads", "2 threads, BLAS 2", "2 threads, ipctk 1")
+CONFIGS = ("1 thread", "2 threads", "2 threads, BLAS 2", "2 threads, ipctk 2")
 
 
 def _evaluate(scene: str, size: str, seed: int, config: str, q) -> None:
     try:
         import os
 
-        from rbadv.runtime.threads import ENV_BLAS_THREADS, apply_thread_policy
+        from rbadv.runtime.threads import ENV_BLAS_THREADS, ENV_IPCTK_THREADS, apply_thread_policy
 
         os.environ[ENV_BLAS_THREADS] = "2" if "BLAS 2" in config else "1"
+        os.environ[ENV_IPCTK_THREADS] = "2" if "ipctk 2" in config else "1"
         apply_thread_policy(1 if config == "1 thread" else 2)
-        if "ipctk 1" in config:
-            import ipctk
-
-            ipctk.set_num_threads(1)
         from rbadv.attack.run import initial_field
         from rbadv.attack.config import AttackConfig
         from rbadv.attack.problem import AttackProblem

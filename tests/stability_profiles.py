@@ -87,12 +87,12 @@ def stability_settings(max_examples: int) -> settings:
 
 
 # ---------------------------------------------------------------- the environments (tests/gym/test_env_stability.py)
-ENV_FULL_CHECK = dict(default=("ball",), thorough=("star", "ball", "cubes", "bunny", "bat"))
+ENV_FULL_CHECK = dict(default=(), thorough=("star", "ball", "cubes", "bunny", "bat"))
 """scenes whose environment gymnasium's ``check_env`` runs at the full construct stage (small
 meshes). One check is five attempts plus the reference run, minutes for bunny, cubes and bat
-(docs/reliability.md#6-stability-suite), so those and the star (17 s; its full construct stage is
-still run by three fuzz actions) are checked at full length in the thorough profile only (at one
-construct step in the default: tests/gym/test_gym_env.py::test_check_env)"""
+(docs/reliability.md#6-stability-suite), so those and the star and the ball (16-17 s each; their
+full construct stages are still run by three fuzz actions each) are checked at full length in the
+thorough profile only (at one construct step in the default: tests/gym/test_gym_env.py::test_check_env)"""
 
 FUZZ_ACTIONS = dict(default=dict(star=3, ball=3, cubes=1, bunny=0, bat=0),
                     thorough=dict(star=8, ball=8, cubes=4, bunny=3, bat=2))

@@ -43,6 +43,9 @@ ENV_JOBS = "RBADV_JOBS"
 ENV_JOBS_DIR = "RBADV_JOBS_DIR"
 """environment variable: folder of the running jobs' lock files (default: a per-user temp folder)"""
 ENV_BLAS_THREADS = "RBADV_BLAS_THREADS"
+ENV_IPCTK_THREADS = "RBADV_IPCTK_THREADS"
+"""ipctk's TBB count: 1 unless this says otherwise (more threads change the bat's gradient in its
+last bits, from run to run: docs/threads.md)"""
 """environment variable: threads of the BLAS libraries (default 1, whatever N is)"""
 LIBRARY_VARS = ("OMP_NUM_THREADS",)
 """variables the OpenMP runtimes read when they load (set to N)"""
@@ -78,7 +81,8 @@ class ThreadPolicy:
     interop_set: bool = False
     """False when torch had already started its inter-op pool (it can be set only once, early)"""
     ipctk_threads: int | None = None
-    """ipctk's TBB limit (None: ipctk not installed, or not imported by a light process)"""
+    """ipctk's TBB limit: 1 unless ``RBADV_IPCTK_THREADS`` says otherwise (None: ipctk not installed,
+    or not imported by a light process)"""
     numba_threads: int | None = None
     """numba's threads for the calling thread (None: not imported by a light process)"""
     libraries: list = field(default_factory=list)
@@ -219,6 +223,8 @@ def apply_thread_policy(threads: int | None = None, *, register: bool = False, i
     n, source, cores, jobs = resolve_threads(threads)
     blas = os.environ.get(ENV_BLAS_THREADS)
     blas_n = 1 if blas in (None, "") else _positive_int(blas, ENV_BLAS_THREADS)
+    ipc = os.environ.get(ENV_IPCTK_THREADS)
+    ipctk_n = 1 if ipc in (None, "") else _positive_int(ipc, ENV_IPCTK_THREADS)
     for var in LIBRARY_VARS:
         os.environ[var] = str(n)
     for var in BLAS_VARS:
@@ -240,7 +246,7 @@ def apply_thread_policy(threads: int | None = None, *, register: bool = False, i
         try:
             import ipctk
 
-            ipctk.set_num_threads(n)
+            ipctk.set_num_threads(ipctk_n)
             pol.ipctk_threads = ipctk.get_num_threads()
         except (ImportError, AttributeError):
             pass

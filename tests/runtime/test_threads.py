@@ -50,8 +50,8 @@ def _probe(apply: str, env=None) -> dict:
     return json.loads(r.stdout.strip().splitlines()[-1])
 
 
-def _assert_all(info: dict, n: int, blas: int = 1) -> None:
-    assert info["torch"] == n and info["ipctk"] == n and info["numba"] == n
+def _assert_all(info: dict, n: int, blas: int = 1, ipctk: int = 1) -> None:
+    assert info["torch"] == n and info["ipctk"] == ipctk and info["numba"] == n
     apis = {api for api, _, _ in info["libs"]}
     assert {"openblas", "openmp"} <= apis, info["libs"]
     assert any("libopenblasp" in path or "openblas-pthread" in path for _, _, path in info["libs"]), \
@@ -81,14 +81,16 @@ def test_cli_flag_and_environment_variable(tmp_path):
 
 
 def test_blas_runs_on_one_thread_unless_asked(tmp_path):
-    """At N = 2 the OpenBLAS libraries (numpy's and CHOLMOD's) stay on 1 thread while torch, ipctk,
-    numba and OpenMP get 2; RBADV_BLAS_THREADS=2 gives them 2; RBADV_BLAS_THREADS=0 is refused."""
+    """At N = 2 the OpenBLAS libraries (numpy's and CHOLMOD's) and ipctk's TBB stay on 1 thread while
+    torch, numba and OpenMP get 2; RBADV_BLAS_THREADS=2 and RBADV_IPCTK_THREADS=2 give them 2;
+    RBADV_BLAS_THREADS=0 is refused."""
     if available_cores() < 2:
         pytest.skip("one core: N would be 1 too, the check would prove nothing")
     env = {"RBADV_JOBS_DIR": str(tmp_path / "jobs")}
     apply = "from rbadv.runtime.threads import apply_thread_policy; apply_thread_policy(2)"
     _assert_all(_probe(apply, env=env), 2, blas=1)
     _assert_all(_probe(apply, env=dict(env, RBADV_BLAS_THREADS="2")), 2, blas=2)
+    _assert_all(_probe(apply, env=dict(env, RBADV_IPCTK_THREADS="2")), 2, ipctk=2)
     r = subprocess.run([sys.executable, "-c", apply], cwd=ROOT, env=dict(os.environ, RBADV_BLAS_THREADS="0", **env),
                        capture_output=True, text=True, timeout=120)
     assert r.returncode != 0 and "RBADV_BLAS_THREADS: got '0' (allowed: an integer >= 1)" in r.stderr
