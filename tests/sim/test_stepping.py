@@ -192,3 +192,33 @@ def test_variable_internal_steps_are_second_order():
     q1 = [final_q(n, order=1) for n in (16, 32, 64)]
     d1 = [float(np.abs(a - b).max()) for a, b in zip(q1, q1[1:])]
     assert d1[0] / d1[1] < 2.5, d1  # the comparison: a first-order method fails the bound above
+
+
+def test_a_handled_body_counts_in_the_error_only_while_it_touches_something():
+    """A bar swung about one end by a handle from rest, so that it rings, far from the plane: the handle's reaction to the ringing is an external wrench, which the step
+    control used to read as contact (the bat after the hit, docs/speed-accuracy.md#rejected-steps).
+    Untouched, the bar counts for nothing and the output steps run as whole internal steps; the
+    bar near the plane counts again."""
+    from rbadv.sim.forward.stepping import StepPlan
+
+    m = grid_box(size=(0.3, 0.02, 0.02), cells=(6, 1, 1), origin=(0.0, -0.01, 0.5))
+    ids = np.flatnonzero(m.vertices[:, 0] < 1e-9)
+    w = 5.0  # rad/s about z through the origin
+
+    def motion(t, X):
+        c, s = np.cos(w * t), np.sin(w * t)
+        return X @ np.array([[c, s, 0.0], [-s, c, 0.0], [0.0, 0.0, 1.0]])
+
+    sim = _sim([BodySpec("b", m)], planes=[Plane(Z, np.zeros(3))], handles=[Handle("b", ids, motion)],
+               h=0.005, gravity=None)
+    plan = StepPlan(sim)
+    assert plan.handled == {0}
+    tr = sim.rollout(6)
+    assert int(tr.diagnostics["rejected"].sum()) == 0 and int(tr.diagnostics["substeps"].sum()) == 6
+    st = sim.initial_state()
+    assert plan._untouched_handled(st, st) == {0}
+    import copy
+
+    near = copy.copy(st)
+    near.q = st.q - np.array([0.0, 0.0, 0.4995])  # the bar's underside 0.5 mm over the plane: within dhat
+    assert plan._untouched_handled(st, near) == set() and plan._untouched_handled(near, near) == set()
