@@ -71,7 +71,7 @@ def compare_methods(models: Path) -> list[dict]:
     """Quadric decimation alone against isotropic remeshing at equal face counts."""
     import fast_simplification
 
-    from rbadv.mesh.coarsen import hausdorff, diagonal, remesh, _closed_and_clean
+    from rbadv.mesh.coarsen import closed_and_clean, diagonal, hausdorff, remesh
     from rbadv.mesh.io import load_surface
     from rbadv.mesh.quality import DEFAULT_BOUND, tet_quality
     from rbadv.mesh.tetgen import surface_volume, tetrahedralize_bounded
@@ -95,7 +95,7 @@ def compare_methods(models: Path) -> list[dict]:
                 row = dict(model=fname, method=method, faces_asked=faces, faces=int(len(ff)), seconds=secs,
                            hausdorff_rel=hausdorff(v, f, vv, ff) / diag,
                            volume_change=(abs(surface_volume(vv, ff)) - abs(vol)) / abs(vol),
-                           clean=bool(_closed_and_clean(vv, ff)))
+                           clean=bool(closed_and_clean(vv, ff)))
                 if row["clean"]:
                     m = tetrahedralize_bounded(vv, ff, None)
                     q = tet_quality(m)

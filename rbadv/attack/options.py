@@ -7,7 +7,7 @@ import json
 from pathlib import Path
 
 from rbadv.scene import SIZES
-from rbadv.scene.accuracy import PRESETS
+from rbadv.scene.accuracy import HELP as ACCURACY_HELP, PRESETS
 
 
 def add_arguments(p):
@@ -51,8 +51,7 @@ def add_arguments(p):
                    help="comma-separated fields the attack varies (default: all the scene's: E, nu, rho, alpha where"
                         " optimised, viscosity where [bounds] viscosity is given); the others keep the reference's")
     p.add_argument("--accuracy", default=None, choices=tuple(PRESETS),
-                   help="step and Newton tolerances of the construct and the evaluation: draft (x4), default (the"
-                        " scene's), fine (/4)")
+                   help=ACCURACY_HELP + ", for the construct and the evaluation")
     p.add_argument("--no-evaluate", action="store_true", help="skip the evaluation at the end")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
 

@@ -18,7 +18,7 @@ import sys
 from pathlib import Path
 
 from rbadv.scene import SIZES
-from rbadv.scene.accuracy import PRESETS, with_accuracy
+from rbadv.scene.accuracy import HELP as ACCURACY_HELP, PRESETS, with_accuracy
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -29,7 +29,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              " or a structured field (rbadv.field.structured)")
     parser.add_argument("--size", choices=SIZES, default="full", help="mesh size (default full)")
     parser.add_argument("--accuracy", choices=tuple(PRESETS), default="default",
-                        help="step and Newton tolerances: draft (x4), default (the scene's), fine (/4)")
+                        help=ACCURACY_HELP)
     parser.add_argument("--json", action="store_true", help="print only the report's JSON on stdout")
     parser.add_argument("--out", metavar="DIR", help="output folder, new or empty (default"
                         " logs/evaluate-SCENE-SIZE-TIMESTAMP, made unique)")

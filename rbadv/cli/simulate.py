@@ -19,7 +19,7 @@ from rbadv.field.spec import parse_material_spec
 from rbadv.runtime.jsonable import jsonable
 
 from rbadv.scene import SIZES
-from rbadv.scene.accuracy import PRESETS, with_accuracy
+from rbadv.scene.accuracy import HELP as ACCURACY_HELP, PRESETS, with_accuracy
 
 
 def add_arguments(p):
@@ -29,7 +29,7 @@ def add_arguments(p):
                    " (a structured field, rbadv.field.structured)")
     p.add_argument("--size", choices=SIZES, default="full", help="small: the reduced-size meshes")
     p.add_argument("--accuracy", choices=tuple(PRESETS), default="default",
-                   help="step and Newton tolerances: draft (x4), default (the scene's), fine (/4)")
+                   help=ACCURACY_HELP)
     p.add_argument("--out", type=Path, default=None,
                    help="output folder, new or empty (default logs/<scene>-<stage>-<material>-<time>, made unique)")
     p.add_argument("--force", action="store_true", help="--out holds an earlier run: move it aside (DIR.old-<time>)")

@@ -28,6 +28,13 @@ def check_int(name: str, value, *, low: int, high: int) -> int:
     return int(value)
 
 
+def check_bool(name: str, value) -> bool:
+    """Return ``value`` as bool if it is true/false, else raise ValueError."""
+    if not isinstance(value, (bool, np.bool_)):
+        raise ValueError(f"{name}: {value!r} is not true/false (allowed: true, false)")
+    return bool(value)
+
+
 def check_target_tets(value) -> int:
     """``target_tets``: an integer in TARGET_TETS_RANGE."""
     return check_int("target_tets", value, low=TARGET_TETS_RANGE[0], high=TARGET_TETS_RANGE[1])

@@ -104,7 +104,8 @@ def moment_change(v: np.ndarray, f: np.ndarray, mesh: TetMesh) -> dict:
                 second_moment_change=float(np.abs(j1 - j0).max()) / scale)
 
 
-def _closed_and_clean(v: np.ndarray, f: np.ndarray) -> bool:
+def closed_and_clean(v: np.ndarray, f: np.ndarray) -> bool:
+    """Closed, manifold and free of self-intersections (what TetGen needs)."""
     open_e, nonmanifold = boundary_counts(f)
     return not open_e and not nonmanifold and self_intersections(v, f) == 0
 
@@ -117,7 +118,7 @@ def _pre_decimate(v: np.ndarray, f: np.ndarray, faces: int) -> tuple[np.ndarray,
     v2, f2 = fast_simplification.simplify(np.ascontiguousarray(v, np.float64), np.ascontiguousarray(f, np.int32),
                                           target_count=int(faces))
     v2, f2 = np.asarray(v2, np.float64), np.asarray(f2, np.int64)
-    return (v2, f2) if _closed_and_clean(v2, f2) else (v, f)
+    return (v2, f2) if closed_and_clean(v2, f2) else (v, f)
 
 
 def remesh(v: np.ndarray, f: np.ndarray, edge: float, *, feature_angle: float = DEFAULT_FEATURE_ANGLE):
@@ -169,7 +170,7 @@ def coarsen_surface(v: np.ndarray, f: np.ndarray, target_tets: int, *, name: str
             stretch, angle = plan[i]
             i += 1
             v2, f2 = remesh(vin, fin, edge * stretch, feature_angle=angle)
-            entry = dict(edge_m=edge * stretch, feature_angle=angle, faces=int(len(f2)), clean=_closed_and_clean(v2, f2))
+            entry = dict(edge_m=edge * stretch, feature_angle=angle, faces=int(len(f2)), clean=closed_and_clean(v2, f2))
             tries.append(entry)
             if not entry["clean"]:
                 continue
@@ -220,5 +221,5 @@ def check_hausdorff(change: dict, max_hausdorff: float, *, name: str, target_tet
                          " ask for more target_tets, or a larger max_hausdorff)")
 
 
-__all__ = ["DEFAULT_MAX_HAUSDORFF", "DEFAULT_FEATURE_ANGLE", "TOLERANCE", "coarsen_surface", "surface_change",
+__all__ = ["DEFAULT_MAX_HAUSDORFF", "DEFAULT_FEATURE_ANGLE", "closed_and_clean", "coarsen_surface", "surface_change",
            "check_hausdorff", "hausdorff", "surface_moments", "tet_moments", "moment_change", "remesh", "diagonal"]

@@ -37,6 +37,14 @@ def surface_faces(tets: np.ndarray) -> np.ndarray:
     return faces[counts[inv.ravel()] == 1]
 
 
+def surface_mesh(vertices: np.ndarray, tets: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The boundary as a surface of its own: (vertices used by :func:`surface_faces`, those faces
+    renumbered into them)."""
+    faces = surface_faces(tets)
+    used, inverse = np.unique(faces, return_inverse=True)
+    return vertices[used], inverse.reshape(faces.shape)
+
+
 def unique_edges(faces: np.ndarray) -> np.ndarray:
     """Unique undirected edges of a triangle list, shape (E, 2), sorted per row."""
     e = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])

@@ -17,6 +17,10 @@ PRESETS = {"draft": 4.0, "default": 1.0, "fine": 0.25}
 """preset -> factor on step_tol and newton_tol"""
 
 
+HELP = "step and Newton tolerances: draft (x4), default (the scene's), fine (/4)"
+"""the ``--accuracy`` option's help, on every command"""
+
+
 def check_accuracy(preset) -> str:
     """``preset`` if it is one of PRESETS, else ValueError naming ``accuracy``."""
     if preset not in PRESETS:

@@ -10,6 +10,7 @@ size) to place it: the file's numbers are derived from its size and written with
 from __future__ import annotations
 
 import math
+import os
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -86,7 +87,7 @@ def new_scene_text(template: str, mesh_path: str | Path, *, material: str = "res
     vx, vz = 1.0, -1.0
     fall = (vz + math.sqrt(vz * vz + 2 * 9.8 * DROP_HEIGHT)) / 9.8  # until the lowest point may touch
     dhat = min(1e-3, 0.01 * diag)
-    rel = str(Path(*_relative(mesh_path, out.parent)))
+    rel = os.path.relpath(mesh_path, out.parent)
     name = name or out.stem
     return f'''name = "{name}"
 description = """{mat.source.split(' (')[0]} object from {mesh_path.name} ({size[0]:.3g} x {size[1]:.3g} x {size[2]:.3g} m,
@@ -164,8 +165,3 @@ effect_deg = 5.0   # directions further apart than this are another outcome
 kind = "divergence"
 '''
 
-
-def _relative(path: Path, start: Path) -> tuple[str, ...]:
-    import os
-
-    return tuple(Path(os.path.relpath(path, start)).parts)

@@ -75,11 +75,9 @@ def test_fine_scan_is_repaired_coarsened_to_the_target_and_the_change_recorded(t
 
 
 def _surface(mesh):
-    from rbadv.mesh.tetmesh import surface_faces
+    from rbadv.mesh.tetmesh import surface_mesh
 
-    faces = surface_faces(mesh.tets)
-    used, inverse = np.unique(faces, return_inverse=True)
-    return mesh.vertices[used], inverse.reshape(faces.shape)
+    return surface_mesh(mesh.vertices, mesh.tets)
 
 
 def test_coarsening_beyond_the_hausdorff_bound_is_refused_with_one_line(tmp_path):

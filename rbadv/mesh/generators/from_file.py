@@ -17,23 +17,17 @@ from pathlib import Path
 
 import numpy as np
 
-from rbadv.mesh.checks import check_positive, check_target_tets
+from rbadv.mesh.checks import check_bool, check_positive, check_target_tets
 from rbadv.mesh.coarsen import (DEFAULT_FEATURE_ANGLE, DEFAULT_MAX_HAUSDORFF, check_hausdorff, coarsen_surface,
                                 surface_change, surface_moments, tet_moments)
 from rbadv.mesh.fit import finish
 from rbadv.mesh.io import load_surface
 from rbadv.mesh.quality import DEFAULT_BOUND, QualityBound
 from rbadv.mesh.tetgen import TOLERANCE, surface_volume, tetrahedralize_to_target
-from rbadv.mesh.tetmesh import TetMesh, surface_faces
+from rbadv.mesh.tetmesh import TetMesh, surface_mesh
 
 UNITS = {"m": 1.0, "cm": 1e-2, "mm": 1e-3, "in": 0.0254, "ft": 0.3048}
 """length unit of a surface file's coordinates -> metres"""
-
-
-def _check_bool(name: str, value) -> bool:
-    if not isinstance(value, (bool, np.bool_)):
-        raise ValueError(f"{name}: {value!r} is not true/false (allowed: true, false)")
-    return bool(value)
 
 
 AXES = ("x", "y", "z")
@@ -66,12 +60,6 @@ def _axes_matrix(axes) -> np.ndarray:
     return r
 
 
-def _tet_surface(mesh: TetMesh) -> tuple[np.ndarray, np.ndarray]:
-    faces = surface_faces(mesh.tets)
-    used, inverse = np.unique(faces, return_inverse=True)
-    return mesh.vertices[used], inverse.reshape(faces.shape)
-
-
 def from_surface_file(path: str | Path, target_tets: int = 5000, repair: bool = False, units: str = "m",
                       scale: float | list = 1.0, axes: list | None = None, center: bool = False, coarsen: bool = True,
                       max_hausdorff: float = DEFAULT_MAX_HAUSDORFF, feature_angle: float = DEFAULT_FEATURE_ANGLE,
@@ -94,7 +82,7 @@ def from_surface_file(path: str | Path, target_tets: int = 5000, repair: bool = 
     p = Path(path)
     if not p.is_file():
         raise ValueError(f"path: {str(path)!r} is not a file (allowed: an existing OBJ/PLY/STL/OFF surface)")
-    repair, center, coarsen = (_check_bool(k, x) for k, x in (("repair", repair), ("center", center),
+    repair, center, coarsen = (check_bool(k, x) for k, x in (("repair", repair), ("center", center),
                                                                ("coarsen", coarsen)))
     if units not in UNITS:
         raise ValueError(f"units: {units!r} is not a length unit (allowed: {', '.join(UNITS)})")
@@ -127,7 +115,7 @@ def from_surface_file(path: str | Path, target_tets: int = 5000, repair: bool = 
         mesh = TetMesh(mesh.vertices - first / m, mesh.tets, metadata=dict(mesh.metadata))
         v = v - first / m
         rec["shift_m"] = (np.asarray(rec["shift_m"]) - first / m).tolist()
-    change = surface_change(v, f, *_tet_surface(mesh), mesh)
+    change = surface_change(v, f, *surface_mesh(mesh.vertices, mesh.tets), mesh)
     size = (mesh.vertices.max(0) - mesh.vertices.min(0)).tolist()
     rec.update(units=units, scale=scales.tolist(), axes=list(axes or AXES), size_m=size, surface_volume_m3=abs(vol), tet_volume_m3=float(mesh.volumes.sum()),
                tet_volume_change=change["volume_change"], change=change, max_hausdorff=max_hausdorff)

@@ -98,14 +98,14 @@ class StepPlan:
                 W[k, :3] = m[s:e].sum() * self.sim.g.numpy()
         return W
 
-    def error(self, st: State, new: State, h: float) -> tuple[float, np.ndarray]:
+    def error(self, st: State, new: State, h: float, touching: set | None = None) -> tuple[float, np.ndarray]:
         """(err, W): the step's estimated local error over the tolerance (accept when <= 1) and
-        its mean wrench per body."""
+        its mean wrench per body. ``touching``: the contact pairs at ``st`` where already known."""
         W = self.wrenches(st.q, st.v, new.q, new.v, h)
         dW = W - self._predicted(st, st.t + 0.5 * h)
         m = self.sim.lumped.numpy()
         e = 0.0
-        free = self._untouched_handled(st, new)
+        free = self._untouched_handled(st, new, touching)
         for k, (s, t) in enumerate(self.ranges):
             if k in free:
                 continue
@@ -119,7 +119,7 @@ class StepPlan:
                     h * float(np.linalg.norm(dW[k, 3:])) * R / max(inertia, 1e-300))
         return e / (self.sim.opts.step_tol * self.speed_scale), W
 
-    def _untouched_handled(self, st: State, new: State) -> set:
+    def _untouched_handled(self, st: State, new: State, touching: set | None = None) -> set:
         """Handled bodies that touch nothing at the step's start and end. A handle's reaction to
         the body's own vibration is an external wrench, but no more a contact to resolve than a
         free body's vibration is (which the wrench does not see): without this, a swung bat
@@ -127,8 +127,8 @@ class StepPlan:
         if not self.handled:
             return set()
         col = self.sim.collisions
-        busy = {b for q, obs in ((st.q, st.obstacle), (new.q, new.obstacle))
-                for pair in col.touching(q, obs) for b in pair if b >= 0}
+        start = col.touching(st.q, st.obstacle) if touching is None else touching
+        busy = {b for pair in (*start, *col.touching(new.q, new.obstacle)) for b in pair if b >= 0}
         return self.handled - busy
 
     # ---------------------------------------------------------------- the plan
@@ -197,7 +197,7 @@ class StepPlan:
                     h_try = 0.5 * h
                     continue
                 if adaptive:
-                    err, W = self.error(cur, r.state, h)
+                    err, W = self.error(cur, r.state, h, touching)
                     if err > 1.0 and h > o.min_step * (1 + 1e-9):
                         counts["rejected"] += 1
                         spent.append(r.diagnostics)
