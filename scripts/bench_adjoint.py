@@ -95,6 +95,9 @@ def main(argv=None) -> int:
     ap.add_argument("--fd-newton-tol", type=float, default=1e-9,
                     help="[m/s] for the FD check (the default tolerance leaves ~0.5 N residual forces after"
                          " impact: FD noise would swamp the check); the adjoint is rerun at this tolerance")
+    ap.add_argument("--kappa", default="adaptive",
+                    help='barrier stiffness [J/m^4] or "adaptive" (the adaptive policy reads the masses, which the'
+                         ' adjoint holds fixed: a fixed value removes that term from the replayed check)')
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--repeats", type=int, default=1, help="back-to-back forward+backward runs (medians)")
     ap.add_argument("--torch-threads", type=int, default=None,
@@ -110,10 +113,12 @@ def main(argv=None) -> int:
     mesh = sphere_mesh(args.tets)
     mesh = mesh.transformed(translation=[0.0, 0.0, -mesh.vertices[:, 2].min() + 0.02])
 
+    kappa = args.kappa if args.kappa == "adaptive" else float(args.kappa)
+
     def make_model(tol):
         return build_model([BodySpec("ball", mesh, velocity=np.array([0.0, 0.0, -5.0]))],
                            planes=[Plane(np.array([0.0, 0.0, 1.0]), np.zeros(3))],
-                           options=SimOptions(h=0.01, newton_tol=tol))
+                           options=SimOptions(h=0.01, newton_tol=tol, kappa=kappa))
 
     model = make_model(args.newton_tol)
     T = model.num_tets
@@ -150,6 +155,7 @@ def main(argv=None) -> int:
     bwd = rec["backward"]
     out = dict(
         tets=T, vertices=mesh.num_vertices, steps=args.steps, checkpoint=args.checkpoint, newton_tol=args.newton_tol,
+        kappa=kappa,
         forward_s=forward_s, backward_s=backward_s, backward_over_forward=ratio,
         runs_forward_backward_s=runs,
         peak_rss_mb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0, loss=float(loss.detach()),
@@ -238,7 +244,9 @@ def main(argv=None) -> int:
         print(f"checkpoint mode: forward {ck['forward_s']:.2f} s, backward {ck['backward_s']:.3f} s, "
               f"peak RSS {ck['peak_rss_mb']:.0f} MB", flush=True)
     if args.json is not None:
-        args.json.write_text(json.dumps(out, indent=2))
+        from rbadv.recording.atomic import write_json
+
+        write_json(args.json, out, indent=2)
     return 0
 
 
