@@ -20,7 +20,7 @@ from rbadv.runtime.lazy import lazy_getattr
 
 __version__ = "0.1.0"
 
-PIPELINE_LAYERS = (("cli", "gym"), ("attack", "sweep", "bench"), ("evaluation", "rigid"), ("scene",),
+PIPELINE_LAYERS = (("cli", "gym"), ("attack", "sweep", "bench"), ("evaluation", "rigid", "fabrication"), ("scene",),
                    ("sim", "field", "moments"), ("mesh",), ("recording", "runtime"))
 """the packages from the top of the pipeline (entry points) down to its foundations"""
 

@@ -69,11 +69,17 @@ def spec_field(scene, spec: str, size: str, *, option: str = "material") -> Mate
 
 
 def _field_file(scene, spec: str, size: str, tname: str, mesh, option: str = "material") -> MaterialField:
-    fld, _ = load_material(Path(spec))
+    """A ``.npz`` field on the mesh, inside the scene's bounds; an object made from a palette
+    (``rbadv export``'s object_field.npz) is checked against its palette's range instead: the
+    scene's bounds are the continuous attack's search box, a palette's materials are real."""
+    from rbadv.fabrication.export import palette_of_file
+
+    fld, stored = load_material(Path(spec))
     if fld.num_tets != mesh.num_tets:
         raise ValueError(f"{option}: {spec} has {fld.num_tets} tets, the {tname} mesh at size {size!r} has"
                          f" {mesh.num_tets} (was it made for another size?)")
-    fld.validate(scene.bounds, name=str(spec))
+    if palette_of_file(spec) is None or stored is None:
+        fld.validate(scene.bounds, name=str(spec))
     return fld
 
 
@@ -102,8 +108,12 @@ def resolve_material(scene, spec: str, size: str = "small") -> MaterialInput:
         fld, _ = structured_field(scene, size, spec)
         desc = f"structured field {spec} (rbadv.field.structured), projected onto the reference's ten moments"
     else:
+        from rbadv.fabrication.export import palette_of_file
+
         fld = _field_file(scene, spec, size, tname, mesh)
-        desc, path = f"material file {spec}", str(Path(spec))
+        pal = palette_of_file(spec)
+        desc = f"material file {spec}" + (f" (an object of palette {pal}, checked against its range)" if pal else "")
+        path = str(Path(spec))
     m_f = A @ fld.per_tet_mass(V)
     err = float(relative_moment_errors(m_f, m_ref, moment_scales(m_ref[0], body_size(mesh.vertices))).max())
     return MaterialInput(fld, spec, desc, m_ref, m_f, err, path)
