@@ -150,6 +150,11 @@ class AttackConfig:
     reference's value (e.g. ["viscosity"]: damping alone). None: all of them"""
     accuracy: str = "default"
     """the step and Newton tolerances' preset (``rbadv.scene.accuracy``) of the construct and the evaluation"""
+    palette: str | None = None
+    """attack over this palette (a shipped name or a TOML file, ``rbadv.fabrication.palette``): the
+    initial continuous field (``init_field``, else the noisy reference) is rounded onto it once and
+    the action is then the infill of its infilled tets (``rbadv.attack.palette_problem``); None: the
+    continuous attack"""
     scene_sha256: str | None = None
     """digest of the scene file and the mesh files it names (:func:`scene_digest`), recorded when
     the run starts; a resumed run refuses a changed scene (None: a run made before it was recorded)"""
@@ -194,3 +199,13 @@ class AttackConfig:
             from rbadv.field.spec import parse_material_spec
 
             parse_material_spec(self.init_field, kinds=INIT_FIELD_KINDS, option="init_field")
+        if self.palette is not None:
+            from rbadv.fabrication.palette import load_palette
+
+            if not isinstance(self.palette, str):
+                bad("palette", self.palette, "a shipped palette's name or a palette TOML file")
+            load_palette(self.palette)
+            if self.fields is not None:
+                bad("fields", self.fields, "unset with a palette (its action is the infill)")
+            if self.moment_mode != "project":
+                bad("moment_mode", self.moment_mode, "project with a palette (its objects keep the moments exactly)")

@@ -50,6 +50,9 @@ def add_arguments(p):
     p.add_argument("--fields", default=None, metavar="NAMES",
                    help="comma-separated fields the attack varies (default: all the scene's: E, nu, rho, alpha where"
                         " optimised, viscosity where [bounds] viscosity is given); the others keep the reference's")
+    p.add_argument("--palette", default=None, metavar="NAME",
+                   help="attack over a palette of real materials (a shipped one: pla_steel, pla_tpu_steel; or a"
+                        " palette TOML file): the initial field is rounded onto it and the infill is optimised")
     p.add_argument("--accuracy", default=None, choices=tuple(PRESETS),
                    help=ACCURACY_HELP + ", for the construct and the evaluation")
     p.add_argument("--no-evaluate", action="store_true", help="skip the evaluation at the end")
@@ -60,7 +63,7 @@ _OPTIONS = {"size": "size", "iterations": "iterations", "lr": "lr", "lr_final": 
             "init_noise": "init_noise",
             "checkpoint_every": "checkpoint_every", "max_steps": "max_steps",
             "orientation_weight": "orientation_weight", "objective": "objective", "init_field": "init_field",
-            "robust": "robust", "fields": "fields", "accuracy": "accuracy",
+            "robust": "robust", "fields": "fields", "accuracy": "accuracy", "palette": "palette",
             "inversion_barrier": "inversion_barrier", "inversion_barrier_stiffness": "inversion_barrier_stiffness"}
 
 

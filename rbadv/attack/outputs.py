@@ -15,12 +15,12 @@ from rbadv.field.plausibility import field_plausibility, inverted
 def finish(cfg, out: Path, env, ev_best, ev_final, history, opt_wall: float, *, evaluate: bool, log) -> dict:
     """Write the run's result files (fields, figures, construct logs, the evaluation) and return
     the summary (``summary.json`` of the module docstring, less ``resumed``)."""
-    ev_best.field.save(out / "best_field.npz", env.bounds)
-    ev_final.field.save(out / "final_field.npz", env.bounds)
+    env.save_field(ev_best.field, out / "best_field.npz")
+    env.save_field(ev_final.field, out / "final_field.npz")
     grads = [h for h in history if h["kind"] == "gradient"]
     first = grads[0] if grads else None
     summary = dict(
-        scene=env.scene.name, size=cfg.size, tets=env.num_tets, fields=list(env.bounds.field_names),
+        scene=env.scene.name, size=cfg.size, tets=env.num_tets, fields=list(env.action_fields),
         objective_kind=env.objective_kind, iterations=cfg.iterations, construct_steps=env.steps,
         optimisation_wall_s=float(sum(h["wall_s"] for h in grads)), session_wall_s=opt_wall,
         seconds_per_iteration=float(np.median([h["wall_s"] for h in grads])) if grads else None,
@@ -31,7 +31,7 @@ def finish(cfg, out: Path, env, ev_best, ev_final, history, opt_wall: float, *, 
         final=dict(objective=ev_final.objective, max_moment_residual=ev_final.max_moment_residual,
                    rotation_deg=ev_final.rotation_deg, direction_deg=ev_final.direction_deg),
         out=str(out))
-    summary["plausibility"] = dict(field_plausibility(ev_best.field, env.bounds),
+    summary["plausibility"] = dict(field_plausibility(ev_best.field, env.field_bounds),
                                    construct_min_det_F=ev_best.diagnostics.get("min_det_F"))
     _plot_history(history, env, out / "objective.png")
     _plot_field(env, ev_best.field, out / "material.png")
@@ -153,12 +153,12 @@ def _plot_field(env, fld, path: Path) -> None:
         if sel.sum() < 10:
             sel = np.ones(len(c), bool)
     u, v = [i for i in range(3) if i != ax_n]
-    names = env.bounds.field_names
+    names = env.field_bounds.field_names
     fig, axes = plt.subplots(1, len(names), figsize=(3.6 * len(names), 3.4))
     labels = dict(E="log10 E [Pa]", nu="nu [-]", rho="rho [kg/m^3]", alpha="alpha [-]",
                   viscosity="log10 viscosity [Pa s]")
     for a, name in zip(np.atleast_1d(axes), names):
-        lo, hi = env.bounds.range(name)
+        lo, hi = env.field_bounds.range(name)
         logs = name == "E" or (name == "viscosity" and lo > 0)
         val = np.log10(getattr(fld, name)) if logs else getattr(fld, name)
         if logs:

@@ -281,6 +281,34 @@ class AttackProblem:
                                            self.penalty_coefficient))
         return PreparedField(x, field0, fld, proj, m, (m - self.m_ref) / self.scales, penalty)
 
+    @property
+    def action_fields(self) -> tuple[str, ...]:
+        """the names of the action's columns"""
+        return self.bounds.field_names
+
+    @property
+    def field_bounds(self):
+        """the box the simulated fields lie in (their files are saved with it)"""
+        return self.bounds
+
+    def save_field(self, fld: MaterialField, path) -> None:
+        """Write a field this problem simulated (``MaterialField.save`` with ``field_bounds``)."""
+        fld.save(path, self.field_bounds)
+
+    def normalised(self, prep: PreparedField) -> np.ndarray:
+        """The simulated field in the action's normalised form (the Attempt's ``normalised``)."""
+        return prep.field.to_normalised(self.bounds)
+
+    def parts(self, prep: PreparedField, xt: torch.Tensor) -> dict:
+        """The simulated field's (T,) tensors (``self.fields``) as differentiable functions of the
+        action ``xt`` (a leaf), their values ``prep.field``'s exactly."""
+        f0 = from_normalised_torch(xt, self.bounds)
+        parts = {k: value_with_gradient(f0[k], torch.from_numpy(getattr(prep.field0, k))) for k in self.fields}
+        if self.moment_mode == "project":
+            parts = projected_parts(parts, prep.field0, prep.field, prep.projection, self.A, self.volumes,
+                                    self.bounds, w_bounds=(self.mass_lo, self.mass_hi))
+        return parts
+
     def material(self, parts: dict) -> Material:
         """All bodies' per-tet tensors: the attacked template's bodies take ``parts`` (T,) tensors."""
         keys = FIELDS + ("viscosity",)
@@ -331,7 +359,7 @@ class AttackProblem:
         objective, div, target_cost = (None if v is None else float(v) for v in scores)
         rigid, rot_deg, dir_deg = self._rigid_differences(qs, vs, masses.numpy())
         ev = Attempt(reward=objective - penalty, objective=objective, divergence=div, target_cost=target_cost,
-                        penalty=penalty, field=fld, normalised=fld.to_normalised(self.bounds), moments=prep.moments,
+                        penalty=penalty, field=fld, normalised=self.normalised(prep), moments=prep.moments,
                         moment_residuals=prep.residuals, rigid=rigid, rotation_deg=rot_deg, direction_deg=dir_deg,
                         diagnostics=diag, timings=timings, gradient=grad, trajectory=traj, schedule=sched)
         for name, v in (("reward", ev.reward), ("divergence", div)):
@@ -392,12 +420,8 @@ class AttackProblem:
         from rbadv.sim.adjoint.rollout import differentiable_rollout
 
         xt = torch.from_numpy(prep.x.copy()).requires_grad_(True)
-        f0 = from_normalised_torch(xt, self.bounds)
         V = torch.from_numpy(self.volumes)
-        parts = {k: value_with_gradient(f0[k], torch.from_numpy(getattr(prep.field0, k))) for k in self.fields}
-        if self.moment_mode == "project":
-            parts = projected_parts(parts, prep.field0, prep.field, prep.projection, self.A, self.volumes,
-                                    self.bounds, w_bounds=(self.mass_lo, self.mass_hi))
+        parts = self.parts(prep, xt)
         penalty_t = torch.zeros((), dtype=torch.float64)
         if self.moment_mode == "penalty":
             penalty_t = moment_penalty(parts["rho"] * parts["alpha"] * V, self.A, self.m_ref, self.scales,

@@ -60,9 +60,18 @@ def _record(k: int, ev, wall_s: float, kind: str) -> dict:
     return r
 
 
+PALETTE_MARGIN = 0.02
+"""a palette attack starts this far (normalised) inside the infill's range"""
+
+
 def initial_field(problem, cfg: AttackConfig) -> np.ndarray:
     """``cfg.init_field`` normalised, or the reference's normalised field plus seeded uniform noise
-    of amplitude ``init_noise``, clipped."""
+    of amplitude ``init_noise``, clipped; a palette problem's: the infill of its assignment."""
+    from rbadv.attack.palette_problem import PaletteProblem
+
+    if isinstance(problem, PaletteProblem):  # strictly inside: at the assignment itself, whose moments are
+        # exact, the projection's multipliers are 0 and every tet on an infill bound sits exactly on it (a kink)
+        return np.clip(problem.action_of(problem.assignment.infill), -1.0 + PALETTE_MARGIN, 1.0 - PALETTE_MARGIN)
     if cfg.init_field is not None:
         from rbadv.evaluation.material_input import spec_field
 
@@ -78,7 +87,7 @@ def initial_field(problem, cfg: AttackConfig) -> np.ndarray:
 def free_columns(problem, cfg: AttackConfig) -> np.ndarray:
     """(F,) 1.0 for the action's columns the attack varies (``cfg.fields``), 0.0 for the others;
     ValueError naming a field the scene does not make a column."""
-    names = problem.bounds.field_names
+    names = problem.action_fields
     if cfg.fields is None:
         return np.ones(len(names))
     missing = [f for f in cfg.fields if f not in names]
@@ -152,10 +161,18 @@ def _load_checkpoint(out: Path, shape) -> dict:
 
 
 def make_problem(cfg: AttackConfig):
-    """The ``AttackProblem`` that ``cfg`` attacks (``cfg.problem_config()``)."""
+    """The ``AttackProblem`` that ``cfg`` attacks (``cfg.problem_config()``); with ``cfg.palette``,
+    its ``PaletteProblem``: the initial continuous field rounded onto the palette."""
     from rbadv.attack.problem import AttackProblem
 
-    return AttackProblem(cfg.problem_config())
+    problem = AttackProblem(cfg.problem_config())
+    if cfg.palette is None:
+        return problem
+    from rbadv.attack.palette_problem import make_palette_problem
+    from rbadv.fabrication.palette import load_palette
+
+    start = problem.prepare(initial_field(problem, cfg)).field
+    return make_palette_problem(problem, load_palette(cfg.palette), start)
 
 
 def default_folder(cfg: AttackConfig) -> Path:

@@ -28,6 +28,7 @@ COMMANDS = {
     "replay": "read a .rrd or .mcap log back",
     "drop": "simulate a sphere dropped on a plane (smoke test of the simulator)",
     "sweep": "run a grid of attacks as Ray Tune trials (here or on a Ray cluster)",
+    "export": "an attack's field as an object you can make: a palette's parts (STL, 3MF) and a manifest",
     "scene": "write a new scene file for your own object (rbadv scene new drop --mesh FILE --out my.toml)",
 }
 

@@ -1,0 +1,31 @@
+"""The attack over a palette (rbadv.attack.palette_problem): every evaluation is a buildable object
+with the reference's ten moments, and its gradient (through the infill's moment projection and
+Gibson-Ashby) matches finite differences with the step schedule replayed."""
+from __future__ import annotations
+
+import numpy as np
+
+from rbadv.attack.config import AttackConfig
+from rbadv.attack.run import initial_field, make_problem
+
+
+def test_palette_problem_gradient_and_moments(tiny_scene):
+    cfg = AttackConfig(scene=tiny_scene, size="small", seed=1, palette="pla_steel")
+    cfg.validate()
+    p = make_problem(cfg)
+    x = initial_field(p, cfg)
+    n = int(p.infilled.sum())
+    assert p.shape == (n, 1) and n > 0 and np.abs(x).max() < 1.0
+    ev = p.evaluate(x, gradients=True)
+    assert ev.max_moment_residual <= 1e-12
+    rng = np.random.default_rng(3)
+    d = rng.standard_normal(x.shape)
+    d /= np.abs(d).max()
+    eps = 1e-3  # central; smaller steps meet the Newton tolerance's noise (1e-5: 6e-5 relative)
+    fd = (p.evaluate(x + eps * d, schedule=ev.schedule).reward - p.evaluate(x - eps * d, schedule=ev.schedule).reward) / (2 * eps)
+    adj = float((ev.gradient * d).sum())
+    assert abs(fd) > 1e-6 and abs(adj - fd) <= 1e-5 * abs(fd), (adj, fd)
+    ev2 = p.evaluate(np.clip(x + 0.3 * d, -1, 1))
+    assert ev2.max_moment_residual <= 1e-12
+    phi = p.infill_from_field(ev2.field)
+    assert (phi[p.infilled] >= p.palette.infill_min - 1e-12).all() and (phi <= 1 + 1e-12).all()
