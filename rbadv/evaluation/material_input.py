@@ -2,8 +2,9 @@
 
 ``reference``; ``random:SEED`` (a field drawn in the scene's bounds and projected exactly onto
 the reference's ten moments); a structured field (``rattle[:ALPHA[:SKIN]]``, ``porous[:E]``:
-``rbadv.field.structured``); or a ``.npz`` path (``MaterialField.save``) on the attacked
-template's mesh at the chosen size.
+``rbadv.field.structured``); a ``.npz`` path (``MaterialField.save``) on the attacked
+template's mesh at the chosen size; or an exported object's ``manifest.json`` (``rbadv export``),
+whose parts are read back onto that mesh.
 """
 from __future__ import annotations
 
@@ -72,8 +73,11 @@ def _field_file(scene, spec: str, size: str, tname: str, mesh, option: str = "ma
     """A ``.npz`` field on the mesh, inside the scene's bounds; an object made from a palette
     (``rbadv export``'s object_field.npz) is checked against its palette's range instead: the
     scene's bounds are the continuous attack's search box, a palette's materials are real."""
-    from rbadv.fabrication.export import palette_of_file
+    from rbadv.fabrication.export import palette_of_file, read_back
 
+    if Path(spec).name == "manifest.json":  # an exported object: its parts read back onto the mesh
+        fld, _ = read_back(Path(spec).parent, mesh.vertices, mesh.tets)
+        return fld
     fld, stored = load_material(Path(spec))
     if fld.num_tets != mesh.num_tets:
         raise ValueError(f"{option}: {spec} has {fld.num_tets} tets, the {tname} mesh at size {size!r} has"
@@ -113,6 +117,8 @@ def resolve_material(scene, spec: str, size: str = "small") -> MaterialInput:
         fld = _field_file(scene, spec, size, tname, mesh)
         pal = palette_of_file(spec)
         desc = f"material file {spec}" + (f" (an object of palette {pal}, checked against its range)" if pal else "")
+        if Path(spec).name == "manifest.json":
+            desc = f"exported object {spec}: its parts' STL files read back onto the {tname} mesh (rbadv export)"
         path = str(Path(spec))
     m_f = A @ fld.per_tet_mass(V)
     err = float(relative_moment_errors(m_f, m_ref, moment_scales(m_ref[0], body_size(mesh.vertices))).max())

@@ -18,7 +18,7 @@ from pathlib import Path
 
 KINDS = ("reference", "stiff", "random", "structured", "file")
 _USAGE = {"reference": "reference", "stiff": "stiff", "random": "random:SEED",
-          "structured": "rattle[:ALPHA[:SKIN]], porous[:E]", "file": "a .npz material field"}
+          "structured": "rattle[:ALPHA[:SKIN]], porous[:E]", "file": "a .npz material field (or an exported object's manifest.json)"}
 
 
 @dataclass(frozen=True)

@@ -45,6 +45,11 @@ def test_export_writes_the_object_and_evaluate_takes_it(tmp_path, tiny_scene, ca
     mi = resolve_material(load_scene(tiny_scene), str(out / "object_field.npz"), size="small")
     assert mi.max_relative_moment_error <= 1e-12 and "palette pla_steel" in mi.description
     assert mi.field.E.max() > 1e8
+    # the round trip: the manifest's parts (STL) read back onto the mesh are the same object
+    back = resolve_material(load_scene(tiny_scene), str(out / "manifest.json"), size="small")
+    assert "read back" in back.description and back.max_relative_moment_error <= 1e-12
+    for k in ("E", "nu", "rho", "alpha"):
+        np.testing.assert_allclose(getattr(back.field, k), getattr(mi.field, k), rtol=1e-15, atol=0)
 
 
 def test_export_refusals_are_one_line(tmp_path, tiny_scene, capsys):
