@@ -29,3 +29,21 @@ def test_palette_problem_gradient_and_moments(tiny_scene):
     assert ev2.max_moment_residual <= 1e-12
     phi = p.infill_from_field(ev2.field)
     assert (phi[p.infilled] >= p.palette.infill_min - 1e-12).all() and (phi <= 1 + 1e-12).all()
+
+
+def test_a_palette_attack_run_leaves_an_object_export_takes_as_it_is(tiny_scene, tmp_path):
+    from rbadv.attack.run import run_attack
+    from rbadv.cli.main import main
+    from rbadv.fabrication.export import palette_of_file
+
+    cfg = AttackConfig(scene=tiny_scene, size="small", seed=1, palette="pla_steel", iterations=2)
+    summary = run_attack(cfg, tmp_path / "run", progress=False, evaluate=False, log=lambda m: None)
+    run = tmp_path / "run"
+    assert summary["fields"] == ["infill"] and summary["best"]["max_moment_residual"] <= 1e-12
+    assert palette_of_file(run / "best_field.npz") == "pla_steel"
+    own = np.load(run / "best_assignment.npz")
+    assert main(["export", str(run), "--out", str(tmp_path / "obj")]) == 0  # the run's own palette
+    exported = np.load(tmp_path / "obj" / "assignment.npz")
+    np.testing.assert_array_equal(exported["index"], own["index"])
+    np.testing.assert_allclose(exported["infill"], own["infill"], rtol=0, atol=0)
+    assert main(["export", str(run), "--palette", "pla_tpu_steel", "--out", str(tmp_path / "o2")]) == 2
