@@ -12,6 +12,7 @@ import time
 
 import numpy as np
 
+from rbadv.scene.outcome import angle_between_deg
 from rbadv.scene.perturb import DIRECTION_DEG, FINE_FACTOR, POSITION_M, SPEED_REL, fine_scene, perturbed_scene
 
 
@@ -97,8 +98,8 @@ def robust_evaluation(scene, material: str = "reference", *, size: str = "small"
     Returns ``k, seed, flipped_fraction`` (throws where the effect counts, over the throws whose
     FEM runs completed), ``reference_outcomes`` / ``adversarial_outcomes`` (FEM labels per throw),
     ``rigid_identical_fraction`` (throws where each engine gives both objects the same outcome),
-    ``fine_tolerance_outcome`` (the unperturbed adversarial FEM label at tolerances / 4, and whether
-    it still differs from the reference's), ``throws`` (per throw: the perturbed release states
+    ``fine_tolerance_outcome`` (the unperturbed adversarial FEM label at tolerances / 4, whether it
+    still differs from the reference's, and the angle between their directions), ``throws`` (per throw: the perturbed release states
     and every run's outcome and direction), ``wall_s``."""
     from rbadv.evaluation import ENGINES, calibrate_scene, resolve_material
     from rbadv.scene import load_scene
@@ -130,15 +131,21 @@ def robust_evaluation(scene, material: str = "reference", *, size: str = "small"
             f" engines identical {all(same)}; effect {throws[-1]['effect']}")
     fine = _throw(fine_scene(scene), size, mat.field, calib, steps, progress)
     fine_diff = _differ(scene, fine, "fem_reference", "fem_adversarial")
+    da, db = fine["fem_reference"].get("direction"), fine["fem_adversarial"].get("direction")
+    fine_angle = None if da is None or db is None else angle_between_deg(np.asarray(da), np.asarray(db))
     say(f"[{scene.name}] fine tolerances: FEM reference {fine['fem_reference']['outcome'] and fine['fem_reference']['outcome']['label']},"
-        f" adversarial {fine['fem_adversarial']['outcome'] and fine['fem_adversarial']['outcome']['label']}")
+        f" adversarial {fine['fem_adversarial']['outcome'] and fine['fem_adversarial']['outcome']['label']}"
+        + ("" if fine_angle is None else f", {fine_angle:.1f} deg apart")
+        + ("; the effect does not hold at tolerances / 4: it is not converged" if fine_diff is False and any(flipped)
+           else ""))
     return dict(k=k, seed=seed, flipped_fraction=float(np.mean(flipped)) if flipped else None,
                 completed=len(flipped), reference_outcomes=ref_lab, adversarial_outcomes=adv_lab,
                 rigid_identical_fraction=float(np.mean(rigid_same)),
                 fine_tolerance_outcome=dict(
                     reference=None if fine["fem_reference"]["outcome"] is None else fine["fem_reference"]["outcome"]["label"],
                     adversarial=None if fine["fem_adversarial"]["outcome"] is None
-                    else fine["fem_adversarial"]["outcome"]["label"], differs=fine_diff, runs=fine),
+                    else fine["fem_adversarial"]["outcome"]["label"], differs=fine_diff, angle_deg=fine_angle,
+                    runs=fine),
                 perturbation=dict(position_m=POSITION_M, speed_rel=SPEED_REL, direction_deg=DIRECTION_DEG,
                                   fine_factor=FINE_FACTOR),
                 throws=throws, wall_s=time.perf_counter() - t0)

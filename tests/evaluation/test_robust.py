@@ -53,6 +53,8 @@ def test_robust_evaluation_is_deterministic_for_a_seed(tiny_scene):
         for run in t1["runs"]:
             assert t1["runs"][run]["direction"] == t2["runs"][run]["direction"], run
     assert r1["throws"][0]["release"] != r1["throws"][1]["release"]
+    fine = r1["fine_tolerance_outcome"]  # the direction rule: the angle that decides "differs"
+    assert fine["angle_deg"] is not None and fine["differs"] == (fine["angle_deg"] > 5.0)
 
 
 def test_robust_objective_gradient_is_the_mean_of_the_starts_and_matches_fd(tiny_scene):
