@@ -10,6 +10,10 @@ from rbadv.scene import SIZES
 from rbadv.scene.accuracy import HELP as ACCURACY_HELP, PRESETS
 
 
+PALETTE_ACCURACY = "fine"
+"""the accuracy preset of ``--palette`` when ``--accuracy`` is not given"""
+
+
 def add_arguments(p):
     p.add_argument("scene", nargs="?", default=None,
                    help="scene name (scenes/NAME.toml) or path (optional with --resume: the run's own)")
@@ -52,7 +56,8 @@ def add_arguments(p):
                         " optimised, viscosity where [bounds] viscosity is given); the others keep the reference's")
     p.add_argument("--palette", default=None, metavar="NAME",
                    help="attack over a palette of real materials (a shipped one: pla_steel, pla_tpu_steel; or a"
-                        " palette TOML file): the initial field is rounded onto it and the infill is optimised")
+                        " palette TOML file): the initial field is rounded onto it and the infill is optimised;"
+                        " --accuracy then defaults to fine")
     p.add_argument("--accuracy", default=None, choices=tuple(PRESETS),
                    help=ACCURACY_HELP + ", for the construct and the evaluation")
     p.add_argument("--no-evaluate", action="store_true", help="skip the evaluation at the end")
@@ -103,6 +108,10 @@ def config_from_args(args):
     from rbadv.scene import scene_path
 
     scene_path(args.scene)  # SceneError now for a missing scene, before a folder is claimed
+    if "palette" in given and "accuracy" not in given:
+        # a palette's soft infill is not converged at the scenes' tolerances, chosen for glass:
+        # the star's construct objective scored 3.1 / 12.3 / 9.6 at tolerances x1, / 4, / 16 (docs/fabrication.md)
+        given["accuracy"] = PALETTE_ACCURACY
     cfg = AttackConfig(scene=args.scene, **given)
     cfg.validate()
     return cfg, args.out

@@ -47,3 +47,19 @@ def test_a_palette_attack_run_leaves_an_object_export_takes_as_it_is(tiny_scene,
     np.testing.assert_array_equal(exported["index"], own["index"])
     np.testing.assert_allclose(exported["infill"], own["infill"], rtol=0, atol=0)
     assert main(["export", str(run), "--palette", "pla_tpu_steel", "--out", str(tmp_path / "o2")]) == 2
+
+
+def test_the_command_line_runs_a_palette_attack_at_fine_unless_told():
+    import argparse
+
+    from rbadv.attack.options import add_arguments, config_from_args
+
+    p = argparse.ArgumentParser()
+    add_arguments(p)
+    cfg, _ = config_from_args(p.parse_args(["ball", "--size", "small", "--palette", "pla_steel"]))
+    assert cfg.accuracy == "fine"
+    cfg, _ = config_from_args(p.parse_args(["ball", "--size", "small", "--palette", "pla_steel", "--accuracy",
+                                            "default"]))
+    assert cfg.accuracy == "default"
+    cfg, _ = config_from_args(p.parse_args(["ball", "--size", "small"]))
+    assert cfg.accuracy == "default" and cfg.palette is None
