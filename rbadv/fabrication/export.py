@@ -158,9 +158,9 @@ def export_object(assignment: PaletteAssignment, vertices, tets, m_ref, out_dir,
             continue
         mat = pal.materials[k]
         pv, pf = region_surface(vertices, tets, mask)
+        unit = surface_moments(pv, pf, 1.0)
         entry = dict(name=mat.name, file=f"parts/{mat.name}.stl", tets=int(mask.sum()),
-                     surface=_check_surface(pv, pf), volume_m3=float(surface_moments(pv, pf, 1.0)[0]),
-                     source=mat.source)
+                     surface=_check_surface(pv, pf), volume_m3=float(unit[0]), source=mat.source)
         surfaces[entry["file"]] = (pv, pf)
         if mat.infill:
             bands = []
@@ -173,10 +173,10 @@ def export_object(assignment: PaletteAssignment, vertices, tets, m_ref, out_dir,
                                   band=[pal.infill_min + j * infill_step, min(pal.infill_min + (j + 1) * infill_step, 1.0)],
                                   tets=int(sel.sum()), surface=_check_surface(bv, bf),
                                   _unit_moments=surface_moments(bv, bf, 1.0), _tet_moments=A[:, sel] @ V[sel],
-                                  _rho_solid=mat.rho))
+                                  _rho_solid=mat.rho, _tets=sel))
             entry["infill_bands"] = bands
         else:
-            entry["_unit_moments"] = surface_moments(pv, pf, 1.0)
+            entry.update(_unit_moments=unit, _rho=mat.rho)
             fixed_tets += mat.rho * (A[:, mask] @ V[mask])
         parts.append(entry)
     # the cavities hold air: the outer surface's solid minus the parts, at the density of air
@@ -189,8 +189,7 @@ def export_object(assignment: PaletteAssignment, vertices, tets, m_ref, out_dir,
     void = assignment.index == len(pal.materials)
     fixed_tets += AIR_DENSITY * (A[:, void] @ V[void])
     bands_exact = fit_bands(parts, fixed_tets, m_ref, pal.infill_min, L)
-    total = sum((pal.materials[names_index(pal, p["name"])].rho * p["_unit_moments"] for p in parts
-                 if "infill_bands" not in p), np.zeros(10))
+    total = sum((p["_rho"] * p["_unit_moments"] for p in parts if "_rho" in p), np.zeros(10))
     for p in parts:  # masses and moments at the printed infill
         if "infill_bands" in p:
             for b in p["infill_bands"]:
@@ -200,12 +199,11 @@ def export_object(assignment: PaletteAssignment, vertices, tets, m_ref, out_dir,
                 b.pop("_tet_moments")
                 b.update(mass_kg=float(m[0]), moments=m.tolist())
                 total += m
-                printed[(assignment.index == names_index(pal, p["name"])) & (band == _band_of(b, pal, infill_step))] = \
-                    b["infill"]
+                printed[b.pop("_tets")] = b["infill"]
             p["mass_kg"] = float(sum(b["mass_kg"] for b in p["infill_bands"]))
             p["moments"] = np.sum([b["moments"] for b in p["infill_bands"]], axis=0).tolist()
         else:
-            m = pal.materials[names_index(pal, p["name"])].rho * p.pop("_unit_moments")
+            m = p.pop("_rho") * p.pop("_unit_moments")
             p.update(mass_kg=float(m[0]), moments=m.tolist(), density_kg_m3=float(m[0] / p["volume_m3"]))
     with_air = total + air
     exact = A @ (assignment.densities() * V)
@@ -257,14 +255,6 @@ def moments_of_file(path) -> np.ndarray:
 
     m = trimesh.load(path, file_type="stl", force="mesh")
     return surface_moments(np.asarray(m.vertices), np.asarray(m.faces), 1.0)
-
-
-def names_index(palette: Palette, name: str) -> int:
-    return palette.names.index(name)
-
-
-def _band_of(b: dict, palette: Palette, step: float) -> int:
-    return int(round((b["band"][0] - palette.infill_min) / step))
 
 
 def _write_stl(path: Path, vertices, faces) -> None:

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from rbadv.mesh.tetmesh import surface_faces
+from rbadv.mesh.tetmesh import surface_mesh
 
 def region_surface(vertices: np.ndarray, tets: np.ndarray, mask: np.ndarray, *,
                    split: bool = True, with_ids: bool = False):
@@ -21,9 +21,7 @@ def region_surface(vertices: np.ndarray, tets: np.ndarray, mask: np.ndarray, *,
 
     sub = np.asarray(tets)[mask]
     if not split:
-        faces = surface_faces(sub)
-        used, inverse = np.unique(faces, return_inverse=True)
-        return vertices[used], inverse.reshape(faces.shape)
+        return surface_mesh(vertices, sub)
     n = len(sub)
     corner = np.arange(4 * n).reshape(n, 4)  # corner (t, i) -> id 4 t + i
     parent = np.arange(4 * n)
@@ -75,41 +73,6 @@ def region_surface(vertices: np.ndarray, tets: np.ndarray, mask: np.ndarray, *,
 NUDGE = 1e-7
 """how far a split vertex's copies move apart, relative to the body's size (0.1 m: 10 nm, a few float32
 ulps at that size, below any printer's resolution)"""
-
-
-def manifold_defects(faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(edges (E, 2) not shared by exactly two faces, vertices whose faces form several fans) of a
-    triangle surface given in global vertex ids."""
-    e = np.sort(np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]), axis=1)
-    key, counts = np.unique(e, axis=0, return_counts=True)
-    bad_edges = key[counts != 2]
-    # fans: faces around a vertex joined through their shared edges at it (union-find per vertex)
-    parent = {}
-
-    def find(x):
-        while parent[x] != x:
-            parent[x] = parent[parent[x]]
-            x = parent[x]
-        return x
-
-    edge_faces: dict[tuple[int, int], list[int]] = {}
-    for f, tri in enumerate(faces):
-        for a, b in ((tri[0], tri[1]), (tri[1], tri[2]), (tri[2], tri[0])):
-            edge_faces.setdefault((min(a, b), max(a, b)), []).append(f)
-        for v in tri:
-            parent[(int(v), f)] = (int(v), f)
-    for (a, b), fs in edge_faces.items():
-        for v in (a, b):
-            r0 = find((int(v), fs[0]))
-            for f in fs[1:]:
-                r = find((int(v), f))
-                if r != r0:
-                    parent[r] = r0
-    roots: dict[int, set] = {}
-    for (v, f) in parent:
-        roots.setdefault(v, set()).add(find((v, f)))
-    bad_vertices = np.array(sorted(v for v, r in roots.items() if len(r) > 1), dtype=np.int64)
-    return bad_edges, bad_vertices
 
 
 def edge_defects(vertices, tets, mask) -> np.ndarray:

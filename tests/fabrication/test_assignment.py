@@ -8,23 +8,13 @@ import pytest
 from rbadv.fabrication.assignment import assign_palette, fit_infill, round_to_palette, tet_neighbours
 from rbadv.fabrication.regions import edge_defects
 from rbadv.fabrication.palette import Palette, PaletteMaterial, load_palette
-from rbadv.field.material_field import MaterialBounds, MaterialField
-from rbadv.moments.matrix import body_size, moment_matrix, moment_scales, relative_moment_errors
-from rbadv.moments.projection import project_material_field
+from rbadv.moments.matrix import body_size, moment_scales, relative_moment_errors
 
 
 @pytest.fixture(scope="module")
-def ball():
+def ball(glass_ball_field):
     """A 600-tet glass ball, its reference moments and a random field projected onto them."""
-    from rbadv.mesh.generators.sphere import sphere
-
-    mesh = sphere(0.121, 600)
-    A = moment_matrix(mesh.vertices, mesh.tets)
-    m_ref = A @ (2500.0 * mesh.volumes)
-    bounds = MaterialBounds()
-    raw = MaterialField.random(mesh.num_tets, bounds, seed=3)
-    fld, _ = project_material_field(raw, mesh.vertices, mesh.tets, bounds, m_ref, A=A, volumes=mesh.volumes)
-    return mesh, A, m_ref, fld
+    return glass_ball_field(3)
 
 
 @pytest.mark.parametrize("palette", ["pla_steel", "pla_tpu_steel"])

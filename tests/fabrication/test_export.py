@@ -12,21 +12,13 @@ from rbadv.fabrication.assignment import assign_palette
 from rbadv.fabrication.export import export_object, read_back
 from rbadv.fabrication.regions import make_manifold, region_surface
 from rbadv.fabrication.palette import load_palette
-from rbadv.field.material_field import MaterialBounds, MaterialField, load_material
-from rbadv.moments.matrix import body_size, moment_matrix, moment_scales, relative_moment_errors
-from rbadv.moments.projection import project_material_field
+from rbadv.field.material_field import load_material
+from rbadv.moments.matrix import body_size, moment_scales, relative_moment_errors
 
 
 @pytest.fixture(scope="module")
-def exported(tmp_path_factory):
-    from rbadv.mesh.generators.sphere import sphere
-
-    mesh = sphere(0.121, 600)
-    A = moment_matrix(mesh.vertices, mesh.tets)
-    m_ref = A @ (2500.0 * mesh.volumes)
-    bounds = MaterialBounds()
-    raw = MaterialField.random(mesh.num_tets, bounds, seed=5)
-    fld, _ = project_material_field(raw, mesh.vertices, mesh.tets, bounds, m_ref, A=A, volumes=mesh.volumes)
+def exported(tmp_path_factory, glass_ball_field):
+    mesh, A, m_ref, fld = glass_ball_field(5)
     a = assign_palette(fld, load_palette("pla_tpu_steel"), mesh.vertices, mesh.tets, m_ref)
     out = tmp_path_factory.mktemp("export") / "obj"
     man = export_object(a, mesh.vertices, mesh.tets, m_ref, out, log=lambda m: None)
