@@ -196,7 +196,7 @@ class Simulator:
         tape = StepTape(bdf=bdf, q_new=q, v_new=bdf.velocity(q, st.q, st.q_prev), q_n=st.q, v_n=st.v,
                         q_prev=st.q_prev if bdf.order == 2 else None, v_prev=st.v_prev if bdf.order == 2 else None,
                         pot=rec.get("pot"), fric=ctx["fric"], pot_lag=ctx["fric"][2] if ctx["fric"] else None,
-                        q_lag=st.q, obstacle=ctx["obstacle"], t=st.t, newton=diag,
+                        q_lag=st.q, obstacle=ctx["obstacle"], t=st.t, newton=diag, kappa_ip=ctx["kappa_ip"],
                         contact_damping=None if ctx.get("cdamp") is None else (ctx["kappa_ip"], self.opts.contact_damping))
         if ctx["fric"] is not None:
             tape.fric = ctx["fric"][:2]

@@ -82,6 +82,8 @@ class StepTape:
     contact_damping: tuple | None = None
     """(kappa_ip, beta) of the step's contact damping (None: off): its history term's stiffness
     in incremental-potential units and beta [s]"""
+    kappa_ip: float = 0.0
+    """the barrier stiffness the step ended with, in incremental-potential units (weight x kappa)"""
     t: float = 0.0
     """time at the step's start [s]"""
     newton: dict = field(default_factory=dict)

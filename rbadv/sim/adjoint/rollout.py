@@ -36,6 +36,8 @@ from torch.autograd.function import once_differentiable
 
 from rbadv.runtime.errors import SimulationError
 from rbadv.sim.adjoint.backward import StepBackward, smooth_residual
+from rbadv.sim.adjoint.step_control import StepSizes
+from rbadv.sim.forward.control_trace import ControlTrace
 from rbadv.sim.krylov import gmres, pcg
 from rbadv.sim.linear import make_solver
 from rbadv.sim.model import Model
@@ -82,7 +84,9 @@ def _np(x):
     return None if x is None else x.detach().cpu().numpy().astype(np.float64, copy=True)
 
 
-_INPUTS = ("q_n", "v_n", "q_prev", "v_prev", "E", "nu", "rho", "alpha", "viscosity", "q_lag")
+_INPUTS = ("q_n", "v_n", "q_prev", "v_prev", "E", "nu", "rho", "alpha", "viscosity", "q_lag", "h", "h_prev")
+_SIZES = ("h", "h_prev")
+STEP_CONTROL_MODES = ("frozen", "differentiate")
 
 
 class TapedStep(torch.autograd.Function):
@@ -93,11 +97,12 @@ class TapedStep(torch.autograd.Function):
     friction was lagged at another taped step's output."""
 
     @staticmethod
-    def forward(ctx, runner: _Runner, tape: StepTape, q_n, v_n, q_prev, v_prev, E, nu, rho, alpha, viscosity, q_lag):
+    def forward(ctx, runner: _Runner, tape: StepTape, q_n, v_n, q_prev, v_prev, E, nu, rho, alpha, viscosity, q_lag,
+                h=None, h_prev=None):
         if not np.array_equal(_np(q_n), tape.q_n) or not np.array_equal(_np(v_n), tape.v_n):
             raise SimulationError("adjoint: a taped step was given another state than the one it was solved from")
         ctx.runner, ctx.tape = runner, tape
-        ctx.save_for_backward(q_n, v_n, q_prev, v_prev, E, nu, rho, alpha, viscosity, q_lag)
+        ctx.save_for_backward(q_n, v_n, q_prev, v_prev, E, nu, rho, alpha, viscosity, q_lag, h, h_prev)
         return torch.from_numpy(tape.q_new.copy()), torch.from_numpy(tape.v_new.copy())
 
     @staticmethod
@@ -118,12 +123,12 @@ class TapedStep(torch.autograd.Function):
         b = (gq + (a0 / h) * gv).numpy().reshape(-1)[free]
         pieces = StepBackward(sim, tape, runner.friction_lag)
         stats = dict(t=tape.t, h=h, contact_pairs=0 if tape.col is None else len(tape.col))
-        need = [ctx.needs_input_grad[2 + i] and x is not None and name != "q_lag" and
+        need = [ctx.needs_input_grad[2 + i] and x is not None and name not in ("q_lag", *_SIZES) and
                 (order2 or name not in ("q_prev", "v_prev")) for i, (name, x) in enumerate(zip(_INPUTS, inputs))]
         with torch.enable_grad():
             q1 = torch.from_numpy(tape.q_new)  # H comes assembled (``exact_matrix``), not from the graph
             leaves = [None if x is None else x.detach().requires_grad_(nd) for x, nd in zip(inputs, need)]
-            qn_, vn_, qp_, vp_, E_, nu_, rho_, al_, eta_, _ = leaves
+            qn_, vn_, qp_, vp_, E_, nu_, rho_, al_, eta_ = leaves[:9]
             r = smooth_residual(mdl, bdf, sim.g, q1, qn_, vn_, qp_ if order2 else None, vp_ if order2 else None,
                                 E_, nu_, rho_, al_, eta_)
         targets = [q1] + [x for x, nd in zip(leaves, need) if nd]
@@ -173,6 +178,9 @@ class TapedStep(torch.autograd.Function):
         gv_np = gv.numpy()
         direct = dict(q_n=(-a1 / h) * gv_np, q_prev=(a2 / h) * gv_np if order2 else None)
         extra_np = dict(q_n=f_qn, q_prev=f_qp, q_lag=f_lag)
+        if any(ctx.needs_input_grad[2 + _INPUTS.index(n)] and inputs[_INPUTS.index(n)] is not None for n in _SIZES):
+            g_h, g_hp = pieces.step_size_vjp(lam_full, gv_np)  # the step controller's sizes
+            extra_np.update(h=np.asarray(g_h), h_prev=None if g_hp is None else np.asarray(g_hp))
         out = []
         for i, (name, x) in enumerate(zip(_INPUTS, inputs)):
             if x is None or not ctx.needs_input_grad[2 + i]:
@@ -208,13 +216,15 @@ def _refactorise(runner: _Runner, pieces: StepBackward, inputs, H):
         return solver.solve, False
 
 
-def _apply(runner: _Runner, tape: StepTape, q, v, q_prev, v_prev, mat):
-    """The taped step as graph nodes (its friction-lag step first, when it has one)."""
+def _apply(runner: _Runner, tape: StepTape, q, v, q_prev, v_prev, mat, sizes=(None, None)):
+    """The taped step as graph nodes (its friction-lag step first, when it has one). sizes: the
+    step's h and h_prev as tensors (``step_control``) or None (held)."""
     hist = (q_prev, v_prev) if tape.bdf.order == 2 else (None, None)
+    hs = (sizes[0], sizes[1] if tape.bdf.order == 2 else None)
     lag = None
     if tape.lag_tape is not None:
-        lag, _ = TapedStep.apply(runner, tape.lag_tape, q, v, *hist, *mat, None)
-    return TapedStep.apply(runner, tape, q, v, *hist, *mat, lag)
+        lag, _ = TapedStep.apply(runner, tape.lag_tape, q, v, *hist, *mat, None, *hs)
+    return TapedStep.apply(runner, tape, q, v, *hist, *mat, lag, *hs)
 
 
 # ------------------------------------------------------------------------------ public entry points
@@ -256,7 +266,7 @@ def _as_state_tensor(x, name: str, N: int) -> torch.Tensor:
 
 def differentiable_rollout(sim_or_model, material: Material | None = None, steps: int = 1, *, q0=None, v0=None,
                            checkpoint: bool = False, friction_lag: str = "differentiate",
-                           record: dict | None = None, schedule: list | None = None):
+                           record: dict | None = None, schedule: list | None = None, step_control: str = "frozen"):
     """Simulate ``steps`` output steps as a torch graph: returns (qs, vs), lists of steps + 1
     tensors (N, 3) [m], [m/s] on the h grid (index 0: the initial state).
 
@@ -272,9 +282,17 @@ def differentiable_rollout(sim_or_model, material: Material | None = None, steps
     lagged-factor CG), min_distance_m) and "backward" per-step
     statistics in backward order: cg_iterations, projected_rel_residual, residual_N (largest
     residual force left by the forward [N]), contact_pairs, preconditioner, refactor_s, wall_s.
+    step_control: "frozen" (default) holds the internal step sizes the plan chose, so the
+    gradient is that of the discretisation taken (a replayed schedule's); "differentiate"
+    follows the step controller too: each size is a function of the earlier steps' error
+    estimates (``step_control.StepSizes``), so the gradient is the adaptive forward's (not with
+    a replayed schedule, Dirichlet handles or kinematic obstacles, whose prescribed motion the
+    step's end time would move).
     """
     if friction_lag not in FRICTION_LAG_MODES:
         raise ValueError(f"friction_lag: {friction_lag!r} is not one of {FRICTION_LAG_MODES}")
+    if step_control not in STEP_CONTROL_MODES:
+        raise ValueError(f"step_control: {step_control!r} is not one of {STEP_CONTROL_MODES}")
     if not (isinstance(steps, int) and steps >= 0):
         raise ValueError(f"steps: expected an integer >= 0, got {steps!r}")
     if isinstance(sim_or_model, Simulator):
@@ -295,6 +313,11 @@ def differentiable_rollout(sim_or_model, material: Material | None = None, steps
     material.validate(model.num_tets)
     if schedule is not None and len(schedule) < steps:
         raise ValueError(f"schedule: {len(schedule)} output steps given, {steps} needed")
+    if step_control == "differentiate":
+        moving = [t for t in model.active_terms if t in ("dirichlet", "kinematic_obstacles")]
+        if schedule is not None or moving:
+            why = "a replayed schedule" if schedule is not None else f"the model's {moving[0]} term"
+            raise ValueError(f"step_control: 'differentiate' is not available with {why} (allowed: 'frozen')")
     sim = Simulator(model, material.detached())
     st = sim.initial_state()
     N = model.num_vertices
@@ -310,12 +333,26 @@ def differentiable_rollout(sim_or_model, material: Material | None = None, steps
     qs, vs = [q], [v]
     q_prev = v_prev = None
     mat = (material.E, material.nu, material.rho, material.alpha, material.viscosity)
+    trace = sizes = None
+    if step_control == "differentiate":
+        trace = ControlTrace()
+        sizes = StepSizes(sim, trace, material, st.t)
     for k in range(steps):
         iv = sim.plan.advance(st, record=True, keep_factor=not checkpoint,
-                              schedule=None if schedule is None else schedule[k])
+                              schedule=None if schedule is None else schedule[k], trace=trace)
         plan_schedule.append([r.diagnostics["h"] for r in iv.steps])
         for r in iv.steps:
-            q1, v1 = _apply(runner, r.tape, q, v, q_prev, v_prev, mat)
+            hs = (None, None)
+            if sizes is not None:
+                for i, a in sizes.attempts():  # rejected attempts from this state whose errors set sizes
+                    hr = (sizes.attempt_size(i), sizes.h[-1] if sizes.h else None)
+                    q_r, v_r = _apply(runner, a["tape"], q, v, q_prev, v_prev, mat, hr)
+                    sizes.attempt_done(i, q, v, q_r, v_r)
+                h_t = sizes.size(r.diagnostics["h"])
+                hs = (h_t, sizes.h[-2] if len(sizes.h) > 1 else None)
+            q1, v1 = _apply(runner, r.tape, q, v, q_prev, v_prev, mat, hs)
+            if sizes is not None:
+                sizes.after(q, v, q1, v1, r.state.t)
             q_prev, v_prev, q, v = q, v, q1, v1
             d = r.diagnostics
             runner.forward_stats.append(dict(h=d["h"], wall_s=d["wall_s"], newton_iterations=d["newton_iterations"],

@@ -31,6 +31,7 @@ import numpy as np
 
 from rbadv.runtime.errors import SimulationError
 from rbadv.sim.integrator import MAX_RATIO
+from rbadv.sim.forward.control_trace import ControlTrace, ErrorTerm, scaled
 from rbadv.sim.forward.rigid_window import rigid_step
 from rbadv.sim.state import State
 
@@ -38,6 +39,17 @@ SHRINK_MIN = 0.1
 """smallest factor a rejected step is shortened by in one go"""
 SAFETY = 0.9
 """the controller's safety factor on (tol / err)^(1/3)"""
+
+
+def _scale(node, c):
+    return None if node is None else scaled(node, c)
+
+
+def _floored(node, h: float, h_try: float, floor: float):
+    """The node of h_try = max(h c, floor): h's scaled, or the floor's constant."""
+    if node is None:
+        return None
+    return ("const", h_try) if h_try == floor else scaled(node, h_try / h)
 
 
 @dataclass
@@ -101,10 +113,15 @@ class StepPlan:
     def error(self, st: State, new: State, h: float, touching: set | None = None) -> tuple[float, np.ndarray]:
         """(err, W): the step's estimated local error over the tolerance (accept when <= 1) and
         its mean wrench per body. ``touching``: the contact pairs at ``st`` where already known."""
+        return self.error_term(st, new, h, touching)[:2]
+
+    def error_term(self, st: State, new: State, h: float, touching: set | None = None):
+        """(err, W, body, kind): ``error``, and which body's force or torque term decided it
+        (body None: no term, err 0)."""
         W = self.wrenches(st.q, st.v, new.q, new.v, h)
         dW = W - self._predicted(st, st.t + 0.5 * h)
         m = self.sim.lumped.numpy()
-        e = 0.0
+        e, which = 0.0, (None, None)
         free = self._untouched_handled(st, new, touching)
         for k, (s, t) in enumerate(self.ranges):
             if k in free:
@@ -115,9 +132,11 @@ class StepPlan:
             r2 = ((x - c) ** 2).sum(1)
             inertia = 2.0 / 3.0 * float(w @ r2)  # trace(I) / 3
             R = math.sqrt(float(r2.max()))
-            e = max(e, h * float(np.linalg.norm(dW[k, :3])) / w.sum(),
-                    h * float(np.linalg.norm(dW[k, 3:])) * R / max(inertia, 1e-300))
-        return e / (self.sim.opts.step_tol * self.speed_scale), W
+            for kind, term in (("force", h * float(np.linalg.norm(dW[k, :3])) / w.sum()),
+                               ("torque", h * float(np.linalg.norm(dW[k, 3:])) * R / max(inertia, 1e-300))):
+                if term > e:
+                    e, which = term, (k, kind)
+        return e / (self.sim.opts.step_tol * self.speed_scale), W, *which
 
     def _untouched_handled(self, st: State, new: State, touching: set | None = None) -> set:
         """Handled bodies that touch nothing at the step's start and end. A handle's reaction to
@@ -132,21 +151,27 @@ class StepPlan:
         return self.handled - busy
 
     # ---------------------------------------------------------------- the plan
-    def _next_h(self, h_try: float, remaining: float, h_prev: float | None) -> float:
+    def _next_h(self, h_try: float, remaining: float, h_prev: float | None, nodes=None):
         """The next internal step: h_try, capped by BDF-2's step ratio, split so that the output
-        sample is reached without a sliver (the remainder is taken whole or in two halves)."""
-        h = h_try if h_prev is None else min(h_try, MAX_RATIO * h_prev)
+        sample is reached without a sliver (the remainder is taken whole or in two halves).
+        nodes: (h_try's, h_prev's, remaining's) ``control_trace`` nodes: returns (h, its node)."""
+        node = None if nodes is None else nodes[0]
+        h = h_try
+        if h_prev is not None and MAX_RATIO * h_prev < h_try:
+            h = MAX_RATIO * h_prev
+            node = None if nodes is None else scaled(nodes[1], MAX_RATIO)
         if remaining <= h * (1.0 + 1e-9):
-            return remaining
-        if remaining < 2.0 * h:
-            return 0.5 * remaining
-        return h
+            h, node = remaining, None if nodes is None else nodes[2]
+        elif remaining < 2.0 * h:
+            h, node = 0.5 * remaining, None if nodes is None else ("half", nodes[2])
+        return h if nodes is None else (h, node)
 
     def advance(self, st: State, *, record: bool = False, keep_factor: bool = True,
-                schedule: list | None = None) -> Interval:
+                schedule: list | None = None, trace: ControlTrace | None = None) -> Interval:
         """Advance ``st`` by one output step h (``SimOptions.h``). record: tape every accepted
         internal step. schedule: replay these internal step sizes [s] (an earlier run's
-        ``Interval`` steps) without error control, approach limit or retries."""
+        ``Interval`` steps) without error control, approach limit or retries. trace: append
+        how each accepted step's size followed from earlier steps (``control_trace``)."""
         if schedule is not None:
             return self._replay(st, schedule, record, keep_factor)
         from rbadv.sim.forward.initial_guess import StepTooLarge
@@ -158,6 +183,13 @@ class StepPlan:
         adaptive = o.adaptive and mdl.contact is not None
         window = o.contact_window and not mdl.handles and not record
         h_try = min(st.h_next or H, H) if adaptive else H
+        tr = trace
+        if tr is not None and not record:
+            raise ValueError("trace: only a recorded (taped) advance can be traced")
+        n_try = None
+        if tr is not None:  # the node of h_try: the carried proposal's, or the output step
+            n_try = tr.next_node if (adaptive and st.h_next is not None and st.h_next <= H and tr.next_node) else ("const", h_try)
+            j0 = len(tr.nodes)
         cur = st
         steps, spent = [], []
         counts = dict(rejected=0, retries=0, approach_limits=0)
@@ -165,7 +197,14 @@ class StepPlan:
         grow = MAX_RATIO
         check_approach = adaptive
         while t_end - cur.t > 1e-12 * H:
-            h = self._next_h(h_try, t_end - cur.t, cur.h_prev if cur.q_prev is not None else None)
+            h_prev = cur.h_prev if cur.q_prev is not None else None
+            n_h = None
+            if tr is None:
+                h = self._next_h(h_try, t_end - cur.t, h_prev)
+            else:
+                j1 = len(tr.nodes)
+                prev_node = tr.step(j1 - 1) if j1 > 0 else ("const", h_prev)
+                h, n_h = self._next_h(h_try, t_end - cur.t, h_prev, (n_try, prev_node, ("remaining", j0, j1)))
             r = rigid_step(sim, cur, h) if window else None
             if r is not None:
                 r.state.wrenches = []  # free flight: the next FEM step's wrench is predicted as gravity
@@ -178,15 +217,16 @@ class StepPlan:
                     spent.append(exc.diagnostics)
                     if exc.cause == "approach":
                         counts["approach_limits"] += 1
-                        h_try = exc.fraction * h
+                        h_try, n_try = exc.fraction * h, _scale(n_h, exc.fraction)
                         if h_try < o.min_step:  # already at the floor: take the step unlimited
-                            h_try, check_approach = h, False
+                            h_try, n_try, check_approach = h, n_h, False
                         continue
                     failures.append(exc.cause)
                     if 0.5 * h < o.min_step:
                         raise self._fail(exc, cur, h, counts, failures)
                     counts["retries"] += 1
                     h_try = max(min(0.5 * h, exc.fraction * h), o.min_step)
+                    n_try = _floored(n_h, h, h_try, o.min_step)
                     continue
                 except SimulationError as exc:
                     spent.append(exc.diagnostics)
@@ -194,25 +234,40 @@ class StepPlan:
                     if 0.5 * h < o.min_step:
                         raise self._fail(exc, cur, h, counts, failures)
                     counts["retries"] += 1
-                    h_try = 0.5 * h
+                    h_try, n_try = 0.5 * h, _scale(n_h, 0.5)
                     continue
                 if adaptive:
-                    err, W = self.error(cur, r.state, h, touching)
+                    err, W, body, kind = self.error_term(cur, r.state, h, touching)
                     if err > 1.0 and h > o.min_step * (1 + 1e-9):
                         counts["rejected"] += 1
                         spent.append(r.diagnostics)
-                        h_try = max(h * max(SHRINK_MIN, SAFETY * err ** (-1.0 / 3.0)), o.min_step)
+                        raw = SAFETY * err ** (-1.0 / 3.0)
+                        h_try = max(h * max(SHRINK_MIN, raw), o.min_step)
+                        n_try = _floored(n_h, h, h_try, o.min_step)
+                        if tr is not None and raw > SHRINK_MIN and h_try > o.min_step and body is not None:
+                            n_try = ("shrink", tr.reject(n_h, r.tape, ErrorTerm(body, kind, err, tr.history(cur.wrenches)), W))
                         continue
-                    grow = MAX_RATIO if err <= 0 else min(MAX_RATIO, max(SHRINK_MIN, SAFETY * err ** (-1.0 / 3.0)))
+                    raw = math.inf if err <= 0 else SAFETY * err ** (-1.0 / 3.0)
+                    grow = min(MAX_RATIO, max(SHRINK_MIN, raw))
+                    if tr is not None:
+                        term = None if body is None else ErrorTerm(body, kind, err, tr.history(cur.wrenches))
+                        j = tr.accept(n_h, term, W)
+                        n_try = ("grow", j) if grow == raw and term is not None else _scale(tr.step(j), grow)
                     r.state.wrenches = (cur.wrenches + [(cur.t + 0.5 * h, W)])[-2:]
             if not adaptive:
                 grow = MAX_RATIO  # after a retry, grow back towards h
+                if tr is not None:
+                    n_try = _scale(tr.step(tr.accept(n_h, None)), grow)
             steps.append(r)
             cur = r.state
             h_try = min(h * grow, H)
+            if tr is not None and h_try == H:
+                n_try = ("const", H)
         cur.t = t_end
         cur.step = st.step + 1
         cur.h_next = h_try if adaptive else None
+        if tr is not None:
+            tr.next_node = n_try if adaptive else None
         return Interval(cur, self._merge(steps, spent, counts, failures), steps)
 
     def _replay(self, st: State, schedule: list, record: bool, keep_factor: bool) -> Interval:
