@@ -4,7 +4,7 @@
         --directions 10 --eps 1e-4,1e-3,1e-2,1e-1 [--replay] --json logs/gradient_secants.json  # and .png
 
 For each scene, at the attack's starting point (the noisy reference, seed 0), one adjoint gradient
-g and, along ``--directions`` random directions d (max norm 1, kept inside the box), the secants
+g per ``--step-control`` mode (the step controller differentiated, the schedule held) and, along ``--directions`` random directions d (max norm 1, kept inside the box), the secants
 (R(x + eps d) - R(x)) / eps of the reward R with the adaptive forward (its step schedule free to
 move with the material, as the optimiser sees it). Reported per scene and eps: the relative error
 |g.d - secant| / |secant| per direction, the cosine between the vectors (g.d)_k and (secant)_k
@@ -41,7 +41,7 @@ def summarise(a: np.ndarray, s: np.ndarray) -> dict:
 
 
 def study(scene: str, size: str, directions: int, eps_list, seed: int, log, replay: bool = False,
-          accuracy: str = "default") -> dict:
+          accuracy: str = "default", modes=("differentiate", "frozen")) -> dict:
     from rbadv.attack.config import AttackConfig
     from rbadv.attack.run import initial_field, make_problem
 
@@ -49,16 +49,26 @@ def study(scene: str, size: str, directions: int, eps_list, seed: int, log, repl
     p = make_problem(cfg)
     x = initial_field(p, cfg)
     t0 = time.perf_counter()
-    ev = p.evaluate(x, gradients=True)
+    grads = {}
+    for mode in modes:  # the adjoint with the step controller differentiated, and with the schedule held
+        p.step_control = mode
+        for q in p.starts:
+            q.step_control = mode
+        ev = p.evaluate(x, gradients=True)
+        grads[mode] = ev.gradient
+        log(f"{scene}: {mode} gradient: forward {ev.timings['forward_s']:.1f} s, backward {ev.timings['backward_s']:.1f} s")
     rng = np.random.default_rng(seed + 100)
-    adj = []
+    adj = {m: [] for m in modes}
+    ds = []
     sec = {f"{e:g}": [] for e in eps_list}
     rep = {f"{e:g}": [] for e in eps_list}
     for k in range(directions):
         d = rng.standard_normal(x.shape)
         d /= np.abs(d).max()
         d[np.abs(x + max(eps_list) * d) > 1.0] = 0.0  # stay inside the box
-        adj.append(float((ev.gradient * d).sum()))
+        ds.append(d)
+        for m in modes:
+            adj[m].append(float((grads[m] * d).sum()))
         for e in eps_list:
             sec[f"{e:g}"].append((p.evaluate(x + e * d).reward - ev.reward) / e)
             if replay:
@@ -67,11 +77,12 @@ def study(scene: str, size: str, directions: int, eps_list, seed: int, log, repl
                 except Exception as exc:  # a replayed step's Newton may fail far from the base
                     log(f"{scene}: replayed eps {e:g} failed: {str(exc).splitlines()[0][:160]}")
                     rep[f"{e:g}"].append(float("nan"))
-        log(f"{scene}: direction {k + 1}/{directions}: adjoint {adj[-1]:.6g}, secants "
+        log(f"{scene}: direction {k + 1}/{directions}: adjoint " + ", ".join(f"{m} {adj[m][-1]:.6g}" for m in modes)
+            + ", secants "
             + ", ".join(f"{key}: {v[-1]:.6g}" for key, v in sec.items())
             + ("; replayed " + ", ".join(f"{key}: {v[-1]:.6g}" for key, v in rep.items()) if replay else ""))
-    a = np.array(adj)
-    out = dict(reward=ev.reward, tets=p.num_tets, steps=p.steps, adjoint=adj,
+    a = np.array(adj[modes[0]])
+    out = dict(reward=ev.reward, tets=p.num_tets, steps=p.steps, step_control=modes[0], adjoint=adj[modes[0]],
                internal_steps=sum(len(h) for h in ev.schedule), wall_s=time.perf_counter() - t0)
     for key in sec:
         out[key] = summarise(a, np.array(sec[key]))
@@ -79,6 +90,8 @@ def study(scene: str, size: str, directions: int, eps_list, seed: int, log, repl
     if replay:
         out["replayed"] = {key: summarise(a, np.array(rep[key])) for key in rep}
         out["fd_replayed"] = {key: out["replayed"][key]["median_rel_error"] for key in rep}
+    out["modes"] = {m: dict(adjoint=adj[m], **{key: summarise(np.array(adj[m]), np.array(sec[key])) for key in sec})
+                    for m in modes}
     return out
 
 
@@ -128,6 +141,8 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--accuracy", default="default", help="the step and Newton tolerances' preset (draft, default, fine)")
     ap.add_argument("--replay", action="store_true", help="also the secants with the base schedule replayed")
+    ap.add_argument("--step-control", default="differentiate,frozen",
+                    help="the adjoints to compare (the first is plotted and summarised at the top level)")
     ap.add_argument("--json", default="logs/gradient_secants.json")
     a = ap.parse_args(argv)
     from rbadv.runtime.threads import apply_thread_policy
@@ -138,7 +153,7 @@ def main(argv=None) -> int:
                scenes={})
     for sc in a.scenes.split(","):
         res["scenes"][sc] = study(sc, a.size, a.directions, eps, a.seed, lambda m: print(m, flush=True),
-                                  replay=a.replay, accuracy=a.accuracy)
+                                  replay=a.replay, accuracy=a.accuracy, modes=tuple(a.step_control.split(",")))
         r = res["scenes"][sc]
         print(f"{sc}: " + "; ".join(f"eps {k}: cosine {r[k]['cosine']:.4f}, median rel. error "
                                     f"{r[k]['median_rel_error']:.3g}, within 5 %: {r[k]['within_5_percent']}/"
@@ -146,6 +161,10 @@ def main(argv=None) -> int:
               + ("; replayed median rel. errors " + ", ".join(f"{k}: {v:.3g}" for k, v in r["fd_replayed"].items()
                                                               if v is not None) if a.replay else ""),
               flush=True)
+        for m, mr in r["modes"].items():
+            print(f"{sc}, {m}: " + "; ".join(f"eps {k}: cosine {mr[k]['cosine']:.4f}, median {mr[k]['median_rel_error']:.3g},"
+                                            f" within 5 % {mr[k]['within_5_percent']}/{a.directions}" for k in res["eps"]),
+                  flush=True)
     from rbadv.bench.harness import write_json_and_png
 
     write_json_and_png(a.json, res, plot)

@@ -54,6 +54,10 @@ class ProblemConfig:
     """one of ``OBJECTIVE_OVERRIDES`` instead of the scene's ``[objective] kind``"""
     accuracy: str = "default"
     """the step and Newton tolerances' preset (``rbadv.scene.accuracy``: draft, default, fine)"""
+    step_control: str = "auto"
+    """the adjoint's step sizes (``differentiable_rollout``): "differentiate" follows the step
+    controller (the adaptive forward's gradient), "frozen" holds the schedule; "auto":
+    differentiate unless the construct stage has handles or kinematic obstacles"""
 
     def __post_init__(self):
         from rbadv.attack.objective import OBJECTIVE_OVERRIDES
@@ -94,6 +98,12 @@ class ProblemConfig:
 
         if self.accuracy not in PRESETS:
             _bad("accuracy", self.accuracy, ", ".join(PRESETS))
+        if self.step_control not in STEP_CONTROLS:
+            _bad("step_control", self.step_control, ", ".join(STEP_CONTROLS))
+
+
+STEP_CONTROLS = ("auto", "differentiate", "frozen")
+"""``ProblemConfig.step_control``'s values"""
 
 
 INIT_FIELD_KINDS = ("structured", "file")
@@ -150,6 +160,9 @@ class AttackConfig:
     reference's value (e.g. ["viscosity"]: damping alone). None: all of them"""
     accuracy: str = "default"
     """the step and Newton tolerances' preset (``rbadv.scene.accuracy``) of the construct and the evaluation"""
+    step_control: str = "auto"
+    """the adjoint's step sizes (``ProblemConfig.step_control``); a resumed run made before the
+    option keeps "frozen", as it ran"""
     palette: str | None = None
     """attack over this palette (a shipped name or a TOML file, ``rbadv.fabrication.palette``): the
     initial continuous field (``init_field``, else the noisy reference) is rounded onto it once and
@@ -167,7 +180,7 @@ class AttackConfig:
                              orientation_weight=self.orientation_weight, robust=self.robust, robust_seed=self.seed,
                              inversion_barrier=self.inversion_barrier,
                              inversion_barrier_stiffness=self.inversion_barrier_stiffness, objective=self.objective,
-                             accuracy=self.accuracy)
+                             accuracy=self.accuracy, step_control=self.step_control)
 
     def validate(self) -> None:
         bad = _bad

@@ -60,6 +60,10 @@ def add_arguments(p):
                         " --accuracy then defaults to fine")
     p.add_argument("--accuracy", default=None, choices=tuple(PRESETS),
                    help=ACCURACY_HELP + ", for the construct and the evaluation")
+    p.add_argument("--step-control", default=None, choices=("auto", "differentiate", "frozen"),
+                   help="the gradient's step sizes: differentiate the step controller (the adaptive forward's"
+                        " slope), or hold the schedule the forward chose (frozen); default auto: differentiate"
+                        " unless the construct has handles or kinematic obstacles (docs/design.md §5)")
     p.add_argument("--no-evaluate", action="store_true", help="skip the evaluation at the end")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
 
@@ -68,7 +72,7 @@ _OPTIONS = {"size": "size", "iterations": "iterations", "lr": "lr", "lr_final": 
             "init_noise": "init_noise",
             "checkpoint_every": "checkpoint_every", "max_steps": "max_steps",
             "orientation_weight": "orientation_weight", "objective": "objective", "init_field": "init_field",
-            "robust": "robust", "fields": "fields", "accuracy": "accuracy", "palette": "palette",
+            "robust": "robust", "fields": "fields", "accuracy": "accuracy", "palette": "palette", "step_control": "step_control",
             "inversion_barrier": "inversion_barrier", "inversion_barrier_stiffness": "inversion_barrier_stiffness"}
 
 
@@ -90,6 +94,7 @@ def config_from_args(args):
             raise ValueError(f"--resume: {args.resume}: has no {CONFIG} (allowed: an attack run folder)")
         try:
             data = json.loads(path.read_text())
+            data.setdefault("step_control", "frozen")  # a run made before the option: as it ran
             cfg = AttackConfig(**data)
         except (ValueError, TypeError) as exc:
             raise ValueError(f"{path}: not an attack config ({exc})") from None

@@ -155,6 +155,9 @@ class AttackProblem:
         self._options = opts
         self.stage = build_stage(self.scene, "construct", size=cfg.size, linear_solver=linear_solver, options=opts)
         self.steps = self.stage.steps if cfg.max_steps is None else min(self.stage.steps, cfg.max_steps)
+        moving = {"dirichlet", "kinematic_obstacles"} & set(self.stage.model.active_terms)
+        self.step_control = cfg.step_control if cfg.step_control != "auto" else ("frozen" if moving else "differentiate")
+        """the adjoint's step sizes: "differentiate" (the step controller's) or "frozen" (held)"""
         sc = self.scene
         tau = cfg.horizon
         self.horizon = float(max(sc.demo.duration - sc.construct.duration, 0.0) if tau is None else tau)
@@ -429,7 +432,7 @@ class AttackProblem:
         mat = self.material(parts)
         rec: dict = {}
         qs, vs = differentiable_rollout(self.stage.model, mat, self.steps, checkpoint=self.checkpoint, record=rec,
-                                        schedule=schedule)
+                                        schedule=schedule, step_control="frozen" if schedule is not None else self.step_control)
         qs_t, vs_t = torch.stack(qs), torch.stack(vs)
         reward = self.objective.value(qs_t, vs_t, self._lumped_masses(mat)) - penalty_t
         t0 = time.perf_counter()

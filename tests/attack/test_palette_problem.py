@@ -10,7 +10,7 @@ from rbadv.attack.run import initial_field, make_problem
 
 
 def test_palette_problem_gradient_and_moments(tiny_scene):
-    cfg = AttackConfig(scene=tiny_scene, size="small", seed=1, palette="pla_steel")
+    cfg = AttackConfig(scene=tiny_scene, size="small", seed=1, palette="pla_steel", step_control="frozen")
     cfg.validate()
     p = make_problem(cfg)
     x = initial_field(p, cfg)

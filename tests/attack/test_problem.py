@@ -46,7 +46,7 @@ def test_gradient_at_bound_actions_in_project_mode(tiny_scene):
     adjoint's slope matches the FD to 1e-5. Before issue 33 the tets the projection holds on a
     mass bound counted as free (their derivative is 0): this check then erred by 1e-3 (the
     projection alone by 0.06-0.41, tests/moments/test_jacobian.py)."""
-    p = AttackProblem(tiny_scene, size="small", newton_tol=NEWTON_TOL)
+    p = AttackProblem(tiny_scene, size="small", newton_tol=NEWTON_TOL, step_control="frozen")
     x, d = _bound_action(p, seed=5)
     adj, fd, ev = _slopes(p, x, d)
     assert abs(adj - fd) <= 1e-5 * abs(fd), (adj, fd)
@@ -57,7 +57,7 @@ def test_gradient_at_bound_actions_in_project_mode(tiny_scene):
 def test_gradient_at_bound_actions_without_projection(tiny_scene, mode):
     """Penalty and none modes, 40 % of rho entries at -1 or +1 and of alpha at +1 (no near-void
     tet): the adjoint's slope matches the FD to 1e-4."""
-    p = AttackProblem(tiny_scene, size="small", moment_mode=mode, newton_tol=NEWTON_TOL)
+    p = AttackProblem(tiny_scene, size="small", moment_mode=mode, newton_tol=NEWTON_TOL, step_control="frozen")
     x, d = _bound_action(p, seed=5, alpha_values=(1.0,))
     adj, fd, ev = _slopes(p, x, d)
     assert ev.diagnostics["min_det_F"] > 0
@@ -77,7 +77,7 @@ def test_gradient_with_inverted_near_void_tets():
     from tinyscene import write_tiny_scene
 
     p = AttackProblem(write_tiny_scene(Path(tempfile.mkdtemp())), size="small", moment_mode="none",
-                      newton_tol=NEWTON_TOL)
+                      newton_tol=NEWTON_TOL, step_control="frozen")
     rng = np.random.default_rng(5)
     x = rng.uniform(-0.6, 0.6, p.shape)
     x[rng.random(p.num_tets) < 0.4, p.bounds.field_names.index("alpha")] = -1.0
@@ -93,7 +93,7 @@ def test_gradient_at_bound_actions_on_the_small_star():
     """The small star (490 tets, alpha = 1), project mode, 40 % of rho at +-1, the whole 0.3 s
     construct stage: the adjoint's slope matches the FD to 1e-4 (the tiny scene's test covers the
     same code; this is the production geometry, ~20 s)."""
-    p = AttackProblem("star", size="small", newton_tol=1e-9)
+    p = AttackProblem("star", size="small", newton_tol=1e-9, step_control="frozen")
     x, d = _bound_action(p, seed=6)
     adj, fd, _ = _slopes(p, x, d)
     assert abs(adj - fd) <= 1e-4 * abs(fd), (adj, fd)

@@ -128,3 +128,24 @@ def test_inversion_barrier_reaches_the_construct_and_the_robust_starts(tiny_scen
     assert p.barrier_override
     plain = make_problem(AttackConfig(scene=tiny_scene, size="small"))
     assert plain.stage.model.options.inversion_barrier == 0.0 and not plain.barrier_override
+
+
+def test_step_control_option_and_runs_made_before_it(tiny_scene, tmp_path, capsys):
+    """--step-control reaches the problem; a bad value is one line; a run folder made before
+    the option resumes with the schedule held, as it ran (its gradient unchanged)."""
+    import argparse
+
+    from rbadv.attack.options import add_arguments, config_from_args
+    from rbadv.attack.run import make_problem
+
+    ap = argparse.ArgumentParser()
+    add_arguments(ap)
+    cfg, _ = config_from_args(ap.parse_args([tiny_scene, "--step-control", "frozen"]))
+    assert cfg.step_control == "frozen" and make_problem(cfg).step_control == "frozen"
+    cfg, _ = config_from_args(ap.parse_args([tiny_scene]))
+    assert cfg.step_control == "auto" and make_problem(cfg).step_control == "differentiate"
+    (tmp_path / "config.json").write_text(json.dumps(dict(scene=tiny_scene)))
+    cfg, _ = config_from_args(ap.parse_args(["--resume", str(tmp_path)]))
+    assert cfg.step_control == "frozen"
+    with pytest.raises(ValueError, match=r"step_control: 'adaptive' \(allowed: auto, differentiate, frozen\)"):
+        AttackConfig(scene=tiny_scene, step_control="adaptive").validate()

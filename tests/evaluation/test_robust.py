@@ -68,7 +68,7 @@ def test_robust_objective_gradient_is_the_mean_of_the_starts_and_matches_fd(tiny
     FD check."""
     from rbadv.gym.env import AttackEnv
 
-    env = AttackEnv(tiny_scene, size="small", gradients=True, robust=2, robust_seed=5)
+    env = AttackEnv(tiny_scene, size="small", gradients=True, robust=2, robust_seed=5, step_control="frozen")
     rng = np.random.default_rng(1)
     x = rng.uniform(-0.9, 0.9, size=env.action_space.shape)
     x[:, 3] = rng.uniform(0.5, 1.0, size=len(x))

@@ -78,10 +78,13 @@ def damped_problem(tmp_path_factory):
     return AttackProblem(_tiny_damped(tmp_path_factory.mktemp("damped")), size="full")
 
 
-def test_problem_gradient_in_the_viscosity_column(damped_problem):
-    """The reward's gradient along the viscosity column (interior values) against a central FD
-    of the forward with the schedule replayed; the column changes no moment."""
+@pytest.mark.parametrize("step_control", ["frozen", "differentiate"])
+def test_problem_gradient_in_the_viscosity_column(damped_problem, step_control):
+    """The reward's gradient along the viscosity column (interior values) against a central FD:
+    with the schedule held, of the forward with the schedule replayed (measured 4e-7); with the
+    step controller differentiated, of the adaptive forward (1.1e-5). The column changes no moment."""
     p = damped_problem
+    p.step_control = step_control
     assert p.shape == (p.num_tets, 5)
     rng = np.random.default_rng(3)
     x = rng.uniform(-0.8, 0.8, size=p.shape)
@@ -90,8 +93,9 @@ def test_problem_gradient_in_the_viscosity_column(damped_problem):
     d = np.zeros(p.shape)
     d[:, 4] = rng.standard_normal(p.num_tets)
     eps = 1e-4
-    fp = p.evaluate(x + eps * d, schedule=ev.schedule)
-    fm = p.evaluate(x - eps * d, schedule=ev.schedule)
+    sched = ev.schedule if step_control == "frozen" else None
+    fp = p.evaluate(x + eps * d, schedule=sched)
+    fm = p.evaluate(x - eps * d, schedule=sched)
     fd = (fp.reward - fm.reward) / (2 * eps)
     adj = float((ev.gradient * d).sum())
     assert abs(fd) > 1e-12

@@ -96,12 +96,14 @@ def test_make_vec(mode):
         envs.close()
 
 
-@pytest.mark.parametrize("mode,fields", [("project", "alpha"), ("project", "no_alpha"), ("penalty", "alpha"),
-                                         ("project", "velocity"), ("project", "direction")])
-def test_gradient_matches_central_differences(scenes, mode, fields):
+@pytest.mark.parametrize("mode,fields,step_control", [
+    ("project", "alpha", "frozen"), ("project", "no_alpha", "frozen"), ("penalty", "alpha", "frozen"),
+    ("project", "velocity", "frozen"), ("project", "direction", "frozen"), ("project", "alpha", "differentiate")])
+def test_gradient_matches_central_differences(scenes, mode, fields, step_control):
     """d reward / d action from the adjoint (through the moment projection) against central
-    finite differences of the reward in a random direction, on the same internal steps."""
-    env = _env(scenes[fields], gradients=True, moment_mode=mode)
+    finite differences of the reward in a random direction: with the schedule held, on the same
+    internal steps; with the step controller differentiated, of the adaptive forward."""
+    env = _env(scenes[fields], gradients=True, moment_mode=mode, step_control=step_control)
     x = random_action(env, seed=1)
     ev = env.evaluate(x, gradients=True)
     rng = np.random.default_rng(2)
@@ -109,8 +111,9 @@ def test_gradient_matches_central_differences(scenes, mode, fields):
     d /= np.abs(d).max()
     adj = float((ev.gradient * d).sum())
     eps = 1e-4
-    fd = (env.evaluate(x + eps * d, schedule=ev.schedule).reward -
-          env.evaluate(x - eps * d, schedule=ev.schedule).reward) / (2 * eps)
+    sched = ev.schedule if step_control == "frozen" else None
+    fd = (env.evaluate(x + eps * d, schedule=sched).reward -
+          env.evaluate(x - eps * d, schedule=sched).reward) / (2 * eps)
     assert abs(fd) > 1e-3 * abs(ev.reward)  # the direction matters at all
     assert abs(adj - fd) <= 1e-4 * abs(fd), (adj, fd)
 

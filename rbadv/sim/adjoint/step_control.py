@@ -26,6 +26,9 @@ from rbadv.sim.forward.stepping import SAFETY
 CHECK_RTOL = 1e-6
 """a traced size or error must equal the forward's to this relative tolerance (the wrench's
 differences cancel digits, which the sizes inherit; a wrong trace differs at O(1))"""
+ERROR_ATOL = 1e-9
+"""and an error to this absolute tolerance (an error of round-off size, as in free flight, sets
+no size: the growth is clipped below err ~ 0.09)"""
 
 
 class StepSizes:
@@ -151,15 +154,15 @@ class StepSizes:
             r2 = ((x - c) ** 2).sum(1)
             inertia_ = 2.0 / 3.0 * (w * r2).sum()
             err = h * torch.linalg.norm(dW[term.body, 3:]) * torch.sqrt(r2.max()) / torch.clamp(inertia_, min=1e-300)
-        return _carrying(err / self.scale, term.value, what)
+        return _carrying(err / self.scale, term.value, what, atol=ERROR_ATOL)
 
 
-def _carrying(expr: torch.Tensor, value, what: str) -> torch.Tensor:
+def _carrying(expr: torch.Tensor, value, what: str, atol: float = 0.0) -> torch.Tensor:
     """``value`` (the forward's float or array) with ``expr``'s derivative, after checking that
-    they agree to CHECK_RTOL (relative to the largest entry)."""
+    they agree to CHECK_RTOL (relative to the largest entry) plus atol."""
     v = torch.as_tensor(value, dtype=torch.float64)
     e = expr.detach()
-    tol = CHECK_RTOL * max(float(v.abs().max()), 1e-300)
+    tol = CHECK_RTOL * max(float(v.abs().max()), 1e-300) + atol
     if float((e - v).abs().max()) > tol:
         raise SimulationError(f"step control: {what} traced as {e.numpy()!r}, the forward's {v.numpy()!r}")
     return v + (expr - e)
