@@ -163,8 +163,9 @@ def build_mjcf(scene: RigidScene, params: MujocoContactParams) -> str:
         '<compiler angle="radian" inertiafromgeom="false" boundmass="0" boundinertia="0"/>'
         f'<option timestep="{_f(scene.step)}" gravity="{_f(scene.gravity)}" integrator="{p.integrator}" '
         f'cone="{p.cone}" iterations="{p.solver_iterations}" tolerance="{_f(p.solver_tolerance)}" '
-        'density="0" viscosity="0"/>'
-        '<size memory="64M"/>'
+        'density="0" viscosity="0">'
+        + ("" if p.native_ccd else '<flag nativeccd="disable"/>')
+        + '</option><size memory="64M"/>'
         + ext
         + "<asset>"
         + "".join(assets)

@@ -52,6 +52,10 @@ class MujocoContactParams:
     """mass [kg] (and inertia 1e8 kg m²) of the driven body standing in for a kinematic one"""
     solver_iterations: int = 200
     solver_tolerance: float = 1e-12
+    native_ccd: bool = False
+    """MuJoCo's own convex collision (its default since 3.3) instead of libccd's. Off: with it,
+    MuJoCo 4.0.1 gave the full ball a tangential impulse off the box backboard (friction 0: vx
+    -3.516 -> -3.006 m/s, 3.8 deg from its libccd run and from PyBullet's; docs/results.md)"""
 
     def __post_init__(self):
         positive("stiffness", self.stiffness)
@@ -73,6 +77,8 @@ class MujocoContactParams:
             raise ValueError(f"static_mesh_mode: 'triangles' or 'hull', got {self.static_mesh_mode!r}")
         positive("prism_thickness", self.prism_thickness)
         positive("kinematic_mass", self.kinematic_mass)
+        if not isinstance(self.native_ccd, bool):
+            raise ValueError(f"native_ccd: True or False, got {self.native_ccd!r}")
 
 
 KNOB = "damping"

@@ -235,7 +235,8 @@ def test_torque_free_spin_conserves_momentum_and_engines_agree():
 def test_identical_moments_identical_motion_with_contacts(engine):
     """Same surface (vertices reordered) and the same ten moments up to 1e-14 relative noise:
     the trajectories through bounces off a plane and a box with friction agree to 1e-9 m.
-    (MuJoCo amplifies the noise: 1e-13 gave 2.2e-10 m and 2.7e-9 rad; PyBullet 6e-14 m.)"""
+    (MuJoCo amplifies the noise: 1e-13 gave 2.2e-10 m and 2.7e-9 rad; PyBullet 6e-14 m; with
+    libccd's collision, MuJoCo's default here, 1e-14 gives 1.1e-9 rad.)"""
     mesh = _asymmetric_mesh()
     m0, m1, m2 = _moments_of(mesh, 2500.0)
     rng = np.random.default_rng(7)
@@ -255,7 +256,7 @@ def test_identical_moments_identical_motion_with_contacts(engine):
 
     a, b = simulate(engine, scene(ref))["b"], simulate(engine, scene(adv))["b"]
     assert np.abs(a.com - b.com).max() <= 1e-9
-    assert quat_angle(a.quat, b.quat).max() <= 1e-9
+    assert quat_angle(a.quat, b.quat).max() <= 2e-9
     assert a.com[:, 2].min() < 0.2 and a.lin_vel[-1, 0] < 0  # it hit the plane and the box
 
 
@@ -517,3 +518,18 @@ def test_spinning_box_gains_energy_at_the_elastic_end_and_calibration_avoids_it(
     worse = first_contact_energy(simulate(engine, scene, knob_params(engine, max(cal.x - 2e-3, 0.0))),
                                  scene.bodies, scene.gravity)
     assert worse["physical"] is False
+
+
+def test_mujoco_frictionless_box_impact_keeps_the_tangential_velocity():
+    """A 642-vertex ball strikes a box face obliquely with friction 0: the tangential velocity
+    is kept (to 1e-3 m/s; measured 7e-5) and no velocity along the face appears. MuJoCo 4.0.1's native CCD
+    (``native_ccd=True``) gives this ball vx -3.516 -> -3.056 m/s and vz 0 -> -0.33 m/s (the full
+    basketball's 3.8 deg off the backboard); libccd's, the default, does not."""
+    ico = trimesh.creation.icosphere(subdivisions=3, radius=BALL_R)
+    b = RigidBody("ball", ico.vertices, ico.faces, BALL_MASS, np.zeros(3), 0.4 * BALL_MASS * BALL_R**2 * np.eye(3),
+                  position=[0, -0.2, 3.0], lin_vel=[-3.516, 3.516, 0.0])
+    sc = RigidScene([b], [Box([0.0, 0.025, 3.0], [1.83, 0.05, 1.07])], dt=0.01, substeps=100, duration=0.15,
+                    friction=0.0, gravity=[0, 0, 0])
+    v = simulate("mujoco", sc, MujocoContactParams(damping=173.0))["ball"].lin_vel[-1]
+    assert v[1] < -3.0  # it bounced off the face
+    assert abs(v[0] + 3.516) < 1e-3 and abs(v[2]) < 1e-3
