@@ -9,9 +9,13 @@ forward took. Its backward takes dL/dq_{n+1} and dL/dv_{n+1}, forms g = dL/dq +
 H lambda = g over the free DOFs with H the exact Hessian at the converged q_{n+1}
 (``rbadv.sim.adjoint.backward``), and gives every input y the gradient -lambda^T dr/dy.
 
-Held constant (not differentiated), so the gradient is that of the discretisation taken:
-- the step sizes and orders the plan chose (``record["schedule"]`` replays them: a forward
-  with the same schedule is the function the gradient belongs to);
+With ``step_control="differentiate"`` the internal step sizes are functions of the rollout too
+(``step_control.StepSizes`` evaluates the plan's ``ControlTrace`` on the graph, and each taped
+step takes h and h_prev as inputs), so the gradient is the adaptive forward's. Held constant (not
+differentiated), so the gradient is that of the discretisation taken:
+- with ``"frozen"`` (the default here), the step sizes and orders the plan chose
+  (``record["schedule"]`` replays them: a forward with the same schedule is the function the
+  gradient belongs to);
 - each step's barrier stiffness (the adaptive policy picks it from the state and the
   masses; with a fixed ``SimOptions.kappa`` nothing is lost);
 - with ``friction_lag="frozen"``, the lagged friction data (normal forces, tangent bases);

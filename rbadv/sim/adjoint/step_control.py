@@ -95,7 +95,8 @@ class StepSizes:
         """Record rejected attempt i's error from its start and end (N, 3) tensors."""
         a = self.trace.rejected[i]
         h = self.h_rejected[i]
-        W = _carrying(self._wrenches(q0, v0, q1, v1, h), a["W"], f"rejected attempt {i}'s wrench")
+        W = _carrying(self._wrenches(q0, v0, q1, v1, h), a["W"], f"rejected attempt {i}'s wrench",
+                      atol=self._wrench_atol(h))
         self.err_rejected[i] = self._error(a["error"], W, q0, h, self.t_start[len(self.h)], f"rejected attempt {i}'s error")
 
     # ------------------------------------------------------------------ errors
@@ -136,10 +137,15 @@ class StepSizes:
         self.t_start.append(_carrying(self.t_start[j] + h, t1, f"step {j}'s end time [s]"))
         W = self._wrenches(q0, v0, q1, v1, h)
         if self.trace.wrenches[j] is not None:
-            W = _carrying(W, self.trace.wrenches[j], f"step {j}'s wrench")
+            W = _carrying(W, self.trace.wrenches[j], f"step {j}'s wrench", atol=self._wrench_atol(h))
         self.W.append(W)
         term = self.trace.errors[j]
         self.err.append(None if term is None else self._error(term, W, q0, h, self.t_start[j], f"step {j}'s error"))
+
+    def _wrench_atol(self, h) -> float:
+        """[N]: the force whose error term over a step of h is ERROR_ATOL (round-off wrenches,
+        as in free flight without gravity, are checked to that)."""
+        return ERROR_ATOL * self.scale * float(self.m.detach().sum()) / float(h.detach())
 
     def _error(self, term, W, q0, h, t_start, what: str) -> torch.Tensor:
         """A step's error over the tolerance (``StepPlan.error_term``'s deciding term)."""
