@@ -98,6 +98,9 @@ def main(argv=None) -> int:
     ap.add_argument("--kappa", default="adaptive",
                     help='barrier stiffness [J/m^4] or "adaptive" (the adaptive policy reads the masses, which the'
                          ' adjoint holds fixed: a fixed value removes that term from the replayed check)')
+    ap.add_argument("--step-control", default="frozen", choices=("frozen", "differentiate"),
+                    help="the adjoint's step sizes: held (its replayed check is fd_replayed_rel_error) or the step"
+                         " controller differentiated (its check is fd_check_rel_error, the adaptive re-run)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--repeats", type=int, default=1, help="back-to-back forward+backward runs (medians)")
     ap.add_argument("--torch-threads", type=int, default=None,
@@ -138,7 +141,8 @@ def main(argv=None) -> int:
         load0 = os.getloadavg()[0]
         rss0 = current_rss_mb()
         t0 = time.perf_counter()
-        qs, vs = differentiable_rollout(model, mat, args.steps, checkpoint=args.checkpoint, record=rec)
+        qs, vs = differentiable_rollout(model, mat, args.steps, checkpoint=args.checkpoint, record=rec,
+                                        step_control=args.step_control)
         loss = final_pose_loss(qs[-1], rest, lumped(model, mat.rho, mat.alpha), a, B)
         t1 = time.perf_counter()
         if not runs:  # the tape's memory: resident-set growth over the first forward
@@ -155,7 +159,7 @@ def main(argv=None) -> int:
     bwd = rec["backward"]
     out = dict(
         tets=T, vertices=mesh.num_vertices, steps=args.steps, checkpoint=args.checkpoint, newton_tol=args.newton_tol,
-        kappa=kappa,
+        kappa=kappa, step_control=args.step_control,
         forward_s=forward_s, backward_s=backward_s, backward_over_forward=ratio,
         runs_forward_backward_s=runs,
         peak_rss_mb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0, loss=float(loss.detach()),
@@ -185,7 +189,7 @@ def main(argv=None) -> int:
             fl = [getattr(base, k).clone().requires_grad_(True) for k in ("E", "nu", "rho", "alpha")]
             fm = Material(*fl)
             frec = {}
-            qf, _ = differentiable_rollout(fmodel, fm, args.steps, record=frec)
+            qf, _ = differentiable_rollout(fmodel, fm, args.steps, record=frec, step_control=args.step_control)
             loss_fd0 = final_pose_loss(qf[-1], rest, lumped(fmodel, fm.rho, fm.alpha), a, B)
             loss_fd0.backward()
             loss_fd0 = loss_fd0.detach()

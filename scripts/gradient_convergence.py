@@ -5,7 +5,8 @@
 
 The drop of ``scripts/bench_adjoint.py`` (its sphere, loss and random direction d of E, nu, rho,
 alpha, seed 0) at step_tol = 4e-3 / factor and Newton tolerance 1e-9 m/s. Per factor: the adjoint's
-directional derivative g.d (schedule held fixed), the adaptive forward's secants (R(x + eps d) -
+directional derivative g.d with the schedule held fixed and with the step controller
+differentiated (``adjoint_differentiated``), the adaptive forward's secants (R(x + eps d) -
 R(x)) / eps at eps 1e-3 and 1e-2 (the schedule free to move, as the optimiser sees it), the secant
 with the base schedule replayed at 1e-3, the loss and the number of internal steps. If the
 adaptive secants converge onto the adjoint as the tolerance shrinks, their gap at the default
@@ -40,13 +41,16 @@ def one_factor(mesh, steps: int, step_tol: float, base, d, a, B, log, kappa="ada
                         options=SimOptions(h=0.01, newton_tol=1e-9, step_tol=step_tol, kappa=kappa))
     rest = torch.from_numpy(model.rest)
     t0 = time.perf_counter()
-    leaves = [getattr(base, k).clone().requires_grad_(True) for k in FIELDS]
-    mat = Material(*leaves)
-    rec = {}
-    qs, _ = differentiable_rollout(model, mat, steps, record=rec)
-    loss = final_pose_loss(qs[-1], rest, lumped(model, mat.rho, mat.alpha), a, B)
-    loss.backward()
-    adj = float(sum((x.grad * di).sum() for x, di in zip(leaves, d)))
+    adjs = {}
+    for mode in ("differentiate", "frozen"):  # the step controller differentiated, the schedule held
+        leaves = [getattr(base, k).clone().requires_grad_(True) for k in FIELDS]
+        mat = Material(*leaves)
+        rec = {}
+        qs, _ = differentiable_rollout(model, mat, steps, record=rec, step_control=mode)
+        loss = final_pose_loss(qs[-1], rest, lumped(model, mat.rho, mat.alpha), a, B)
+        loss.backward()
+        adjs[mode] = float(sum((x.grad * di).sum() for x, di in zip(leaves, d)))
+    adj = adjs["frozen"]
     f0 = float(loss.detach())
 
     def loss_at(s, schedule=None):
@@ -54,13 +58,14 @@ def one_factor(mesh, steps: int, step_tol: float, base, d, a, B, log, kappa="ada
         tr = Simulator(model, m).rollout(steps, schedule=schedule)
         return float(final_pose_loss(torch.from_numpy(tr.positions[-1]), rest, lumped(model, m.rho, m.alpha), a, B))
 
-    out = dict(step_tol=step_tol, loss=f0, adjoint=adj, internal_steps=sum(len(h) for h in rec["schedule"]),
-               adaptive={}, replayed={})
+    out = dict(step_tol=step_tol, loss=f0, adjoint=adj, adjoint_differentiated=adjs["differentiate"],
+               internal_steps=sum(len(h) for h in rec["schedule"]), adaptive={}, replayed={})
     for e in (1e-3, 1e-2):
         out["adaptive"][f"{e:g}"] = (loss_at(e) - f0) / e
     out["replayed"][f"{1e-3:g}"] = (loss_at(1e-3, schedule=rec["schedule"]) - f0) / 1e-3
     out["wall_s"] = time.perf_counter() - t0
-    log(f"step_tol {step_tol:.3g}: {out['internal_steps']} internal steps, loss {f0:.12g}, adjoint {adj:.6g}, "
+    log(f"step_tol {step_tol:.3g}: {out['internal_steps']} internal steps, loss {f0:.12g}, adjoint {adj:.6g} "
+        f"(controller differentiated {adjs['differentiate']:.6g}), "
         f"adaptive secants {out['adaptive']}, replayed {out['replayed']} ({out['wall_s']:.1f} s)")
     return out
 
@@ -77,6 +82,7 @@ def plot(res: dict, path: Path) -> None:
     tol = [r["step_tol"] for r in rows]
     fig, ax = plt.subplots(figsize=(5.5, 3.8))
     ax.semilogx(tol, [r["adjoint"] for r in rows], "ko-", label="adjoint g.d (schedule fixed)")
+    ax.semilogx(tol, [r["adjoint_differentiated"] for r in rows], "rD-", label="adjoint g.d (controller differentiated)")
     for key, mk in ((f"{1e-3:g}", "s--"), (f"{1e-2:g}", "^--")):
         ax.semilogx(tol, [r["adaptive"][key] for r in rows], mk, label=f"adaptive secant, eps {key}")
     ax.semilogx(tol, [r["replayed"][f"{1e-3:g}"] for r in rows], "x:", label="replayed secant, eps 1e-3")
@@ -121,6 +127,7 @@ def main(argv=None) -> int:
     fine = res["runs"][-1]
     for r in res["runs"]:
         r["adjoint_rel_to_finest_adjoint"] = abs(r["adjoint"] - fine["adjoint"]) / abs(fine["adjoint"])
+        r["differentiated_rel_to_finest_adjoint"] = abs(r["adjoint_differentiated"] - fine["adjoint"]) / abs(fine["adjoint"])
         r["adaptive_rel_to_adjoint"] = {k: abs(v - r["adjoint"]) / abs(v) for k, v in r["adaptive"].items()}
         r["adaptive_rel_to_finest_adjoint"] = {k: abs(v - fine["adjoint"]) / abs(fine["adjoint"])
                                                for k, v in r["adaptive"].items()}

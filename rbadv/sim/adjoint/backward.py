@@ -106,7 +106,6 @@ class StepBackward:
         self.Hc = None  # exact contact Hessian over the free DOFs
         self.HD = None  # exact friction Hessian in collision-mesh DOFs (d^2 D / dU^2)
         self._cd = None  # the contact damping's history pieces (``_damping_history``), once asked for
-        self._static = None  # strain minus gravity at q_{n+1} (``residual_at``), once asked for
         if c is not None:
             none = c.ipctk.PSDProjectionMethod.NONE
             H = None
@@ -209,46 +208,58 @@ class StepBackward:
         return self.model.pattern.matrix(data)
 
     # ------------------------------------------------------------ the step size's derivative
-    def residual_at(self, h: float, h_prev: float | None) -> np.ndarray:
-        """r(q_{n+1}) of this step had it been of size h after a step of h_prev (N, 3): the
-        forward's gradient (``IncrementalPotential.gradient``) with the BDF coefficients, the
-        weight, the damping's rates and friction's mollifier eps_v h of that size, at the same
-        positions, contact set, physical barrier stiffness and lagged friction (its normal forces
-        scale with the weight)."""
+    def lam_residual(self, lam: np.ndarray):
+        """f(h, h_prev) = lam . r(q_{n+1}) of this step had it been of size h after a step of h_prev,
+        up to a constant: the forward's gradient (``IncrementalPotential.gradient``) with the BDF
+        coefficients, weight, damping rates and friction mollifier eps_v h of that size, at the same
+        positions, contact set, physical barrier stiffness and lagged friction (whose normal forces
+        scale with the weight). What does not depend on h is dotted with lam once."""
         t, mdl, pot, c = self.tape, self.model, self.sim.potential, self.model.contact
-        bdf = BDFStep(t.bdf.order, h, h / h_prev if t.bdf.order == 2 else 1.0)
-        w = bdf.weight
-        if self._static is None:  # strain and gravity: independent of h
-            gs = np.zeros_like(t.q_new)
-            nh_kernels.gradient(t.q_new, mdl.tets, pot.k_dmi, pot.k_scale, pot.k_mu, pot.k_lam, gs,
-                                mdl.options.inversion_barrier, pot.k_bmod)
-            self._static = gs if pot.gravity_force is None else gs - pot.gravity_force
-        r = pot.M @ (t.q_new - bdf.predictor(t.q_n, t.v_n, t.q_prev, t.v_prev)) + w * self._static
-        damp = pot.damping_history(bdf, t.q_n, t.q_prev)
-        if damp is not None:
-            gd = np.zeros_like(t.q_new)
-            damping.gradient(t.q_new, mdl.tets, pot.k_dmi, pot.k_visc, damp[0], damp[1], gd)
-            r = r + w * gd
-        if c is not None:
-            ctx = dict(bdf=bdf, kappa_ip=w * t.kappa_ip / t.bdf.weight,
-                       cdamp=pot.contact_damping_history(bdf, t.q_n, t.q_prev, t.obstacle))
-            if not t.col.empty():
-                r = r + c.barrier_grad(pot.contact_pot(ctx), t.col, t.V)
-            if ctx["cdamp"] is not None:
-                r = r + ctx["kappa_ip"] * ctx["cdamp"][0]
+        order2 = t.bdf.order == 2
+        gs = np.zeros_like(t.q_new)  # strain and gravity: their weight is all that depends on h
+        nh_kernels.gradient(t.q_new, mdl.tets, pot.k_dmi, pot.k_scale, pot.k_mu, pot.k_lam, gs,
+                            mdl.options.inversion_barrier, pot.k_bmod)
+        static = float((lam * (gs if pot.gravity_force is None else gs - pot.gravity_force)).sum())
+        M_lam = pot.M @ lam  # M is symmetric: lam . M (q - q~) = const - (M lam) . q~
+        kappa = t.kappa_ip / t.bdf.weight  # physical
+        beta = mdl.options.contact_damping if c is not None else 0.0
+        l_b1 = 0.0 if c is None or t.col.empty() else float((lam * c.barrier_grad(c.barrier(1.0), t.col, t.V)).sum())
+        l_hist = [0.0, 0.0]  # lam . grad B (unit) at q_n and q_{n-1}: the contact damping's history
+        for k, piece in enumerate(self._damping_history() or ()):
+            if piece is not None:
+                l_hist[k] = float((lam * piece[2]).sum())
+        zeros_obs = np.zeros_like(t.obstacle) if t.obstacle is not None else None
+
+        def f(h: float, h_prev: float | None) -> float:
+            bdf = BDFStep(t.bdf.order, h, h / h_prev if order2 else 1.0)
+            a0, a1, a2 = bdf.coefficients
+            w = bdf.weight
+            val = -float((M_lam * bdf.predictor(t.q_n, t.v_n, t.q_prev, t.v_prev)).sum()) + w * static
+            damp = pot.damping_history(bdf, t.q_n, t.q_prev)
+            if damp is not None:
+                gd = np.zeros_like(t.q_new)
+                damping.gradient(t.q_new, mdl.tets, pot.k_dmi, pot.k_visc, damp[0], damp[1], gd)
+                val += w * float((lam * gd).sum())
+            if c is None:
+                return val
+            if beta > 0:
+                val += w * kappa * ((1.0 + beta * a0 / h) * l_b1 + beta * (-a1 * l_hist[0] + a2 * l_hist[1]) / h)
+            else:
+                val += w * kappa * l_b1
             if t.fric is not None:
-                tcol = t.fric[1]
                 fp = c.ipctk.FrictionPotential(mdl.options.eps_v * h)
-                U = c.collision_vertices(bdf.velocity(t.q_new, t.q_n, t.q_prev) * h,
-                                         np.zeros_like(t.obstacle) if t.obstacle is not None else None)
-                r = r + (w / t.bdf.weight) * c.to_full_grad(fp.gradient(tcol, c.mesh, U))
-        return r
+                U = c.collision_vertices(bdf.velocity(t.q_new, t.q_n, t.q_prev) * h, zeros_obs)
+                g = c.to_full_grad(fp.gradient(t.fric[1], c.mesh, U))
+                val += (w / t.bdf.weight) * float((lam * g).sum())
+            return val
+
+        return f
 
     def step_size_vjp(self, lam: np.ndarray, gv: np.ndarray, rel_step: float = 1e-5) -> tuple[float, float | None]:
         """(dL/dh, dL/dh_prev) of this step (h_prev's None for a BDF-1 step), given the adjoint
         lam (N, 3) (zero on pinned DOFs) and dL/dv_{n+1} gv (N, 3): gv . dv/dh at fixed positions
         (exact, through the BDF coefficients) minus lam . dr/dh (a central difference of
-        ``residual_at`` with steps rel_step h: r is smooth in h at fixed positions)."""
+        ``lam_residual`` with steps rel_step h: r is smooth in h at fixed positions)."""
         t = self.tape
         h = t.bdf.h
         order2 = t.bdf.order == 2
@@ -262,8 +273,7 @@ class StepBackward:
             dv = torch.autograd.grad(vdot, [ht, hpt], allow_unused=True)
         dv = [0.0 if d is None else float(d) for d in dv]
 
-        def lam_dr(hh, hpp):
-            return float((lam * self.residual_at(hh, hpp)).sum())
+        lam_dr = self.lam_residual(lam)
 
         d = rel_step * h
         g_h = dv[0] - (lam_dr(h + d, hp) - lam_dr(h - d, hp)) / (2.0 * d)
