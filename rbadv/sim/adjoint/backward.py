@@ -63,6 +63,83 @@ def smooth_residual(model: Model, bdf: BDFStep, gravity: torch.Tensor | None, q1
     return r
 
 
+RESIDUAL_INPUTS = ("q_n", "v_n", "q_prev", "v_prev", "E", "nu", "rho", "alpha", "viscosity")
+
+
+def smooth_residual_vjp(model: Model, potential, bdf: BDFStep, q1: np.ndarray, q_n, v_n, q_prev, v_prev,
+                        material: tuple, y: np.ndarray, need: dict) -> dict:
+    """y^T d(``smooth_residual``)/d(input) for the inputs ``need`` names (RESIDUAL_INPUTS), without
+    autograd over the mesh: the inertia's and gravity's parts in closed form, the strain's through
+    the compiled kernel's parameter VJP, the damping's through ``damping.gradient_history_vjp``;
+    only the per-tet chain from (E, nu, rho, alpha, viscosity) to (mu, lam, alpha^3, mass, damping
+    coefficient) is a torch graph (elementwise, T long). q1 ... v_prev: numpy (N, 3) (q_prev,
+    v_prev None for BDF-1); material: the (T,) tensors (E, nu, rho, alpha, viscosity or None);
+    potential: the simulator's ``IncrementalPotential`` of that material (its mass matrix and
+    kernel arrays). Returns numpy arrays (state inputs) or tensors (material), None where not asked.
+    Tested against the torch VJP of ``smooth_residual``."""
+    a0, a1, a2 = bdf.coefficients
+    h, W = bdf.h, bdf.weight
+    order2 = bdf.order == 2
+    out = dict.fromkeys(RESIDUAL_INPUTS)
+    My = potential.M @ y
+    if need.get("q_n"):
+        out["q_n"] = (-a1 / a0) * My if order2 else -My
+    if need.get("v_n"):
+        out["v_n"] = (-h * a1 / a0**2) * My if order2 else -h * My
+    if order2 and need.get("q_prev"):
+        out["q_prev"] = (a2 / a0) * My
+    if order2 and need.get("v_prev"):
+        out["v_prev"] = (h * a2 / a0**2) * My
+    eta = material[4]
+    damped = eta is not None
+    yw = W * y
+    tets = model.tets
+    if damped and (need.get("q_n") or need.get("q_prev") or need.get("viscosity") or need.get("alpha")):
+        qp = q_prev if (order2 and a2 != 0.0) else q_n
+        gn, gp, gc = np.zeros_like(q1), np.zeros_like(q1), np.zeros(model.num_tets)
+        coef = potential.k_visc if potential.k_visc is not None else np.zeros(model.num_tets)
+        damping.gradient_history_vjp(q1, q_n, qp, yw, tets, potential.k_dmi, coef, a0, a1, a2 if order2 else 0.0,
+                                     h, gn, gp, gc)
+        if need.get("q_n"):
+            out["q_n"] = out["q_n"] + gn
+        if order2 and need.get("q_prev"):
+            out["q_prev"] = out["q_prev"] + gp
+    mats = ("E", "nu", "rho", "alpha", "viscosity")
+    if not any(need.get(k) for k in mats):
+        return out
+    # per-tet sensitivities of y^T r, then the elementwise chain to the material in torch
+    q_tilde = bdf.predictor(q_n, v_n, q_prev, v_prev)
+    d = (q1 - q_tilde)[tets]
+    ys = y[tets]
+    g_w = ((ys.sum(1) * d.sum(1)).sum(-1) + (ys * d).sum((1, 2))) / 20.0  # inertia: y^T M(w) (q1 - q~)
+    if potential.g is not None:
+        g_w = g_w - W * 0.25 * (ys @ potential.g.numpy()).sum(1)  # gravity: -W lumped(w) g
+    kb = model.options.inversion_barrier_stiffness
+    vol = model.volumes.numpy()
+    g_mu, g_lam, g_st, g_bm = nh_kernels.gradient_parameter_vjp(
+        q1, np.ascontiguousarray(yw), tets, potential.k_dmi, vol, potential.a3.numpy(), potential.k_mu,
+        potential.k_lam, model.options.inversion_barrier, potential.k_bmod)
+    E, nu, rho, alpha = material[:4]
+    leaves = [x.detach().requires_grad_(bool(need.get(k))) if x is not None else None
+              for k, x in zip(mats, material)]
+    with torch.enable_grad():
+        E_, nu_, rho_, al_, eta_ = leaves
+        mu, lam = stable_neo_hookean_params(E_, nu_)
+        a3 = al_**3
+        t = lambda x: torch.from_numpy(np.asarray(x))  # noqa: E731
+        s = (mu * t(g_mu)).sum() + (lam * t(g_lam)).sum() + (a3 * t(g_st)).sum()
+        s = s + (rho_ * al_ * model.volumes * t(g_w)).sum()
+        if kb != 0:
+            s = s + (kb / a3 * t(g_bm)).sum()
+        if damped:
+            s = s + (model.volumes * a3 * eta_ * t(gc)).sum()
+        wanted = [x for k, x in zip(mats, leaves) if need.get(k) and x is not None]
+        grads = torch.autograd.grad(s, wanted, allow_unused=True) if wanted else []
+    for k, g in zip([k for k, x in zip(mats, leaves) if need.get(k) and x is not None], grads):
+        out[k] = torch.zeros_like(material[mats.index(k)]) if g is None else g
+    return out
+
+
 class CompiledStrainGradient(torch.autograd.Function):
     """The strain gradient (N, 3) of ``neo_hookean.gradient`` at fixed positions, from the compiled
     kernel (``nh_kernels``), differentiable in mu, lam, stiff_scale and bmod (T,) through

@@ -39,7 +39,7 @@ import torch
 from torch.autograd.function import once_differentiable
 
 from rbadv.runtime.errors import SimulationError
-from rbadv.sim.adjoint.backward import StepBackward, smooth_residual
+from rbadv.sim.adjoint.backward import StepBackward, smooth_residual, smooth_residual_vjp
 from rbadv.sim.adjoint.step_control import StepSizes
 from rbadv.sim.forward.control_trace import ControlTrace
 from rbadv.sim.krylov import gmres, pcg
@@ -129,14 +129,11 @@ class TapedStep(torch.autograd.Function):
         stats = dict(t=tape.t, h=h, contact_pairs=0 if tape.col is None else len(tape.col))
         need = [ctx.needs_input_grad[2 + i] and x is not None and name not in ("q_lag", *_SIZES) and
                 (order2 or name not in ("q_prev", "v_prev")) for i, (name, x) in enumerate(zip(_INPUTS, inputs))]
-        with torch.enable_grad():
-            q1 = torch.from_numpy(tape.q_new)  # H comes assembled (``exact_matrix``), not from the graph
-            leaves = [None if x is None else x.detach().requires_grad_(nd) for x, nd in zip(inputs, need)]
-            qn_, vn_, qp_, vp_, E_, nu_, rho_, al_, eta_ = leaves[:9]
-            r = smooth_residual(mdl, bdf, sim.g, q1, qn_, vn_, qp_ if order2 else None, vp_ if order2 else None,
-                                E_, nu_, rho_, al_, eta_)
-        targets = [q1] + [x for x, nd in zip(leaves, need) if nd]
-        res_full = r.detach().numpy() + pieces.contact_gradient()  # how well the forward converged [kg m]
+        pot = sim.potential
+        hist = (tape.q_prev, tape.v_prev) if order2 else (None, None)
+        r = pot.smooth_gradient(tape.q_new, bdf.predictor(tape.q_n, tape.v_n, *hist), tape.q_n, bdf.weight,
+                                pot.damping_history(bdf, tape.q_n, tape.q_prev))
+        res_full = r + pieces.contact_gradient()  # how well the forward converged [kg m]
         stats["residual_N"] = float(np.abs(res_full.reshape(-1)[free]).max()) / bdf.weight
 
         H = pieces.exact_matrix()
@@ -169,11 +166,8 @@ class TapedStep(torch.autograd.Function):
         stats.update(cg_iterations=iters, projected_rel_residual=first)
         lam_full = np.zeros((N, 3))
         lam_full.reshape(-1)[free] = lam
-        extra = [torch.zeros_like(t) for t in targets[1:]]
-        if len(targets) > 1:  # lambda^T dr/dy for the smooth residual's inputs, one VJP
-            gs = torch.autograd.grad(r, targets[1:], grad_outputs=torch.from_numpy(lam_full), allow_unused=True)
-            extra = [torch.zeros_like(t) if g is None else g for t, g in zip(targets[1:], gs)]
-        res_grads = iter(extra)  # -lambda^T dr/dy
+        wanted = {n: nd for n, nd in zip(_INPUTS, need) if nd}
+        vjp = smooth_residual_vjp(mdl, pot, bdf, tape.q_new, tape.q_n, tape.v_n, *hist, inputs[4:9], lam_full, wanted)
         f_qn, f_qp, f_lag = pieces.friction_vjp(-lam_full)
         d_qn, d_qp = pieces.contact_damping_vjp(-lam_full)
         f_qn, f_qp = _plus(f_qn, d_qn), _plus(f_qp, d_qp)
@@ -190,7 +184,10 @@ class TapedStep(torch.autograd.Function):
             if x is None or not ctx.needs_input_grad[2 + i]:
                 out.append(None)
                 continue
-            g = -next(res_grads) if need[i] else torch.zeros_like(x)
+            g = torch.zeros_like(x)
+            if need[i]:  # -lambda^T dr/dy of the smooth residual
+                v = vjp[name]
+                g = -(v if isinstance(v, torch.Tensor) else torch.from_numpy(v))
             for add in (direct.get(name), extra_np.get(name)):
                 if add is not None:
                     g = g + torch.from_numpy(add)

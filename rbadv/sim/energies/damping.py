@@ -205,6 +205,61 @@ def gradient_and_hessian(q, tets, dm_inv, coef, B, k, weight, block_pos, grad, d
                         data[block_pos[t, 12 * (3 * a + r) + 3 * b + s_]] += c2 * h
 
 
+@njit(cache=True)
+def gradient_history_vjp(q1, q_n, q_prev, y, tets, dm_inv, coef, a0, a1, a2, h, out_n, out_p, out_coef):
+    """y^T d(dD/dq at q1)/d(q_n, q_{n-1}, coef): out_n, out_p (N, 3) += and out_coef (T,) =.
+
+    Per tet y^T g_t = 2 c <R, G> with R the strain rate and G = F1^T L, L the deformation gradient
+    of y (the map F takes q by); R's history part -a1 E(F_n) / h + a2 E(F_{n-1}) / h gives
+    dF_n = F_n A_n with A_n = 2 c (-a1 / h) sym G (and a2 / h for q_{n-1}); q_prev is read only
+    when a2 != 0."""
+    F1 = np.empty((3, 3))
+    Fn = np.empty((3, 3))
+    Fp = np.empty((3, 3))
+    L = np.empty((3, 3))
+    S = np.empty((3, 3))
+    Gq = np.empty((3, 3))
+    for t in range(tets.shape[0]):
+        _deformation(q1, tets, dm_inv, t, F1)
+        _deformation(q_n, tets, dm_inv, t, Fn)
+        if a2 != 0.0:
+            _deformation(q_prev, tets, dm_inv, t, Fp)
+        _deformation(y, tets, dm_inv, t, L)
+        rg = 0.0
+        for r in range(3):
+            for c in range(3):
+                e1 = F1[0, r] * F1[0, c] + F1[1, r] * F1[1, c] + F1[2, r] * F1[2, c]
+                en = Fn[0, r] * Fn[0, c] + Fn[1, r] * Fn[1, c] + Fn[2, r] * Fn[2, c]
+                R = a0 * e1 - a1 * en
+                if a2 != 0.0:
+                    R += a2 * (Fp[0, r] * Fp[0, c] + Fp[1, r] * Fp[1, c] + Fp[2, r] * Fp[2, c])
+                R = 0.5 * (R - (a0 - a1 + a2) * (1.0 if r == c else 0.0)) / h
+                G_rc = F1[0, r] * L[0, c] + F1[1, r] * L[1, c] + F1[2, r] * L[2, c]
+                G_cr = F1[0, c] * L[0, r] + F1[1, c] * L[1, r] + F1[2, c] * L[2, r]
+                S[r, c] = 0.5 * (G_rc + G_cr)
+                rg += R * G_rc
+        out_coef[t] = 2.0 * rg
+        ct = coef[t]
+        for which in range(2):
+            if which == 1 and a2 == 0.0:
+                break
+            Fh = Fn if which == 0 else Fp
+            out = out_n if which == 0 else out_p
+            f = 2.0 * ct * ((-a1) if which == 0 else a2) / h
+            if f == 0.0:
+                continue
+            for i in range(3):
+                for j in range(3):
+                    Gq[i, j] = f * (Fh[i, 0] * S[0, j] + Fh[i, 1] * S[1, j] + Fh[i, 2] * S[2, j])
+            for i in range(3):
+                acc = 0.0
+                for a in range(3):
+                    v = Gq[i, 0] * dm_inv[t, a, 0] + Gq[i, 1] * dm_inv[t, a, 1] + Gq[i, 2] * dm_inv[t, a, 2]
+                    out[tets[t, a + 1], i] += v
+                    acc += v
+                out[tets[t, 0], i] -= acc
+
+
 # ------------------------------------------------------------------------------ torch reference
 def _green(q, tets, dm_inv):
     x = q[tets]
