@@ -13,8 +13,9 @@ conjugate gradients on H, assembled (the forward's compiled strain kernel unproj
 matrix and ipctk's unprojected contact Hessians), preconditioned by the forward's last
 (PSD-projected) factor: the step's converged matrix (``SimOptions.step_end_factorization``),
 which is H itself where the projection changed nothing (CG then stops after one or two
-products), or an earlier iteration's. The parameters' gradients -lambda^T dr/dy are one torch
-VJP of the smooth residual. Friction's dependence on the lagged positions goes through ipctk's
+products), or an earlier iteration's. The inputs' gradients -lambda^T dr/dy of the smooth residual
+are ``smooth_residual_vjp`` (compiled kernels and closed forms; ``smooth_residual`` is its
+differentiable torch reference). Friction's dependence on the lagged positions goes through ipctk's
 friction-force Jacobian.
 """
 from __future__ import annotations
