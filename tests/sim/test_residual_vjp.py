@@ -13,8 +13,11 @@ from rbadv.sim.model import BodySpec, SimOptions, build_model
 from rbadv.sim.simulator import Material, Simulator
 
 
-@pytest.mark.parametrize("order,damped,barrier", [(2, True, True), (1, True, False), (2, False, False)])
-def test_compiled_vjp_matches_autograd(order, damped, barrier):
+@pytest.mark.parametrize("order,damped,barrier,only", [(2, True, True, None), (1, True, False, None),
+                                                      (2, False, False, None), (2, True, False, "E")])
+def test_compiled_vjp_matches_autograd(order, damped, barrier, only):
+    """Every input at once, and one alone (only E, of a damped material: what the README's
+    example asks)."""
     m = grid_box(cells=(2, 1, 1))
     opts = dict(inversion_barrier=0.2, inversion_barrier_stiffness=3e5) if barrier else {}
     model = build_model([BodySpec("b", m)], options=SimOptions(h=1e-3, **opts))
@@ -37,7 +40,9 @@ def test_compiled_vjp_matches_autograd(order, damped, barrier):
     r = smooth_residual(model, bdf, sim.g, torch.tensor(q1), *tensors, *mats)
     leaves = [x for x in tensors + mats if x is not None]
     ref = torch.autograd.grad(r, leaves, grad_outputs=torch.tensor(y), allow_unused=True)
-    names = [n for n, x in zip(RESIDUAL_INPUTS, tensors + mats) if x is not None]
+    names = [n for n, x in zip(RESIDUAL_INPUTS, tensors + mats) if x is not None and (only is None or n == only)]
+    ref = [g for n, x, g in zip([n for n, x in zip(RESIDUAL_INPUTS, tensors + mats) if x is not None], leaves, ref)
+           if only is None or n == only]
     got = smooth_residual_vjp(model, sim.potential, bdf, q1, q_n, v_n, q_p, v_p, tuple(mat.tensors()), y,
                               dict.fromkeys(names, True))
     for n, g_ref in zip(names, ref):

@@ -95,6 +95,7 @@ def smooth_residual_vjp(model: Model, potential, bdf: BDFStep, q1: np.ndarray, q
     damped = eta is not None
     yw = W * y
     tets = model.tets
+    gc = None  # y^T dr/d(damping coefficient) per tet, where alpha or the viscosity needs it
     if damped and (need.get("q_n") or need.get("q_prev") or need.get("viscosity") or need.get("alpha")):
         qp = q_prev if (order2 and a2 != 0.0) else q_n
         gn, gp, gc = np.zeros_like(q1), np.zeros_like(q1), np.zeros(model.num_tets)
@@ -132,7 +133,7 @@ def smooth_residual_vjp(model: Model, potential, bdf: BDFStep, q1: np.ndarray, q
         s = s + (rho_ * al_ * model.volumes * t(g_w)).sum()
         if kb != 0:
             s = s + (kb / a3 * t(g_bm)).sum()
-        if damped:
+        if gc is not None:
             s = s + (model.volumes * a3 * eta_ * t(gc)).sum()
         wanted = [x for k, x in zip(mats, leaves) if need.get(k) and x is not None]
         grads = torch.autograd.grad(s, wanted, allow_unused=True) if wanted else []
