@@ -12,7 +12,8 @@ on this machine. Writes JSON:
 ``--profile PATH`` writes a pyinstrument profile of the timed evaluation (needs pyinstrument).
 ``scenes.<scene>.{tets, steps, substeps, newton_iterations, forward_s, backward_s, iteration_s,
 factorizations, factorization_ms_median, peak_rss_mb, factor_reuse_cg, newton_cg_iterations}`` and
-``bench_sim``. ``--factor-reuse-cg 0`` times the factorise-every-iteration Newton.
+``bench_sim``. ``--factor-reuse-cg 0`` times the factorise-every-iteration Newton; ``--step-control``
+times the adjoint with the step controller differentiated or the schedule held.
 """
 from __future__ import annotations
 
@@ -28,17 +29,19 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 
 
-def _one(scene: str, size: str, seed: int, threads: int | None, profile: str | None, reuse: int | None, q) -> None:
+def _one(scene: str, size: str, seed: int, threads: int | None, profile: str | None, reuse: int | None, q,
+         step_control: str = "auto") -> None:
     try:
         from rbadv.runtime.threads import apply_thread_policy
 
         apply_thread_policy(threads)
-        q.put(_measure(scene, size, seed, profile, reuse))
+        q.put(_measure(scene, size, seed, profile, reuse, step_control))
     except Exception as e:  # noqa: BLE001 - reported as the scene's row
         q.put(dict(failed=f"{type(e).__name__}: {e}"[:400]))
 
 
-def _measure(scene: str, size: str, seed: int, profile: str | None = None, reuse: int | None = None) -> dict:
+def _measure(scene: str, size: str, seed: int, profile: str | None = None, reuse: int | None = None,
+             step_control: str = "auto") -> dict:
     import torch
 
     from rbadv.attack.run import initial_field
@@ -48,7 +51,7 @@ def _measure(scene: str, size: str, seed: int, profile: str | None = None, reuse
     from rbadv.sim import linear
 
     cfg = AttackConfig(scene, size=size, seed=seed)
-    env = AttackProblem(cfg.scene, size=size, factor_reuse_cg=reuse)
+    env = AttackProblem(cfg.scene, size=size, factor_reuse_cg=reuse, step_control=step_control)
     x = initial_field(env, cfg)
     env.evaluate(x, gradients=True)  # warm-up
     times = []
@@ -84,7 +87,7 @@ def _measure(scene: str, size: str, seed: int, profile: str | None = None, reuse
                 newton_cg_iterations=int(d.get("newton_cg_iterations", 0)),
                 factorizations=len(times), factorization_ms_median=float(np.median(times) * 1e3) if times else None,
                 peak_rss_mb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
-                torch_threads=torch.get_num_threads(), objective=float(ev.objective))
+                torch_threads=torch.get_num_threads(), objective=float(ev.objective), step_control=env.step_control)
 
 
 def _bench_sim(tets: int, reuse: int | None) -> dict:
@@ -113,6 +116,8 @@ def main(argv=None) -> int:
                     help="SimOptions.factor_reuse_cg for the attack and the drop (default: the simulator's; 0: off)")
     ap.add_argument("--profile", default=None, metavar="PATH",
                     help="pyinstrument profile of the timed iteration, as text ({scene} in PATH: the scene)")
+    ap.add_argument("--step-control", default="auto", choices=("auto", "differentiate", "frozen"),
+                    help="the adjoint's step sizes (the attack's --step-control; default auto)")
     args = ap.parse_args(argv)
     from rbadv.recording.atomic import write_json
 
@@ -120,7 +125,8 @@ def main(argv=None) -> int:
     ctx = mp.get_context("spawn")
     for s in [x for x in args.scenes.split(",") if x]:
         q = ctx.Queue()
-        p = ctx.Process(target=_one, args=(s, args.size, args.seed, args.threads, args.profile, args.factor_reuse_cg, q))
+        p = ctx.Process(target=_one, args=(s, args.size, args.seed, args.threads, args.profile, args.factor_reuse_cg, q,
+                                           args.step_control))
         p.start()
         row = q.get()
         p.join()
