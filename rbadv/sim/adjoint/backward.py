@@ -308,17 +308,28 @@ class StepBackward:
             if piece is not None:
                 l_hist[k] = float((lam * piece[2]).sum())
         zeros_obs = np.zeros_like(t.obstacle) if t.obstacle is not None else None
+        # the damping force is linear in its strain rate (a0 E(q1) - a1 E(q_n) + a2 E(q_{n-1})) / h:
+        # lam . (its gradient) = (a0 X1 - a1 Xn + a2 Xp) / h, the X's dotted once
+        X = None
+        if pot.k_visc is not None:
+            qp = t.q_prev if t.q_prev is not None else t.q_n
+            X = []
+            for co in ((1.0, 0.0, 0.0), (0.0, -1.0, 0.0), (0.0, 0.0, 1.0)):  # R = E(q1), E(q_n), E(q_{n-1})
+                if co[2] and not order2:
+                    X.append(0.0)
+                    continue
+                gc, scratch = np.zeros(mdl.num_tets), np.zeros_like(t.q_new)
+                damping.gradient_history_vjp(t.q_new, t.q_n, qp, lam, mdl.tets, pot.k_dmi, pot.k_visc, *co, 1.0,
+                                             scratch, scratch, gc)
+                X.append(float(pot.k_visc @ gc))
 
         def f(h: float, h_prev: float | None) -> float:
             bdf = BDFStep(t.bdf.order, h, h / h_prev if order2 else 1.0)
             a0, a1, a2 = bdf.coefficients
             w = bdf.weight
             val = -float((M_lam * bdf.predictor(t.q_n, t.v_n, t.q_prev, t.v_prev)).sum()) + w * static
-            damp = pot.damping_history(bdf, t.q_n, t.q_prev)
-            if damp is not None:
-                gd = np.zeros_like(t.q_new)
-                damping.gradient(t.q_new, mdl.tets, pot.k_dmi, pot.k_visc, damp[0], damp[1], gd)
-                val += w * float((lam * gd).sum())
+            if X is not None:
+                val += w * (a0 * X[0] - a1 * X[1] + a2 * X[2]) / h
             if c is None:
                 return val
             if beta > 0:
