@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+from rbadv.attack.config import STEP_CONTROLS
 from rbadv.scene import SIZES
 from rbadv.scene.accuracy import HELP as ACCURACY_HELP, PRESETS
 
@@ -60,7 +61,7 @@ def add_arguments(p):
                         " --accuracy then defaults to fine")
     p.add_argument("--accuracy", default=None, choices=tuple(PRESETS),
                    help=ACCURACY_HELP + ", for the construct and the evaluation")
-    p.add_argument("--step-control", default=None, choices=("auto", "differentiate", "frozen"),
+    p.add_argument("--step-control", default=None, choices=STEP_CONTROLS,
                    help="the gradient's step sizes: differentiate the step controller (the adaptive forward's"
                         " slope), or hold the schedule the forward chose (frozen); default auto: differentiate"
                         " unless the construct has handles or kinematic obstacles (docs/design.md §5)")

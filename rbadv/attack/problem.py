@@ -155,7 +155,9 @@ class AttackProblem:
         self._options = opts
         self.stage = build_stage(self.scene, "construct", size=cfg.size, linear_solver=linear_solver, options=opts)
         self.steps = self.stage.steps if cfg.max_steps is None else min(self.stage.steps, cfg.max_steps)
-        moving = {"dirichlet", "kinematic_obstacles"} & set(self.stage.model.active_terms)
+        from rbadv.sim.adjoint.rollout import prescribed_motion_terms
+
+        moving = prescribed_motion_terms(self.stage.model)
         self.step_control = cfg.step_control if cfg.step_control != "auto" else ("frozen" if moving else "differentiate")
         """the adjoint's step sizes: "differentiate" (the step controller's) or "frozen" (held)"""
         sc = self.scene

@@ -106,7 +106,7 @@ def smooth_residual_vjp(model: Model, potential, bdf: BDFStep, q1: np.ndarray, q
             out["q_n"] = out["q_n"] + gn
         if order2 and need.get("q_prev"):
             out["q_prev"] = out["q_prev"] + gp
-    mats = ("E", "nu", "rho", "alpha", "viscosity")
+    mats = RESIDUAL_INPUTS[4:]
     if not any(need.get(k) for k in mats):
         return out
     # per-tet sensitivities of y^T r, then the elementwise chain to the material in torch
@@ -121,9 +121,9 @@ def smooth_residual_vjp(model: Model, potential, bdf: BDFStep, q1: np.ndarray, q
     g_mu, g_lam, g_st, g_bm = nh_kernels.gradient_parameter_vjp(
         q1, np.ascontiguousarray(yw), tets, potential.k_dmi, vol, potential.a3.numpy(), potential.k_mu,
         potential.k_lam, model.options.inversion_barrier, potential.k_bmod)
-    E, nu, rho, alpha = material[:4]
     leaves = [x.detach().requires_grad_(bool(need.get(k))) if x is not None else None
               for k, x in zip(mats, material)]
+    names = [k for k, x in zip(mats, leaves) if need.get(k) and x is not None]
     with torch.enable_grad():
         E_, nu_, rho_, al_, eta_ = leaves
         mu, lam = stable_neo_hookean_params(E_, nu_)
@@ -135,9 +135,8 @@ def smooth_residual_vjp(model: Model, potential, bdf: BDFStep, q1: np.ndarray, q
             s = s + (kb / a3 * t(g_bm)).sum()
         if gc is not None:
             s = s + (model.volumes * a3 * eta_ * t(gc)).sum()
-        wanted = [x for k, x in zip(mats, leaves) if need.get(k) and x is not None]
-        grads = torch.autograd.grad(s, wanted, allow_unused=True) if wanted else []
-    for k, g in zip([k for k, x in zip(mats, leaves) if need.get(k) and x is not None], grads):
+        grads = torch.autograd.grad(s, [leaves[mats.index(k)] for k in names], allow_unused=True) if names else []
+    for k, g in zip(names, grads):
         out[k] = torch.zeros_like(material[mats.index(k)]) if g is None else g
     return out
 
@@ -287,19 +286,33 @@ class StepBackward:
         return self.model.pattern.matrix(data)
 
     # ------------------------------------------------------------ the step size's derivative
-    def lam_residual(self, lam: np.ndarray):
+    def lam_residual(self, lam: np.ndarray, r_smooth: np.ndarray):
         """f(h, h_prev) = lam . r(q_{n+1}) of this step had it been of size h after a step of h_prev,
         up to a constant: the forward's gradient (``IncrementalPotential.gradient``) with the BDF
         coefficients, weight, damping rates and friction mollifier eps_v h of that size, at the same
         positions, contact set, physical barrier stiffness and lagged friction (whose normal forces
-        scale with the weight). What does not depend on h is dotted with lam once."""
+        scale with the weight). What does not depend on h is dotted with lam once; r_smooth: the
+        step's smooth residual (``IncrementalPotential.smooth_gradient``), which gives the strain
+        and gravity part."""
         t, mdl, pot, c = self.tape, self.model, self.sim.potential, self.model.contact
         order2 = t.bdf.order == 2
-        gs = np.zeros_like(t.q_new)  # strain and gravity: their weight is all that depends on h
-        nh_kernels.gradient(t.q_new, mdl.tets, pot.k_dmi, pot.k_scale, pot.k_mu, pot.k_lam, gs,
-                            mdl.options.inversion_barrier, pot.k_bmod)
-        static = float((lam * (gs if pot.gravity_force is None else gs - pot.gravity_force)).sum())
         M_lam = pot.M @ lam  # M is symmetric: lam . M (q - q~) = const - (M lam) . q~
+        # the damping force is linear in its strain rate (a0 E(q1) - a1 E(q_n) + a2 E(q_{n-1})) / h:
+        # lam . (its gradient) = (a0 X1 - a1 Xn + a2 Xp) / h with X = 2 sum_t c_t <E_t, F1_t^T L_t>,
+        # L the deformation gradient of lam
+        X = np.zeros(3)
+        if pot.k_visc is not None:
+            F = lambda x: neo_hookean.deformation_gradient(torch.from_numpy(x), mdl.tets_t, mdl.dm_inv)  # noqa: E731
+            G = (F(t.q_new).transpose(1, 2) @ F(lam)).numpy()
+            for k, q in enumerate((t.q_new, t.q_n, t.q_prev if order2 else None)):
+                if q is not None:
+                    X[k] = 2.0 * np.einsum("t,tij,tij->", pot.k_visc, damping.green_strains(q, mdl.tets, pot.k_dmi), G)
+        # strain and gravity, whose weight is all that depends on h: what r_smooth holds besides
+        # the inertia and the damping at the step's own size
+        a0, a1, a2 = t.bdf.coefficients
+        q_tilde = t.bdf.predictor(t.q_n, t.v_n, t.q_prev, t.v_prev)
+        static = (float((lam * r_smooth).sum()) - float((M_lam * (t.q_new - q_tilde)).sum())) / t.bdf.weight \
+            - (a0 * X[0] - a1 * X[1] + a2 * X[2]) / t.bdf.h
         kappa = t.kappa_ip / t.bdf.weight  # physical
         beta = mdl.options.contact_damping if c is not None else 0.0
         l_b1 = 0.0 if c is None or t.col.empty() else float((lam * c.barrier_grad(c.barrier(1.0), t.col, t.V)).sum())
@@ -308,28 +321,13 @@ class StepBackward:
             if piece is not None:
                 l_hist[k] = float((lam * piece[2]).sum())
         zeros_obs = np.zeros_like(t.obstacle) if t.obstacle is not None else None
-        # the damping force is linear in its strain rate (a0 E(q1) - a1 E(q_n) + a2 E(q_{n-1})) / h:
-        # lam . (its gradient) = (a0 X1 - a1 Xn + a2 Xp) / h, the X's dotted once
-        X = None
-        if pot.k_visc is not None:
-            qp = t.q_prev if t.q_prev is not None else t.q_n
-            X = []
-            for co in ((1.0, 0.0, 0.0), (0.0, -1.0, 0.0), (0.0, 0.0, 1.0)):  # R = E(q1), E(q_n), E(q_{n-1})
-                if co[2] and not order2:
-                    X.append(0.0)
-                    continue
-                gc, scratch = np.zeros(mdl.num_tets), np.zeros_like(t.q_new)
-                damping.gradient_history_vjp(t.q_new, t.q_n, qp, lam, mdl.tets, pot.k_dmi, pot.k_visc, *co, 1.0,
-                                             scratch, scratch, gc)
-                X.append(float(pot.k_visc @ gc))
 
         def f(h: float, h_prev: float | None) -> float:
             bdf = BDFStep(t.bdf.order, h, h / h_prev if order2 else 1.0)
             a0, a1, a2 = bdf.coefficients
             w = bdf.weight
-            val = -float((M_lam * bdf.predictor(t.q_n, t.v_n, t.q_prev, t.v_prev)).sum()) + w * static
-            if X is not None:
-                val += w * (a0 * X[0] - a1 * X[1] + a2 * X[2]) / h
+            val = -float((M_lam * bdf.predictor(t.q_n, t.v_n, t.q_prev, t.v_prev)).sum())
+            val += w * (static + (a0 * X[0] - a1 * X[1] + a2 * X[2]) / h)
             if c is None:
                 return val
             if beta > 0:
@@ -345,9 +343,11 @@ class StepBackward:
 
         return f
 
-    def step_size_vjp(self, lam: np.ndarray, gv: np.ndarray, rel_step: float = 1e-5) -> tuple[float, float | None]:
+    def step_size_vjp(self, lam: np.ndarray, gv: np.ndarray, r_smooth: np.ndarray,
+                      rel_step: float = 1e-5) -> tuple[float, float | None]:
         """(dL/dh, dL/dh_prev) of this step (h_prev's None for a BDF-1 step), given the adjoint
-        lam (N, 3) (zero on pinned DOFs) and dL/dv_{n+1} gv (N, 3): gv . dv/dh at fixed positions
+        lam (N, 3) (zero on pinned DOFs), dL/dv_{n+1} gv (N, 3) and the step's smooth residual
+        r_smooth (``lam_residual``): gv . dv/dh at fixed positions
         (exact, through the BDF coefficients) minus lam . dr/dh (a central difference of
         ``lam_residual`` with steps rel_step h: r is smooth in h at fixed positions)."""
         t = self.tape
@@ -363,7 +363,7 @@ class StepBackward:
             dv = torch.autograd.grad(vdot, [ht, hpt], allow_unused=True)
         dv = [0.0 if d is None else float(d) for d in dv]
 
-        lam_dr = self.lam_residual(lam)
+        lam_dr = self.lam_residual(lam, r_smooth)
 
         d = rel_step * h
         g_h = dv[0] - (lam_dr(h + d, hp) - lam_dr(h - d, hp)) / (2.0 * d)

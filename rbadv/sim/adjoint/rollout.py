@@ -177,7 +177,7 @@ class TapedStep(torch.autograd.Function):
         direct = dict(q_n=(-a1 / h) * gv_np, q_prev=(a2 / h) * gv_np if order2 else None)
         extra_np = dict(q_n=f_qn, q_prev=f_qp, q_lag=f_lag)
         if any(ctx.needs_input_grad[2 + _INPUTS.index(n)] and inputs[_INPUTS.index(n)] is not None for n in _SIZES):
-            g_h, g_hp = pieces.step_size_vjp(lam_full, gv_np)  # the step controller's sizes
+            g_h, g_hp = pieces.step_size_vjp(lam_full, gv_np, r)  # the step controller's sizes
             extra_np.update(h=np.asarray(g_h), h_prev=None if g_hp is None else np.asarray(g_hp))
         out = []
         for i, (name, x) in enumerate(zip(_INPUTS, inputs)):
@@ -253,6 +253,12 @@ def differentiable_step(sim: Simulator, state: State, q_n, v_n, q_prev, v_prev, 
     return _apply(runner, r.tape, q_n, v_n, q_prev, v_prev, mat)
 
 
+def prescribed_motion_terms(model: Model) -> list[str]:
+    """The model's terms whose prescribed motion a step's end time moves (Dirichlet handles,
+    kinematic obstacles): with any, the step sizes cannot be differentiated."""
+    return [t for t in model.active_terms if t in ("dirichlet", "kinematic_obstacles")]
+
+
 def _as_state_tensor(x, name: str, N: int) -> torch.Tensor:
     if not isinstance(x, torch.Tensor):
         x = torch.as_tensor(np.asarray(x, np.float64))
@@ -315,7 +321,7 @@ def differentiable_rollout(sim_or_model, material: Material | None = None, steps
     if schedule is not None and len(schedule) < steps:
         raise ValueError(f"schedule: {len(schedule)} output steps given, {steps} needed")
     if step_control == "differentiate":
-        moving = [t for t in model.active_terms if t in ("dirichlet", "kinematic_obstacles")]
+        moving = prescribed_motion_terms(model)
         if schedule is not None or moving:
             why = "a replayed schedule" if schedule is not None else f"the model's {moving[0]} term"
             raise ValueError(f"step_control: 'differentiate' is not available with {why} (allowed: 'frozen')")

@@ -40,7 +40,7 @@ class StepSizes:
         self.scale = sim.opts.step_tol * sim.plan.speed_scale
         w = material.rho * material.alpha * mdl.volumes
         self.m = inertia.lumped_masses(mdl.tets_t, w, mdl.num_vertices)
-        self.g = None if sim.g is None else sim.g
+        self.g = sim.g
         self.h: list[torch.Tensor] = []
         self.err: list[torch.Tensor | None] = []
         self.W: list[torch.Tensor] = []
@@ -94,10 +94,8 @@ class StepSizes:
     def attempt_done(self, i: int, q0, v0, q1, v1) -> None:
         """Record rejected attempt i's error from its start and end (N, 3) tensors."""
         a = self.trace.rejected[i]
-        h = self.h_rejected[i]
-        W = _carrying(self._wrenches(q0, v0, q1, v1, h), a["W"], f"rejected attempt {i}'s wrench",
-                      atol=self._wrench_atol(h))
-        self.err_rejected[i] = self._error(a["error"], W, q0, h, self.t_start[len(self.h)], f"rejected attempt {i}'s error")
+        _, self.err_rejected[i] = self._measured(a["W"], a["error"], q0, v0, q1, v1, self.h_rejected[i],
+                                                 self.t_start[len(self.h)], f"rejected attempt {i}'s")
 
     # ------------------------------------------------------------------ errors
     def _wrenches(self, q0, v0, q1, v1, h) -> torch.Tensor:
@@ -135,20 +133,22 @@ class StepSizes:
         j = len(self.W)
         h = self.h[j]
         self.t_start.append(_carrying(self.t_start[j] + h, t1, f"step {j}'s end time [s]"))
-        W = self._wrenches(q0, v0, q1, v1, h)
-        if self.trace.wrenches[j] is not None:
-            W = _carrying(W, self.trace.wrenches[j], f"step {j}'s wrench", atol=self._wrench_atol(h))
+        W, err = self._measured(self.trace.wrenches[j], self.trace.errors[j], q0, v0, q1, v1, h, self.t_start[j],
+                                f"step {j}'s")
         self.W.append(W)
-        term = self.trace.errors[j]
-        self.err.append(None if term is None else self._error(term, W, q0, h, self.t_start[j], f"step {j}'s error"))
+        self.err.append(err)
 
-    def _wrench_atol(self, h) -> float:
-        """[N]: the force whose error term over a step of h is ERROR_ATOL (round-off wrenches,
-        as in free flight without gravity, are checked to that)."""
-        return ERROR_ATOL * self.scale * float(self.m.detach().sum()) / float(h.detach())
-
-    def _error(self, term, W, q0, h, t_start, what: str) -> torch.Tensor:
-        """A step's error over the tolerance (``StepPlan.error_term``'s deciding term)."""
+    def _measured(self, W_forward, term, q0, v0, q1, v1, h, t_start, what: str):
+        """(W, err) of a step from q0, v0 to q1, v1 of size h starting at t_start: its wrench
+        (carrying the forward's W_forward where it has one: round-off wrenches, as in free flight
+        without gravity, are checked to the force whose error term is ERROR_ATOL) and its error
+        over the tolerance (``StepPlan.error_term``'s deciding term; None without one)."""
+        W = self._wrenches(q0, v0, q1, v1, h)
+        if W_forward is not None:
+            atol = ERROR_ATOL * self.scale * float(self.m.detach().sum()) / float(h.detach())
+            W = _carrying(W, W_forward, f"{what} wrench", atol=atol)
+        if term is None:
+            return W, None
         dW = W - self._predicted(term.hist, t_start + 0.5 * h)
         s, e = self.ranges[term.body]
         w = self.m[s:e]
@@ -160,7 +160,7 @@ class StepSizes:
             r2 = ((x - c) ** 2).sum(1)
             inertia_ = 2.0 / 3.0 * (w * r2).sum()
             err = h * torch.linalg.norm(dW[term.body, 3:]) * torch.sqrt(r2.max()) / torch.clamp(inertia_, min=1e-300)
-        return _carrying(err / self.scale, term.value, what, atol=ERROR_ATOL)
+        return W, _carrying(err / self.scale, term.value, f"{what} error", atol=ERROR_ATOL)
 
 
 def _carrying(expr: torch.Tensor, value, what: str, atol: float = 0.0) -> torch.Tensor:

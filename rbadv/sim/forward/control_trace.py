@@ -79,5 +79,6 @@ class ControlTrace:
         return [(i, t, W) for i, (t, W) in zip(ids, wrenches)]
 
 
-def scaled(node: tuple, c: float) -> tuple:
-    return node if c == 1.0 else ("scale", node, float(c))
+def scaled(node: tuple | None, c: float) -> tuple | None:
+    """c times ``node`` (None, an untraced size, stays None)."""
+    return node if node is None or c == 1.0 else ("scale", node, float(c))

@@ -41,15 +41,9 @@ SAFETY = 0.9
 """the controller's safety factor on (tol / err)^(1/3)"""
 
 
-def _scale(node, c):
-    return None if node is None else scaled(node, c)
-
-
 def _floored(node, h: float, h_try: float, floor: float):
     """The node of h_try = max(h c, floor): h's scaled, or the floor's constant."""
-    if node is None:
-        return None
-    return ("const", h_try) if h_try == floor else scaled(node, h_try / h)
+    return ("const", h_try) if node is not None and h_try == floor else scaled(node, h_try / h)
 
 
 @dataclass
@@ -217,7 +211,7 @@ class StepPlan:
                     spent.append(exc.diagnostics)
                     if exc.cause == "approach":
                         counts["approach_limits"] += 1
-                        h_try, n_try = exc.fraction * h, _scale(n_h, exc.fraction)
+                        h_try, n_try = exc.fraction * h, scaled(n_h, exc.fraction)
                         if h_try < o.min_step:  # already at the floor: take the step unlimited
                             h_try, n_try, check_approach = h, n_h, False
                         continue
@@ -234,7 +228,7 @@ class StepPlan:
                     if 0.5 * h < o.min_step:
                         raise self._fail(exc, cur, h, counts, failures)
                     counts["retries"] += 1
-                    h_try, n_try = 0.5 * h, _scale(n_h, 0.5)
+                    h_try, n_try = 0.5 * h, scaled(n_h, 0.5)
                     continue
                 if adaptive:
                     err, W, body, kind = self.error_term(cur, r.state, h, touching)
@@ -252,12 +246,12 @@ class StepPlan:
                     if tr is not None:
                         term = None if body is None else ErrorTerm(body, kind, err, tr.history(cur.wrenches))
                         j = tr.accept(n_h, term, W)
-                        n_try = ("grow", j) if grow == raw and term is not None else _scale(tr.step(j), grow)
+                        n_try = ("grow", j) if grow == raw and term is not None else scaled(tr.step(j), grow)
                     r.state.wrenches = (cur.wrenches + [(cur.t + 0.5 * h, W)])[-2:]
             if not adaptive:
                 grow = MAX_RATIO  # after a retry, grow back towards h
                 if tr is not None:
-                    n_try = _scale(tr.step(tr.accept(n_h, None)), grow)
+                    n_try = scaled(tr.step(tr.accept(n_h, None)), grow)
             steps.append(r)
             cur = r.state
             h_try = min(h * grow, H)
